@@ -1,0 +1,4 @@
+"""``python -m flamecli`` is the ``flame`` command."""
+from .cli import main
+
+main()

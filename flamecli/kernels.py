@@ -1,0 +1,53 @@
+"""SPH smoothing kernels (Mueller et al. 2003), thesis eqs. 2.14-2.16.
+
+Pure functions, compiled with numba so the solver's kernels can inline them; they also
+accept plain floats from Python (tests call them directly).
+"""
+from __future__ import annotations
+
+import math
+
+import numba as nb
+
+_JIT = dict(cache=True, fastmath=False, inline="always")
+
+
+@nb.njit(**_JIT)
+def poly6(r2: float, h: float) -> float:
+    """eq. 2.14: W(r, h) = 315 / (64 pi h^9) (h^2 - |r|^2)^3, for |r| < h; takes |r|^2."""
+    h2 = h * h
+    if r2 >= h2:
+        return 0.0
+    d = h2 - r2
+    return 315.0 / (64.0 * math.pi * h ** 9) * d * d * d
+
+
+@nb.njit(**_JIT)
+def spiky_grad_scale(r: float, h: float) -> float:
+    """eq. 2.15 as a scalar: grad W(r, h) = s(|r|) * r with s = -45 / (pi h^6) (h - |r|)^2 / |r|.
+
+    Multiply by the vector r = x_i - x_j.  Zero at r = 0 (the gradient is undefined there and
+    its contribution to any sum over neighbours vanishes by symmetry).
+    """
+    if r >= h or r <= 0.0:
+        return 0.0
+    d = h - r
+    return -45.0 / (math.pi * h ** 6) * d * d / r
+
+
+@nb.njit(**_JIT)
+def viscosity_laplacian(r: float, h: float) -> float:
+    """eq. 2.16: lap W(r, h) = 45 / (pi h^6) (h - |r|), for |r| < h."""
+    if r >= h:
+        return 0.0
+    return 45.0 / (math.pi * h ** 6) * (h - r)
+
+
+def support_radius(mass: float, rest_density: float, n_max: int) -> float:
+    """h = cbrt(3 m N_max / (4 pi rho0)): N_max neighbours in the support sphere at rest."""
+    return (3.0 * mass * n_max / (4.0 * math.pi * rest_density)) ** (1.0 / 3.0)
+
+
+def rest_spacing(mass: float, rest_density: float) -> float:
+    """Lattice spacing at rest density: each particle occupies m / rho0."""
+    return (mass / rest_density) ** (1.0 / 3.0)

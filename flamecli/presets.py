@@ -1,0 +1,132 @@
+"""Presets: scenes as TOML data, installed with the package (``flamecli_presets``) and found
+through importlib.resources, or loaded from a path.
+
+Format::
+
+    name = "default"
+    description = "one line"
+    seed = 0                       # optional
+    [knobs]                        # volume, height, spread, turbulence, each 0..1
+    height = 0.5
+    [plugins]                      # optional: mapper, thermal, neighbours, renderer
+    thermal = "cg"
+    [params]                       # optional: any declared key, "PLUGIN.KEY" quoted
+    "cg.rtol" = 1e-8
+"""
+from __future__ import annotations
+
+import importlib.resources as resources
+import tomllib
+from pathlib import Path
+from typing import Any, Mapping
+
+from .params import BadInput
+from .scene import KNOB_SPACE, KNOBS, PLUGIN_DEFAULTS, Scene
+
+_TOP_KEYS = {"name", "description", "seed", "knobs", "plugins", "params"}
+
+
+def normalise(name: str) -> str:
+    """Preset names are case, space and hyphen insensitive: 'Wide-Spreading' == 'wide spreading'."""
+    return "_".join(name.strip().lower().replace("-", " ").replace("_", " ").split())
+
+
+def builtin() -> dict[str, Any]:
+    """Built-in preset files by normalised name."""
+    files = {}
+    for entry in resources.files("flamecli_presets").iterdir():
+        if entry.name.endswith(".toml"):
+            files[normalise(entry.name[: -len(".toml")])] = entry
+    return dict(sorted(files.items()))
+
+
+def list_presets() -> list[dict[str, str]]:
+    out = []
+    for key, entry in builtin().items():
+        scene = preset_from_dict(_parse(entry.read_text(encoding="utf-8"), entry.name), entry.name)
+        out.append({"name": scene.name, "key": key, "description": scene.description})
+    return out
+
+
+def load_preset(name_or_path: str | Path) -> Scene:
+    """Load a built-in preset by name, or a preset file by path."""
+    text_name = str(name_or_path)
+    path = Path(text_name)
+    if text_name.endswith(".toml") or path.exists():
+        if not path.is_file():
+            raise BadInput(f"preset file {text_name!r} does not exist")
+        return preset_from_dict(_parse(path.read_text(encoding="utf-8"), str(path)), str(path))
+    presets = builtin()
+    key = normalise(text_name)
+    if key not in presets:
+        raise BadInput(
+            f"unknown preset {text_name!r}; available: {', '.join(presets)} (or give a .toml path)"
+        )
+    entry = presets[key]
+    return preset_from_dict(_parse(entry.read_text(encoding="utf-8"), entry.name), entry.name)
+
+
+def _parse(text: str, where: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise BadInput(f"preset {where}: not valid TOML: {exc}") from None
+
+
+def preset_from_dict(data: Mapping[str, Any], where: str = "<preset>") -> Scene:
+    """Build a Scene from preset data; every problem names the file, the key and the reason.
+
+    Parameter *values* are checked against their declarations when the scene is resolved
+    (plugins' keys are known only then); structure, knobs and plugin kinds are checked here.
+    """
+    unknown = set(data) - _TOP_KEYS
+    if unknown:
+        raise BadInput(f"preset {where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_TOP_KEYS)}")
+    for table in ("knobs", "plugins", "params"):
+        if table in data and not isinstance(data[table], dict):
+            raise BadInput(f"preset {where}: '{table}' must be a table")
+    knobs = dict(data.get("knobs", {}))
+    bad = set(knobs) - set(KNOBS)
+    if bad:
+        raise BadInput(f"preset {where}: unknown knob(s) {sorted(bad)}; knobs are {', '.join(KNOBS)}")
+    try:
+        knobs = KNOB_SPACE.validate(knobs)
+    except BadInput as exc:
+        raise BadInput(f"preset {where}: knobs: {exc}") from None
+    plugins = dict(data.get("plugins", {}))
+    bad = set(plugins) - set(PLUGIN_DEFAULTS)
+    if bad:
+        raise BadInput(f"preset {where}: plugins: unknown kind(s) {sorted(bad)}; kinds are {', '.join(PLUGIN_DEFAULTS)}")
+    seed = data.get("seed", 0)
+    if not isinstance(seed, int) or seed < 0:
+        raise BadInput(f"preset {where}: 'seed' must be a non-negative integer, got {seed!r}")
+    name = data.get("name") or Path(where).stem
+    return Scene(
+        name=str(name),
+        description=str(data.get("description", "")),
+        knobs={**KNOB_SPACE.defaults(), **knobs},
+        overrides=dict(data.get("params", {})),
+        plugins={**PLUGIN_DEFAULTS, **plugins},
+        seed=seed,
+    )
+
+
+def to_toml(scene_dict: Mapping[str, Any]) -> str:
+    """Write preset data as TOML (flat tables of numbers, strings and booleans only)."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        raise TypeError(f"cannot write {type(v).__name__} to a preset")
+
+    lines = [f"{k} = {value(scene_dict[k])}" for k in ("name", "description", "seed") if k in scene_dict]
+    for table in ("knobs", "plugins", "params"):
+        entries = scene_dict.get(table) or {}
+        if entries:
+            lines.append(f"\n[{table}]")
+            lines += [f'"{k}" = {value(v)}' for k, v in entries.items()]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,205 @@
+"""The scene: every core parameter declared once, the four visual knobs, plugin choices,
+and resolution (defaults <- mapper(knobs) <- explicit overrides) into physical values.
+
+Decisions where the thesis is silent (METHOD.md section 9) are made here, each next to
+its declaration, and repeated in the README's "Decisions" table.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, replace
+from typing import Any, Mapping
+
+from .params import BadInput, Param, ParamSpace
+from .plugins import Registry, registry as default_registry
+
+KNOBS = ("volume", "height", "spread", "turbulence")
+
+#: Thesis step length (table 3.2).  Per-step quantities of the thesis (Delta_T, n_gene)
+#: are per this step; the mapper converts them to rates (METHOD.md section 9 item 7).
+THESIS_DT = 0.001
+
+_g = "geometry"
+_f = "fixed"
+_m = "mapped"
+_s = "solver"
+
+CORE_PARAMS: tuple[Param, ...] = (
+    # ---- geometry and emission (section 9 item 1: a 10 m domain, as table 3.6 implies)
+    Param("domain_size", 10.0, "edge of the cubic domain [-L/2, L/2] x [0, L] x [-L/2, L/2]; "
+          "sizes are reported normalised by it", "m", 0.5, 1000.0, group=_g),
+    Param("emit_speed", 10.0, "upward speed at the emitter centre; v_y = v0 (1 - 0.5 (r/R)^2) "
+          "(decision: the thesis only says faster at the centre)", "m/s", 0.0, 200.0, group=_g),
+    Param("emit_height", 0.05, "height above the floor at which particles are emitted "
+          "(decision: half the rest spacing)", "m", 0.0, 10.0, group=_g),
+    Param("floor", True, "fixed floor boundary particles with Akinci volume (eq. 2.17); off: "
+          "the floor is only a non-penetration clamp", kind=bool, group=_g),
+    # ---- fixed physical parameters (thesis table 3.2)
+    Param("gravity", 9.8, "gravitational acceleration |g|", "m/s^2", 0.0, 100.0, group=_f),
+    Param("particle_mass", 0.001, "mass of every particle", "kg", 1e-6, 1.0, group=_f),
+    Param("particle_radius", 0.01, "particle radius, used for drawing", "m", 1e-4, 1.0, group=_f),
+    Param("heat_capacity", 1.0, "specific heat capacity c", "J/(kg K)", 1e-3, 1e4, group=_f),
+    Param("n_max", 30, "neighbours in the support sphere at rest density (sets h)", "", 4, 200,
+          kind=int, group=_f),
+    Param("rest_density", 1.0, "rest density rho0", "kg/m^3", 1e-3, 1e3, group=_f),
+    Param("emit_temperature", 1000.0, "emission temperature T0", "K", 1.0, 1e5, group=_f),
+    Param("ambient_temperature", 300.0, "ambient temperature T_amb (buoyancy reference)", "K",
+          0.0, 1e5, group=_f),
+    Param("burnout_temperature", 650.0, "particles cooler than T_min are deleted (decision: "
+          "650 K gives the thesis's flame size; T_amb makes it four times taller)", "K",
+          0.0, 1e5, group=_f),
+    Param("dt", THESIS_DT, "time step", "s", 1e-5, 0.05, group=_f),
+    Param("conductivity", 0.5, "thermal conductivity k of every particle (eq. 2.39); 0 switches "
+          "heat diffusion off", "W/(m K)", 0.0, 1000.0, group=_f),
+    Param("gravity_scale", 1.0, "alpha of eq. 2.12, scales gravity (not given by the thesis; "
+          "negligible beside buoyancy)", "", 0.0, 100.0, group=_f),
+    # ---- mapped from the visual parameters (the mapper sets them; --set overrides win)
+    Param("emitter_radius", 0.5, "emitter disc radius R (eq. 2.47)", "m", 0.001, 100.0, group=_m),
+    Param("emission_rate", 30000.0, "particles emitted per second (eq. 2.48's n_gene per "
+          "0.001 s step)", "1/s", 0.0, 1e8, group=_m),
+    Param("buoyancy", 0.3586, "beta of eq. 2.12, scales buoyancy", "", 0.0, 100.0, group=_m),
+    Param("cooling_rate", 8448.0, "cooling per second (eq. 2.53's Delta_T per 0.001 s step)",
+          "K/s", 0.0, 1e8, group=_m),
+    Param("vorticity", 0.0, "eps_vort of eq. 2.38 (confinement strength; 0 switches it off)",
+          "", 0.0, 10.0, group=_m),
+    # ---- solver settings
+    Param("pbf_iterations", 3, "density-constraint iterations per step (decision: 3)", "", 0, 100,
+          kind=int, group=_s),
+    Param("pbf_relaxation", 0.001, "relaxation factor on the mass-consistent PBF correction "
+          "(eqs. 2.33-2.36). 0.001 (= m in kg) is the thesis-literal unit-mass form; 1 is "
+          "mass-consistent PBF (holds rho0: a liquid-like blob)", "", 0.0, 1.0, group=_s),
+    Param("pbf_epsilon", 1e-6, "eps of eq. 2.35 (constraint force mixing)", "", 0.0, 1e6,
+          group=_s),
+    Param("s_corr", 0.0, "Macklin's tensile-instability correction k (not in the thesis; "
+          "decision: off; 1e-4 is harmless, 0.1 throws particles out)", "", 0.0, 1.0, group=_s),
+    Param("xsph", 1e-4, "eps_visc of eq. 2.13, XSPH velocity smoothing (thesis-literal form "
+          "without m/rho); 0 switches it off", "", 0.0, 0.01, group=_s),
+    Param("buoyancy_density", "rest", "density that divides the buoyancy force of eq. 2.12: "
+          "'rest' (rho0, decision) or 'sph' (the particle's SPH density)", choices=("rest", "sph"),
+          group=_s),
+    Param("temperature_tolerance", 0.5, "a heat step that leaves [T_amb, T0] by more than this "
+          "stops the run as unstable", "K", 0.0, 1e4, group=_s),
+)
+
+
+def core_space() -> ParamSpace:
+    return ParamSpace.of(CORE_PARAMS)
+
+
+KNOB_PARAMS: tuple[Param, ...] = tuple(
+    Param(k, d, desc, "", 0.0, 1.0, group="visual")
+    for k, d, desc in (
+        ("volume", 0.0, "flame size at the base (emitter radius and emission)"),
+        ("height", 0.5, "flame height"),
+        ("spread", 0.0, "how far the flame's body spreads sideways"),
+        ("turbulence", 0.0, "visible disorder (vorticity confinement)"),
+    )
+)
+KNOB_SPACE = ParamSpace.of(KNOB_PARAMS)
+
+PLUGIN_DEFAULTS = {"mapper": "thesis", "thermal": "cg", "neighbours": "grid", "renderer": "auto"}
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What a user asks for: knobs, explicit parameter overrides, plugin choices, seed.
+
+    ``overrides`` hold any declared key (core or ``PLUGIN.KEY``); they win over values the
+    mapper derives from the knobs.
+    """
+
+    name: str = "custom"
+    description: str = ""
+    knobs: Mapping[str, float] = field(default_factory=lambda: KNOB_SPACE.defaults())
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    plugins: Mapping[str, str] = field(default_factory=lambda: dict(PLUGIN_DEFAULTS))
+    seed: int = 0
+
+    def with_changes(self, *, knobs=None, overrides=None, plugins=None, seed=None, name=None) -> "Scene":
+        return replace(
+            self,
+            name=self.name if name is None else name,
+            knobs={**self.knobs, **KNOB_SPACE.validate(knobs or {})},
+            overrides={**self.overrides, **(overrides or {})},
+            plugins={**self.plugins, **{k: v for k, v in (plugins or {}).items() if v}},
+            seed=self.seed if seed is None else int(seed),
+        )
+
+    def resolve(self, reg: Registry | None = None) -> "Resolved":
+        return resolve(self, reg)
+
+    def to_preset(self) -> dict[str, Any]:
+        """A dict that :func:`flamecli.presets.preset_from_dict` loads back to this scene."""
+        return {
+            "name": self.name,
+            "description": self.description,
+            "seed": self.seed,
+            "knobs": dict(self.knobs),
+            "plugins": dict(self.plugins),
+            "params": dict(self.overrides),
+        }
+
+
+@dataclass(frozen=True)
+class Resolved:
+    """Every parameter's value for a run (core and plugin keys), and where each came from."""
+
+    scene: Scene
+    params: Mapping[str, Any]
+    source: Mapping[str, str]  # "default" | "mapper" | "override"
+
+    def __getitem__(self, key: str) -> Any:
+        return self.params[key]
+
+    def plugin_settings(self, plugin: str) -> dict[str, Any]:
+        prefix = plugin + "."
+        return {k[len(prefix):]: v for k, v in self.params.items() if k.startswith(prefix)}
+
+    def as_json(self) -> str:
+        return json.dumps(dict(self.params), sort_keys=True)
+
+
+def full_space(reg: Registry) -> ParamSpace:
+    return core_space().merge(reg.param_space())
+
+
+def resolve(scene: Scene, reg: Registry | None = None) -> Resolved:
+    reg = reg or default_registry()
+    for kind in ("mapper", "thermal", "neighbours"):
+        reg.get(kind, scene.plugins.get(kind, PLUGIN_DEFAULTS[kind]))  # unknown names fail here
+    space = full_space(reg)
+    knobs = KNOB_SPACE.validate({**KNOB_SPACE.defaults(), **scene.knobs})
+    overrides = space.validate(scene.overrides)
+    values = space.defaults()
+    source = {k: "default" for k in values}
+    mapper_name = scene.plugins.get("mapper", PLUGIN_DEFAULTS["mapper"])
+    mapper_cls = reg.get("mapper", mapper_name).cls
+    mapper = mapper_cls(**{p.name: overrides.get(f"{mapper_name}.{p.name}", p.default)
+                           for p in mapper_cls.params})
+    fixed = {**values, **overrides}
+    for key, value in mapper.physical(knobs, fixed).items():
+        values[key] = space[key].coerce(value)
+        source[key] = "mapper"
+    for key, value in overrides.items():
+        values[key] = value
+        source[key] = "override"
+    _check_consistency(values)
+    return Resolved(replace(scene, knobs=knobs), values, source)
+
+
+def _check_consistency(p: Mapping[str, Any]) -> None:
+    if not p["ambient_temperature"] < p["emit_temperature"]:
+        raise BadInput(
+            f"parameter 'ambient_temperature' = {p['ambient_temperature']} must be below "
+            f"'emit_temperature' = {p['emit_temperature']}"
+        )
+    if not p["burnout_temperature"] < p["emit_temperature"]:
+        raise BadInput(
+            f"parameter 'burnout_temperature' = {p['burnout_temperature']} must be below "
+            f"'emit_temperature' = {p['emit_temperature']} (particles would burn out at birth)"
+        )
+    if p["emitter_radius"] >= p["domain_size"] / 2:
+        raise BadInput(
+            f"parameter 'emitter_radius' = {p['emitter_radius']:g} m must be smaller than half "
+            f"the domain ('domain_size' = {p['domain_size']:g} m)"
+        )

@@ -1,0 +1,422 @@
+"""The flame solver: one step in the thesis's order (section 2, fig. 2.2), each stage a
+function over the struct-of-arrays :class:`~flamecli.state.ParticleState`.
+
+A stage whose parameter switches it off (``vorticity = 0``, ``conductivity = 0``, no floor,
+``xsph = 0``, ``pbf_iterations = 0``) is not run at all; ``stages_run`` says which ran.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numba
+import numpy as np
+
+from . import pbf
+from .errors import SimulationError, Unstable
+from .kernels import poly6, rest_spacing, support_radius
+from .plugins import HeatProblem, Registry, registry as default_registry
+from .scene import Resolved, Scene
+from .state import ParticleState
+
+STAGES = (
+    "emission",  # eqs. 2.1, 2.47-2.48
+    "external_force",  # eq. 2.12
+    "predict",  # PBF step 1
+    "neighbours",  # plugin
+    "density_constraint",  # eqs. 2.33-2.36, floor boundary particles eq. 2.17
+    "velocity_update",  # eq. 2.26
+    "xsph",  # eq. 2.13
+    "vorticity",  # eqs. 2.37-2.38
+    "heat",  # eqs. 2.39-2.46 via the thermal plugin
+    "cooling",  # Delta_T as a rate
+    "deletion",  # below T_min, outside the side and top walls
+)
+
+
+@dataclass
+class RunStats:
+    steps: int = 0
+    emitted: int = 0
+    deleted_cooled: int = 0
+    deleted_walls: int = 0
+    t_min: float = math.inf
+    t_max: float = -math.inf
+    stage_seconds: dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in STAGES})
+    wall_seconds: float = 0.0
+    particle_steps: int = 0
+    heat_iterations: int = 0
+    last_heat_iterations: int = 0
+    last_heat_residual: float = 0.0
+    dt_lambda_max: float | None = None
+    density_error: list[float] = field(default_factory=list)  # mean |C| after each iteration, last step
+
+
+class Simulation:
+    """A running flame.  ``Simulation(scene)`` resolves the scene, builds the floor and the
+    plugins; ``step()`` advances one time step; ``run(n)`` many.  Read ``state`` (positions
+    ``state.x``, velocities ``state.v``, temperatures ``state.T``, densities ``state.rho``),
+    ``time``, ``step_index``, ``size()`` and ``report()``."""
+
+    def __init__(self, scene: Scene | Resolved, *, threads: int | None = None,
+                 registry: Registry | None = None, warmup: bool = True):
+        self.registry = registry or default_registry()
+        self.resolved = scene if isinstance(scene, Resolved) else scene.resolve(self.registry)
+        self.scene = self.resolved.scene
+        self.params = dict(self.resolved.params)
+        p = self.params
+        self.threads = _set_threads(threads)
+        self.h = support_radius(p["particle_mass"], p["rest_density"], p["n_max"])
+        self.spacing = rest_spacing(p["particle_mass"], p["rest_density"])
+        self.dt = p["dt"]
+        half = p["domain_size"] / 2
+        self.domain_low = np.array([-half, 0.0, -half])
+        self.domain_high = np.array([half, p["domain_size"], half])
+        self.rng = np.random.Generator(np.random.PCG64(self.scene.seed))
+        self.state = ParticleState(capacity=max(1024, int(p["emission_rate"] * 0.1)))
+        self.time = 0.0
+        self.step_index = 0
+        self._emit_carry = 0.0
+        self.stats = RunStats()
+        self._build_floor()
+        names = self.scene.plugins
+        self.neighbours = self.registry.create("neighbours", names["neighbours"],
+                                               self.resolved.plugin_settings(names["neighbours"]))
+        self.thermal = self.registry.create("thermal", names["thermal"],
+                                            self.resolved.plugin_settings(names["thermal"]))
+        self.enabled = self._enabled_stages()
+        self._pts = np.zeros((0, 3))
+        self._nbrs = None
+        self.compile_seconds = 0.0
+        if warmup:
+            self.compile_seconds = _warm_up(self)
+
+    # ------------------------------------------------------------------ set-up
+    def _build_floor(self) -> None:
+        """Floor boundary particles (section 2.2.3): one square lattice layer at the rest
+        spacing, centres half a spacing below the floor surface y = 0, covering the emitter
+        and a margin of 4 h (decision: the flame never touches the floor farther out, and
+        particles there meet the clamp instead; modelling only what the scene needs)."""
+        p = self.params
+        if not p["floor"]:
+            self.boundary = np.zeros((0, 3))
+            self.psi = np.zeros(0)
+            return
+        extent = p["emitter_radius"] + 4.0 * self.h
+        m = int(math.ceil(extent / self.spacing))
+        ticks = (np.arange(-m, m + 1) * self.spacing)
+        gx, gz = np.meshgrid(ticks, ticks, indexing="ij")
+        self.boundary = np.stack([gx.ravel(), np.full(gx.size, -0.5 * self.spacing), gz.ravel()], axis=1)
+        self.psi = p["rest_density"] * pbf.boundary_volumes(self.boundary, self.h)  # eq. 2.17
+
+    def _enabled_stages(self) -> dict[str, bool]:
+        p = self.params
+        heat = p["conductivity"] > 0 and self.thermal.name != "none"
+        pbf_on = p["pbf_iterations"] > 0 and p["pbf_relaxation"] > 0
+        return {
+            "emission": p["emission_rate"] > 0,
+            "external_force": True,
+            "predict": True,
+            "neighbours": True,
+            "density_constraint": pbf_on,
+            "velocity_update": True,
+            "xsph": p["xsph"] > 0,
+            "vorticity": p["vorticity"] > 0,
+            "heat": heat,
+            "cooling": p["cooling_rate"] > 0,
+            "deletion": True,
+        }
+
+    @property
+    def stages_run(self) -> list[str]:
+        return [s for s in STAGES if self.enabled[s]]
+
+    # ------------------------------------------------------------------ the step
+    def step(self) -> None:
+        """One time step, in the thesis's order."""
+        st = self.stats
+        secs = st.stage_seconds
+        clock = time.perf_counter
+        stage = "emission"
+        try:
+            t0 = clock()
+            if self.enabled["emission"]:
+                self._emit()
+            t1 = clock(); secs["emission"] += t1 - t0
+            stage = "external_force"
+            self._external_force()
+            t2 = clock(); secs["external_force"] += t2 - t1
+            stage = "predict"
+            self._predict()
+            t3 = clock(); secs["predict"] += t3 - t2
+            stage = "neighbours"
+            self._find_neighbours()
+            t4 = clock(); secs["neighbours"] += t4 - t3
+            stage = "density_constraint"
+            self._density_constraint()
+            t5 = clock(); secs["density_constraint"] += t5 - t4
+            stage = "velocity_update"
+            self._velocity_update()
+            t6 = clock(); secs["velocity_update"] += t6 - t5
+            stage = "xsph"
+            if self.enabled["xsph"]:
+                self._xsph()
+            t7 = clock(); secs["xsph"] += t7 - t6
+            stage = "vorticity"
+            if self.enabled["vorticity"]:
+                self._vorticity()
+            t8 = clock(); secs["vorticity"] += t8 - t7
+            stage = "heat"
+            if self.enabled["heat"]:
+                self._heat()
+            t9 = clock(); secs["heat"] += t9 - t8
+            stage = "cooling"
+            if self.enabled["cooling"]:
+                self.state.T[:] -= self.params["cooling_rate"] * self.dt
+            t10 = clock(); secs["cooling"] += t10 - t9
+            stage = "deletion"
+            self._delete()
+            t11 = clock(); secs["deletion"] += t11 - t10
+        except Unstable as exc:
+            raise SimulationError("unstable", str(exc), stage, self.step_index + 1) from None
+        st.wall_seconds += t11 - t0
+        self.step_index += 1
+        self.time = self.step_index * self.dt
+        st.steps += 1
+        st.particle_steps += self.state.n
+        if self.state.n:
+            st.t_min = min(st.t_min, float(self.state.T.min()))
+            st.t_max = max(st.t_max, float(self.state.T.max()))
+
+    def run(self, steps: int, callback: Callable[["Simulation"], None] | None = None) -> "Simulation":
+        for _ in range(int(steps)):
+            self.step()
+            if callback is not None:
+                callback(self)
+        return self
+
+    # ------------------------------------------------------------------ stages
+    def _emit(self) -> None:
+        """eq. 2.1 and 2.47-2.48: particles uniformly at random in the disc of radius R on the
+        floor, at T0, faster the closer to the centre: v_y = v0 (1 - 0.5 (r/R)^2) (decision).
+        The emission rate is per second; fractional particles carry over between steps."""
+        p = self.params
+        self._emit_carry += p["emission_rate"] * self.dt
+        count = int(self._emit_carry)
+        self._emit_carry -= count
+        if count == 0:
+            return
+        R = p["emitter_radius"]
+        u = self.rng.random((count, 2))
+        r = R * np.sqrt(u[:, 0])
+        phi = 2.0 * math.pi * u[:, 1]
+        x = np.empty((count, 3))
+        x[:, 0] = r * np.cos(phi)
+        x[:, 1] = p["emit_height"]
+        x[:, 2] = r * np.sin(phi)
+        v = np.zeros((count, 3))
+        v[:, 1] = p["emit_speed"] * (1.0 - 0.5 * (r / R) ** 2)
+        self.state.append(x, v, p["emit_temperature"], p["conductivity"])
+        self.stats.emitted += count
+
+    def _external_force(self) -> None:
+        p = self.params
+        s = self.state
+        pbf.external_force(s.v, s.T, s.rho, self.dt, p["gravity"], p["gravity_scale"], p["buoyancy"],
+                           p["ambient_temperature"], p["rest_density"], p["buoyancy_density"] == "sph")
+
+    def _predict(self) -> None:
+        s = self.state
+        n, nb_ = s.n, len(self.boundary)
+        if self._pts.shape[0] < n + nb_:
+            self._pts = np.zeros((max(n + nb_, 2 * self._pts.shape[0]), 3))
+        pts = self._pts[: n + nb_]
+        pts[n:] = self.boundary
+        pbf.predict(s.x, s.v, self.dt, s.x_prev, pts)
+        self._cur_pts = pts
+
+    def _find_neighbours(self) -> None:
+        self._nbrs = self.neighbours.find(self._cur_pts, self.h, self.state.n)
+
+    def _density_constraint(self) -> None:
+        """eqs. 2.33-2.36, ``pbf_iterations`` Jacobi iterations; then the density at the final
+        positions (needed by heat and by SPH-density buoyancy)."""
+        p = self.params
+        s = self.state
+        n = s.n
+        pts, nb = self._cur_pts, self._nbrs
+        mass, rho0 = p["particle_mass"], p["rest_density"]
+        rho = s.rho
+        if self.enabled["density_constraint"]:
+            lam = np.empty(n)
+            c = np.empty(n)
+            dp = np.empty((n, 3))
+            scorr_w = poly6((0.2 * self.h) ** 2, self.h)  # Macklin's dq = 0.2 h
+            errors = []
+            for _ in range(p["pbf_iterations"]):
+                pbf.constraint_lambda(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
+                                      p["pbf_epsilon"], rho, lam, c)
+                errors.append(float(np.abs(c).mean()) if n else 0.0)
+                pbf.constraint_delta(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
+                                     lam, p["pbf_relaxation"], p["s_corr"], scorr_w, dp)
+                pbf.apply_delta(pts, n, dp)
+            self.stats.density_error = errors
+        pbf.density(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho)
+
+    def _velocity_update(self) -> None:
+        s = self.state
+        pbf.velocity_update(s.x, s.v, self._cur_pts, self.dt)
+        if not (pbf.all_finite(s.x) and pbf.all_finite(s.v)):
+            raise Unstable("positions or velocities became non-finite")
+
+    def _xsph(self) -> None:
+        s = self.state
+        nb = self._nbrs
+        v_new = np.empty_like(s.v)
+        pbf.xsph(s.x, s.v, s.n, nb.offsets, nb.indices, self.h, self.params["xsph"], v_new)
+        s.v[:] = v_new
+
+    def _vorticity(self) -> None:
+        """eqs. 2.37-2.38.  Computed from the end-of-step velocities and applied to them: the
+        same as applying it with the external force at the start of the next step (nothing
+        changes the velocities in between), but with this step's neighbour lists."""
+        s = self.state
+        nb = self._nbrs
+        omega = np.empty((s.n, 3))
+        pbf.vorticity(s.x, s.v, s.n, nb.offsets, nb.indices, self.h, omega)
+        pbf.confinement(s.x, s.v, s.n, nb.offsets, nb.indices, self.h, omega, self.params["vorticity"], self.dt)
+        if not pbf.all_finite(s.v):
+            raise Unstable("vorticity confinement made velocities non-finite")
+
+    def _heat(self) -> None:
+        from .heat import assemble
+
+        p = self.params
+        s = self.state
+        if s.n == 0:
+            return
+        problem: HeatProblem = assemble(s.x, s.rho, s.k, p["particle_mass"], p["heat_capacity"], self.h,
+                                        self.dt, self._nbrs, s.n, T_old=s.T)
+        result = self.thermal.solve(problem)
+        T = result.T
+        self.stats.heat_iterations += result.iterations
+        self.stats.last_heat_iterations = result.iterations
+        self.stats.last_heat_residual = result.residual
+        if result.dt_lambda_max is not None:
+            self.stats.dt_lambda_max = result.dt_lambda_max
+        if not pbf.all_finite(T):
+            raise Unstable("heat diffusion produced non-finite temperatures")
+        tol = p["temperature_tolerance"]
+        lo, hi = float(T.min()), float(T.max())
+        if lo < p["ambient_temperature"] - tol or hi > p["emit_temperature"] + tol:
+            raise Unstable(
+                f"temperatures left physical bounds: [{lo:.6g}, {hi:.6g}] K is outside "
+                f"[T_amb, T0] = [{p['ambient_temperature']:g}, {p['emit_temperature']:g}] K "
+                f"+- {tol:g} K"
+            )
+        s.T[:] = T
+
+    def _delete(self) -> None:
+        s = self.state
+        if s.n == 0:
+            return
+        cooled = s.T < self.params["burnout_temperature"]
+        x = s.x
+        outside = ((x[:, 0] < self.domain_low[0]) | (x[:, 0] > self.domain_high[0])
+                   | (x[:, 2] < self.domain_low[2]) | (x[:, 2] > self.domain_high[2])
+                   | (x[:, 1] > self.domain_high[1]))
+        walls = outside & ~cooled
+        self.stats.deleted_cooled += int(cooled.sum())
+        self.stats.deleted_walls += int(walls.sum())
+        if cooled.any() or walls.any():
+            s.compact(~(cooled | walls))
+
+    # ------------------------------------------------------------------ read-outs
+    def fluid_neighbour_counts(self) -> np.ndarray:
+        """Fluid neighbours of each live particle at the current positions."""
+        nb = self.neighbours.find(np.ascontiguousarray(self.state.x), self.h, self.state.n)
+        return pbf.fluid_neighbour_counts(nb.offsets, nb.indices, self.state.n)
+
+    def size(self) -> dict[str, float]:
+        """The filtered AABB of the live particles (thesis 2.5.1), normalised by the domain."""
+        from .measure import flame_size
+
+        return flame_size(self.state.x, self.fluid_neighbour_counts(), self.params)
+
+    def report(self) -> dict[str, Any]:
+        st = self.stats
+        finite = bool(pbf.all_finite(self.state.x) and pbf.all_finite(self.state.v)
+                      and pbf.all_finite(self.state.T))
+        return {
+            "particles": int(self.state.n),
+            "steps": st.steps,
+            "simulated_seconds": self.time,
+            "wall_seconds": st.wall_seconds,
+            "compile_seconds": self.compile_seconds,
+            "steps_per_second": st.steps / st.wall_seconds if st.wall_seconds > 0 else None,
+            "particle_steps_per_second": st.particle_steps / st.wall_seconds if st.wall_seconds > 0 else None,
+            "finite": finite,
+            "temperature": {"min": st.t_min if st.steps and math.isfinite(st.t_min) else None,
+                            "max": st.t_max if st.steps and math.isfinite(st.t_max) else None},
+            "size": self.size(),
+            "emitted": st.emitted,
+            "deleted": {"cooled": st.deleted_cooled, "walls": st.deleted_walls},
+            "stages_run": self.stages_run,
+            "stage_seconds": {k: v for k, v in st.stage_seconds.items() if self.enabled[k]},
+            "heat": {"solver": self.thermal.name, "iterations_total": st.heat_iterations,
+                     "last_iterations": st.last_heat_iterations, "last_residual": st.last_heat_residual,
+                     "dt_lambda_max": st.dt_lambda_max},
+            "density_error": st.density_error,
+            "threads": self.threads,
+            "seed": self.scene.seed,
+            "plugins": dict(self.scene.plugins),
+            "support_radius": self.h,
+            "boundary_particles": int(len(self.boundary)),
+        }
+
+
+def _set_threads(threads: int | None) -> int:
+    available = numba.config.NUMBA_NUM_THREADS
+    n = available if threads is None else int(threads)
+    if not 1 <= n <= available:
+        from .params import BadInput
+
+        raise BadInput(f"--threads {threads} is out of range: allowed [1, {available}]")
+    numba.set_num_threads(n)
+    return n
+
+
+_WARMED: set[tuple] = set()
+
+
+def _warm_up(sim: Simulation) -> float:
+    """Compile every kernel this scene uses, on a throwaway copy of the scene, so the run's
+    ``wall_seconds`` exclude compilation.  The first run after install compiles for several
+    seconds and says so on stderr, once; later runs load numba's cache."""
+    key = (sim.scene.plugins["neighbours"], sim.scene.plugins["thermal"], tuple(sorted(sim.stages_run)))
+    if key in _WARMED:
+        return 0.0
+    notice = threading.Timer(0.75, lambda: print(
+        "flamecli: compiling numba kernels (first run after install; cached afterwards)...",
+        file=sys.stderr, flush=True))
+    notice.daemon = True
+    start = time.perf_counter()
+    notice.start()
+    try:
+        clone = Simulation(sim.resolved, threads=sim.threads, registry=sim.registry, warmup=False)
+        clone.params["temperature_tolerance"] = math.inf  # the clone's values do not matter
+        for _ in range(3):
+            clone.step()
+            if clone.state.n == 0:
+                clone._emit_carry = 8.0  # make sure there are particles to compile with
+        clone.size()
+    except SimulationError:
+        pass
+    finally:
+        notice.cancel()
+    _WARMED.add(key)
+    return time.perf_counter() - start

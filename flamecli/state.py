@@ -1,0 +1,102 @@
+"""The particle state: one struct-of-arrays store that grows geometrically and compacts
+in place, so the step does not reallocate every time particles are emitted or deleted.
+
+Live particles are always ``[0, n)``; arrays beyond ``n`` are spare capacity.  The views
+``positions``, ``velocities``, ... cover the live particles only.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+FIELDS_VEC = ("x", "v", "x_prev")
+FIELDS_SCALAR = ("T", "rho", "k")
+
+
+class ParticleState:
+    """Fluid (flame) particles.  ``x`` positions (m), ``v`` velocities (m/s), ``x_prev``
+    positions at the start of the step, ``T`` temperature (K), ``rho`` SPH density
+    (kg/m^3), ``k`` thermal conductivity (W/(m K)).  All particles share one mass."""
+
+    def __init__(self, capacity: int = 1024):
+        self.n = 0
+        self._cap = 0
+        self._arrays: dict[str, np.ndarray] = {}
+        self.reallocations = 0
+        self._allocate(max(16, int(capacity)))
+
+    # ---------------------------------------------------------------- storage
+    def _allocate(self, capacity: int) -> None:
+        new: dict[str, np.ndarray] = {}
+        for name in FIELDS_VEC:
+            new[name] = np.zeros((capacity, 3))
+        for name in FIELDS_SCALAR:
+            new[name] = np.zeros(capacity)
+        for name, old in self._arrays.items():
+            new[name][: self.n] = old[: self.n]
+        self._arrays = new
+        self._cap = capacity
+        self.reallocations += 1
+
+    @property
+    def capacity(self) -> int:
+        return self._cap
+
+    def reserve(self, n_total: int) -> None:
+        if n_total > self._cap:
+            self._allocate(max(n_total, 2 * self._cap))
+
+    def raw(self, name: str) -> np.ndarray:
+        """The full-capacity array (for kernels that write new particles in place)."""
+        return self._arrays[name]
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        arrays = self.__dict__.get("_arrays")
+        if arrays is not None and name in arrays:
+            return arrays[name][: self.__dict__["n"]]
+        raise AttributeError(name)
+
+    # readable aliases for the API
+    @property
+    def positions(self) -> np.ndarray:
+        return self.x
+
+    @property
+    def velocities(self) -> np.ndarray:
+        return self.v
+
+    @property
+    def temperatures(self) -> np.ndarray:
+        return self.T
+
+    @property
+    def densities(self) -> np.ndarray:
+        return self.rho
+
+    # ---------------------------------------------------------------- growth
+    def append(self, x: np.ndarray, v: np.ndarray, T: float | np.ndarray, k: float) -> slice:
+        m = len(x)
+        self.reserve(self.n + m)
+        s = slice(self.n, self.n + m)
+        a = self._arrays
+        a["x"][s] = x
+        a["x_prev"][s] = x
+        a["v"][s] = v
+        a["T"][s] = T
+        a["k"][s] = k
+        a["rho"][s] = 0.0
+        self.n += m
+        return s
+
+    def compact(self, keep: np.ndarray) -> int:
+        """Keep the live particles where ``keep`` is true, preserving their order (so runs
+        stay deterministic).  Returns the number removed."""
+        idx = np.flatnonzero(keep)
+        removed = self.n - len(idx)
+        if removed:
+            for arr in self._arrays.values():
+                arr[: len(idx)] = arr[idx]
+            self.n = len(idx)
+        return removed
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name).copy() for name in self._arrays}

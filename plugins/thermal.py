@@ -1,0 +1,157 @@
+"""Thermal solvers for one heat step (thesis eqs. 2.39-2.46): ``none``, ``explicit``, ``cg``, ``amg``.
+
+Each takes a :class:`~flamecli.plugins.HeatProblem` (the dt-scaled operator ``L`` of
+:func:`flamecli.heat.assemble`, particle masses as ``weights`` and ``T_old``) and returns a
+:class:`~flamecli.plugins.HeatResult`.  ``implicit`` solvers (cg, amg) take a backward-Euler
+step, ``(I + L) T_new = T_old``, unconditionally stable; ``explicit`` is the prior work's
+forward Euler step, stable only while ``dt * lambda_max <= 2``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from flamecli import heat
+from flamecli.errors import Unstable
+from flamecli.params import Param
+from flamecli.plugins import HeatProblem, HeatResult
+
+_RTOL_HELP = "relative residual ||b - S T|| / ||b|| at which the solve stops"
+
+
+def _checked(problem: HeatProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """CSR arrays of L, weights and T_old as contiguous float64, after checking their sizes."""
+    L = problem.L.tocsr()
+    n = L.shape[0]
+    T_old = np.ascontiguousarray(problem.T_old, dtype=np.float64)
+    w = np.ascontiguousarray(problem.weights, dtype=np.float64)
+    if L.shape != (n, n) or T_old.shape != (n,) or w.shape != (n,):
+        raise ValueError(
+            f"heat problem sizes disagree: L {L.shape}, T_old {T_old.shape}, weights {w.shape}"
+            " (set problem.T_old to the fluid temperatures)"
+        )
+    return L.indptr, L.indices, np.ascontiguousarray(L.data, dtype=np.float64), w, T_old
+
+
+class NoThermal:
+    """No heat exchange between particles: temperatures change only by the host's cooling."""
+
+    name = "none"
+    params: tuple[Param, ...] = ()
+    implicit = False
+
+    def __init__(self, **settings):
+        pass
+
+    def solve(self, problem: HeatProblem) -> HeatResult:
+        return HeatResult(T=np.array(problem.T_old, dtype=np.float64, copy=True))
+
+
+class ExplicitThermal:
+    """Forward Euler, eqs. 2.40-2.41 (the prior work's scheme): ``T_new = T_old - L T_old``.
+
+    Every call checks stability: ``dt * lambda_max(L) <= 2`` (``L`` already carries dt).  The
+    Gershgorin bound ``2 max L_pp`` settles the common case; above 2, power iteration on
+    ``W^{1/2} L W^{-1/2}`` estimates ``lambda_max`` (from below), and an estimate above 2
+    raises :class:`~flamecli.errors.Unstable` unless ``allow_unstable``.
+    ``HeatResult.dt_lambda_max`` is the Gershgorin bound when that is <= 2, else the estimate.
+    """
+
+    name = "explicit"
+    params = (
+        Param(
+            "allow_unstable",
+            False,
+            "take the step even when dt*lambda_max > 2 (to show the divergence on purpose)",
+            kind=bool,
+            group="thermal",
+        ),
+        Param(
+            "power_iterations",
+            30,
+            "power iterations estimating lambda_max when the Gershgorin bound exceeds 2",
+            low=1,
+            high=1000,
+            kind=int,
+            group="thermal",
+        ),
+    )
+    implicit = False
+
+    def __init__(self, allow_unstable: bool = False, power_iterations: int = 30, **settings):
+        self.allow_unstable = bool(allow_unstable)
+        self.power_iterations = int(power_iterations)
+
+    def solve(self, problem: HeatProblem) -> HeatResult:
+        indptr, indices, data, w, T_old = _checked(problem)
+        dt_lambda = heat.gershgorin_max(indptr, indices, data)
+        if dt_lambda > 2.0:
+            dt_lambda = heat.power_lambda_max(indptr, indices, data, w, self.power_iterations)
+            if dt_lambda > 2.0 and not self.allow_unstable:
+                raise Unstable(
+                    f"explicit heat diffusion is unstable: dt*lambda_max = {dt_lambda:.3g} > 2"
+                    " (reduce dt or k, or use an implicit solver)"
+                )
+        T_new = T_old - problem.L @ T_old  # eq. 2.40
+        return HeatResult(T=T_new, iterations=1, residual=0.0, dt_lambda_max=float(dt_lambda))
+
+
+class CGThermal:
+    """Backward Euler (eqs. 2.42-2.46) by Jacobi-preconditioned conjugate gradients.
+
+    Solves ``W (I + L) T = W T_old`` (SPD), warm-started from ``T_old``, in one numba call
+    (:func:`flamecli.heat.pcg_heat`), deterministic.  Not converging within ``maxiter`` is not
+    an error here: the result carries the residual and the host decides.
+    """
+
+    name = "cg"
+    params = (
+        Param("rtol", 1e-8, _RTOL_HELP, low=1e-14, high=0.5, group="thermal"),
+        Param("maxiter", 500, "most CG iterations per heat step", low=1, high=100000, kind=int, group="thermal"),
+    )
+    implicit = True
+
+    def __init__(self, rtol: float = 1e-8, maxiter: int = 500, **settings):
+        self.rtol = float(rtol)
+        self.maxiter = int(maxiter)
+
+    def solve(self, problem: HeatProblem) -> HeatResult:
+        indptr, indices, data, w, T_old = _checked(problem)
+        T, iterations, residual = heat.pcg_heat(indptr, indices, data, w, T_old, self.rtol, self.maxiter)
+        return HeatResult(T=T, iterations=int(iterations), residual=float(residual))
+
+
+class AMGThermal:
+    """Backward Euler (eqs. 2.42-2.46) by smoothed-aggregation AMG-preconditioned CG (pyamg).
+
+    The hierarchy is rebuilt every call (the matrix changes as particles move), so it pays off
+    only for stiff scenes (large k dt).  BLAS is held to one thread during setup and solve:
+    OpenBLAS threads otherwise make pyamg 10-40x slower on small machines.
+    """
+
+    name = "amg"
+    params = (
+        Param("rtol", 1e-8, _RTOL_HELP, low=1e-14, high=0.5, group="thermal"),
+        Param("maxiter", 200, "most AMG-CG iterations per heat step", low=1, high=100000, kind=int, group="thermal"),
+    )
+    implicit = True
+
+    def __init__(self, rtol: float = 1e-8, maxiter: int = 200, **settings):
+        import pyamg  # lazily: users of the other solvers do not pay for the import
+        from threadpoolctl import threadpool_limits
+
+        self._pyamg = pyamg
+        self._limits = threadpool_limits
+        self.rtol = float(rtol)
+        self.maxiter = int(maxiter)
+
+    def solve(self, problem: HeatProblem) -> HeatResult:
+        _checked(problem)
+        S, b = problem.symmetric_system()
+        x0 = np.array(problem.T_old, dtype=np.float64, copy=True)
+        residuals: list[float] = []
+        with self._limits(limits=1, user_api="blas"):
+            ml = self._pyamg.smoothed_aggregation_solver(S, symmetry="hermitian")
+            T = ml.solve(b, x0=x0, tol=self.rtol, maxiter=self.maxiter, accel="cg", residuals=residuals)
+        norm_b = float(np.linalg.norm(b)) or 1.0
+        residual = residuals[-1] / norm_b if residuals else float(np.linalg.norm(b - S @ T)) / norm_b
+        return HeatResult(T=np.asarray(T, dtype=np.float64), iterations=max(len(residuals) - 1, 0), residual=residual)

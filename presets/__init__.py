@@ -1,0 +1,1 @@
+"""flamecli's preset scenes (TOML data), found through importlib.resources."""
