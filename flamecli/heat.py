@@ -30,7 +30,7 @@ from .kernels import viscosity_laplacian
 from .plugins import HeatProblem, NeighbourList
 
 #: Reductions are summed in chunks of this many entries (then serially over the chunks).
-CHUNK = 2048
+CHUNK = 256
 
 _PAR = dict(cache=True, parallel=True, fastmath=False)
 _SER = dict(cache=True, fastmath=False)

@@ -18,10 +18,12 @@ import math
 import numba as nb
 import numpy as np
 
+from .jit import kernel
 from .kernels import poly6, spiky_grad_scale
 
 _PAR = dict(cache=True, parallel=True, fastmath=False)
 _SER = dict(cache=True, fastmath=False)
+
 
 
 # --------------------------------------------------------------------------- boundary
@@ -46,7 +48,7 @@ def boundary_volumes(bpts: np.ndarray, h: float) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- forces
-@nb.njit(**_PAR)
+@kernel
 def external_force(v, T, rho, dt, gravity, alpha, beta, T_amb, rho0, use_sph_density):
     """eq. 2.12: F_ext = alpha rho g - beta (T - T_amb) g with g = (0, -|g|, 0), divided by
     the density to give an acceleration.  The force per volume's density is rho0 by
@@ -61,7 +63,7 @@ def external_force(v, T, rho, dt, gravity, alpha, beta, T_amb, rho0, use_sph_den
         v[i, 1] += dt * ay
 
 
-@nb.njit(**_PAR)
+@kernel
 def predict(x, v, dt, x_prev, pts):
     """Predicted positions p* = x + dt v (PBF step 1), written into the fluid block of ``pts``;
     the floor y = 0 is a non-penetration clamp."""
@@ -75,7 +77,7 @@ def predict(x, v, dt, x_prev, pts):
 
 
 # --------------------------------------------------------------------------- density constraint
-@nb.njit(**_PAR)
+@kernel
 def density(pts, n, offsets, indices, mass, psi, h, rho_out):
     """eq. 2.2: rho_i = sum_j m_j W(x_i - x_j, h), self included; boundary particles count
     with mass psi_b = rho0 V_b."""
@@ -92,7 +94,7 @@ def density(pts, n, offsets, indices, mass, psi, h, rho_out):
         rho_out[i] = s
 
 
-@nb.njit(**_PAR)
+@kernel
 def constraint_lambda(pts, n, offsets, indices, mass, psi, h, rho0, eps, rho_out, lam_out, c_out):
     """eqs. 2.33-2.35 in the mass-consistent form: C_i = rho_i / rho0 - 1,
     grad_{p_k} C_i = (m_k / rho0) grad W (k = i: the sum over j; k = j: minus one term),
@@ -125,7 +127,7 @@ def constraint_lambda(pts, n, offsets, indices, mass, psi, h, rho0, eps, rho_out
         lam_out[i] = -c / (sum_sq + gx * gx + gy * gy + gz * gz + eps)
 
 
-@nb.njit(**_PAR)
+@kernel
 def constraint_delta(pts, n, offsets, indices, mass, psi, h, rho0, lam, relaxation,
                      scorr_k, scorr_w, dp):
     """eq. 2.36: dp_i = omega (1/rho0) sum_j m_j (lambda_i + lambda_j + s_corr) grad W(p_i - p_j),
@@ -160,7 +162,7 @@ def constraint_delta(pts, n, offsets, indices, mass, psi, h, rho0, lam, relaxati
         dp[i, 2] = relaxation * az
 
 
-@nb.njit(**_PAR)
+@kernel
 def apply_delta(pts, n, dp):
     """p* += dp (Jacobi update), then the floor clamp."""
     for i in nb.prange(n):
@@ -170,7 +172,7 @@ def apply_delta(pts, n, dp):
             pts[i, 1] = 0.0
 
 
-@nb.njit(**_PAR)
+@kernel
 def velocity_update(x, v, pts, dt):
     """eq. 2.26: v = (p* - x) / dt; then x = p*."""
     n = x.shape[0]
@@ -182,7 +184,7 @@ def velocity_update(x, v, pts, dt):
 
 
 # --------------------------------------------------------------------------- velocity stages
-@nb.njit(**_PAR)
+@kernel
 def xsph(x, v, n, offsets, indices, h, c, v_out):
     """eq. 2.13: v_i += eps_visc sum_j (v_j - v_i) W(x_i - x_j, h), over fluid neighbours, in
     the thesis-literal form (no m/rho weight; METHOD.md section 9 item 6)."""
@@ -206,7 +208,7 @@ def xsph(x, v, n, offsets, indices, h, c, v_out):
         v_out[i, 2] = v[i, 2] + c * sz
 
 
-@nb.njit(**_PAR)
+@kernel
 def vorticity(x, v, n, offsets, indices, h, omega):
     """eq. 2.37: omega_i = sum_j v_ij x grad_{p_j} W(p_i - p_j), v_ij = v_j - v_i, over fluid
     neighbours (thesis-literal form, no m/rho)."""
@@ -236,7 +238,7 @@ def vorticity(x, v, n, offsets, indices, h, omega):
         omega[i, 2] = oz
 
 
-@nb.njit(**_PAR)
+@kernel
 def confinement(x, v, n, offsets, indices, h, omega, eps_vort, dt):
     """eq. 2.38: eta = grad |omega| (SPH gradient sum_j (|w_j| - |w_i|) grad W; its scale
     does not matter since only N = eta / |eta| is used), F = eps_vort (N x omega_i),

@@ -67,7 +67,8 @@ CORE_PARAMS: tuple[Param, ...] = (
           kind=int, group=_s),
     Param("pbf_relaxation", 0.001, "relaxation factor on the mass-consistent PBF correction "
           "(eqs. 2.33-2.36). 0.001 (= m in kg) is the thesis-literal unit-mass form; 1 is "
-          "mass-consistent PBF (holds rho0: a liquid-like blob)", "", 0.0, 1.0, group=_s),
+          "mass-consistent PBF (holds rho0: a liquid-like blob; Jacobi iterations decrease the "
+          "density error monotonically up to 0.5 and overshoot at free surfaces above)", "", 0.0, 1.0, group=_s),
     Param("pbf_epsilon", 1e-6, "eps of eq. 2.35 (constraint force mixing)", "", 0.0, 1e6,
           group=_s),
     Param("s_corr", 0.0, "Macklin's tensile-instability correction k (not in the thesis; "

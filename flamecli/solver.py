@@ -16,7 +16,7 @@ from typing import Any, Callable
 import numba
 import numpy as np
 
-from . import pbf
+from . import jit, pbf
 from .errors import SimulationError, Unstable
 from .kernels import poly6, rest_spacing, support_radius
 from .plugins import HeatProblem, Registry, registry as default_registry
@@ -30,6 +30,7 @@ STAGES = (
     "neighbours",  # plugin
     "density_constraint",  # eqs. 2.33-2.36, floor boundary particles eq. 2.17
     "velocity_update",  # eq. 2.26
+    "density",  # eq. 2.2 at the new positions (read by heat, buoyancy and renderers)
     "xsph",  # eq. 2.13
     "vorticity",  # eqs. 2.37-2.38
     "heat",  # eqs. 2.39-2.46 via the thermal plugin
@@ -89,6 +90,7 @@ class Simulation:
         self.thermal = self.registry.create("thermal", names["thermal"],
                                             self.resolved.plugin_settings(names["thermal"]))
         self.enabled = self._enabled_stages()
+        self._pipeline = [(name, getattr(self, f"_{name}")) for name in STAGES if self.enabled[name]]
         self._pts = np.zeros((0, 3))
         self._nbrs = None
         self.compile_seconds = 0.0
@@ -124,6 +126,7 @@ class Simulation:
             "neighbours": True,
             "density_constraint": pbf_on,
             "velocity_update": True,
+            "density": True,
             "xsph": p["xsph"] > 0,
             "vorticity": p["vorticity"] > 0,
             "heat": heat,
@@ -137,53 +140,19 @@ class Simulation:
 
     # ------------------------------------------------------------------ the step
     def step(self) -> None:
-        """One time step, in the thesis's order."""
+        """One time step: the enabled stages of :data:`STAGES`, in the thesis's order."""
         st = self.stats
         secs = st.stage_seconds
         clock = time.perf_counter
-        stage = "emission"
-        try:
+        start = clock()
+        for name, stage in self._pipeline:
             t0 = clock()
-            if self.enabled["emission"]:
-                self._emit()
-            t1 = clock(); secs["emission"] += t1 - t0
-            stage = "external_force"
-            self._external_force()
-            t2 = clock(); secs["external_force"] += t2 - t1
-            stage = "predict"
-            self._predict()
-            t3 = clock(); secs["predict"] += t3 - t2
-            stage = "neighbours"
-            self._find_neighbours()
-            t4 = clock(); secs["neighbours"] += t4 - t3
-            stage = "density_constraint"
-            self._density_constraint()
-            t5 = clock(); secs["density_constraint"] += t5 - t4
-            stage = "velocity_update"
-            self._velocity_update()
-            t6 = clock(); secs["velocity_update"] += t6 - t5
-            stage = "xsph"
-            if self.enabled["xsph"]:
-                self._xsph()
-            t7 = clock(); secs["xsph"] += t7 - t6
-            stage = "vorticity"
-            if self.enabled["vorticity"]:
-                self._vorticity()
-            t8 = clock(); secs["vorticity"] += t8 - t7
-            stage = "heat"
-            if self.enabled["heat"]:
-                self._heat()
-            t9 = clock(); secs["heat"] += t9 - t8
-            stage = "cooling"
-            if self.enabled["cooling"]:
-                self.state.T[:] -= self.params["cooling_rate"] * self.dt
-            t10 = clock(); secs["cooling"] += t10 - t9
-            stage = "deletion"
-            self._delete()
-            t11 = clock(); secs["deletion"] += t11 - t10
-        except Unstable as exc:
-            raise SimulationError("unstable", str(exc), stage, self.step_index + 1) from None
-        st.wall_seconds += t11 - t0
+            try:
+                stage()
+            except Unstable as exc:
+                raise SimulationError("unstable", str(exc), name, self.step_index + 1) from None
+            secs[name] += clock() - t0
+        st.wall_seconds += clock() - start
         self.step_index += 1
         self.time = self.step_index * self.dt
         st.steps += 1
@@ -200,7 +169,7 @@ class Simulation:
         return self
 
     # ------------------------------------------------------------------ stages
-    def _emit(self) -> None:
+    def _emission(self) -> None:
         """eq. 2.1 and 2.47-2.48: particles uniformly at random in the disc of radius R on the
         floor, at T0, faster the closer to the centre: v_y = v0 (1 - 0.5 (r/R)^2) (decision).
         The emission rate is per second; fractional particles carry over between steps."""
@@ -239,33 +208,31 @@ class Simulation:
         pbf.predict(s.x, s.v, self.dt, s.x_prev, pts)
         self._cur_pts = pts
 
-    def _find_neighbours(self) -> None:
+    def _neighbours(self) -> None:
         self._nbrs = self.neighbours.find(self._cur_pts, self.h, self.state.n)
 
     def _density_constraint(self) -> None:
-        """eqs. 2.33-2.36, ``pbf_iterations`` Jacobi iterations; then the density at the final
-        positions (needed by heat and by SPH-density buoyancy)."""
+        """eqs. 2.33-2.36: ``pbf_iterations`` Jacobi iterations on the predicted positions."""
         p = self.params
-        s = self.state
-        n = s.n
+        n = self.state.n
         pts, nb = self._cur_pts, self._nbrs
         mass, rho0 = p["particle_mass"], p["rest_density"]
-        rho = s.rho
-        if self.enabled["density_constraint"]:
-            lam = np.empty(n)
-            c = np.empty(n)
-            dp = np.empty((n, 3))
-            scorr_w = poly6((0.2 * self.h) ** 2, self.h)  # Macklin's dq = 0.2 h
-            errors = []
-            for _ in range(p["pbf_iterations"]):
-                pbf.constraint_lambda(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
-                                      p["pbf_epsilon"], rho, lam, c)
-                errors.append(float(np.abs(c).mean()) if n else 0.0)
-                pbf.constraint_delta(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
-                                     lam, p["pbf_relaxation"], p["s_corr"], scorr_w, dp)
-                pbf.apply_delta(pts, n, dp)
-            self.stats.density_error = errors
-        pbf.density(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho)
+        lam, c, dp = np.empty(n), np.empty(n), np.empty((n, 3))
+        scorr_w = poly6((0.2 * self.h) ** 2, self.h)  # Macklin's dq = 0.2 h
+        errors = []
+        for _ in range(p["pbf_iterations"]):
+            pbf.constraint_lambda(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
+                                  p["pbf_epsilon"], self.state.rho, lam, c)
+            errors.append(float(np.abs(c).mean()) if n else 0.0)
+            pbf.constraint_delta(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
+                                 lam, p["pbf_relaxation"], p["s_corr"], scorr_w, dp)
+            pbf.apply_delta(pts, n, dp)
+        self.stats.density_error = errors
+
+    def _density(self) -> None:
+        nb = self._nbrs
+        pbf.density(self._cur_pts, self.state.n, nb.offsets, nb.indices, self.params["particle_mass"],
+                    self.psi, self.h, self.state.rho)
 
     def _velocity_update(self) -> None:
         s = self.state
@@ -320,7 +287,10 @@ class Simulation:
             )
         s.T[:] = T
 
-    def _delete(self) -> None:
+    def _cooling(self) -> None:
+        self.state.T[:] -= self.params["cooling_rate"] * self.dt
+
+    def _deletion(self) -> None:
         s = self.state
         if s.n == 0:
             return
@@ -400,6 +370,7 @@ def _warm_up(sim: Simulation) -> float:
     key = (sim.scene.plugins["neighbours"], sim.scene.plugins["thermal"], tuple(sorted(sim.stages_run)))
     if key in _WARMED:
         return 0.0
+    parallel_min = jit.PARALLEL_MIN
     notice = threading.Timer(0.75, lambda: print(
         "flamecli: compiling numba kernels (first run after install; cached afterwards)...",
         file=sys.stderr, flush=True))
@@ -409,14 +380,17 @@ def _warm_up(sim: Simulation) -> float:
     try:
         clone = Simulation(sim.resolved, threads=sim.threads, registry=sim.registry, warmup=False)
         clone.params["temperature_tolerance"] = math.inf  # the clone's values do not matter
-        for _ in range(3):
-            clone.step()
-            if clone.state.n == 0:
-                clone._emit_carry = 8.0  # make sure there are particles to compile with
-        clone.size()
+        for threshold in (0, sys.maxsize):  # both compilations of every kernel (pbf.Kernel)
+            jit.PARALLEL_MIN = threshold
+            for _ in range(2):
+                if clone.state.n == 0:
+                    clone._emit_carry = 8.0  # make sure there are particles to compile with
+                clone.step()
+            clone.size()
     except SimulationError:
         pass
     finally:
+        jit.PARALLEL_MIN = parallel_min
         notice.cancel()
     _WARMED.add(key)
     return time.perf_counter() - start

@@ -137,19 +137,23 @@ class AMGThermal:
 
     def __init__(self, rtol: float = 1e-8, maxiter: int = 200, **settings):
         import pyamg  # lazily: users of the other solvers do not pay for the import
-        from threadpoolctl import threadpool_limits
+        from threadpoolctl import ThreadpoolController
 
         self._pyamg = pyamg
-        self._limits = threadpool_limits
+        # one controller, made once pyamg (and so scipy's and numpy's OpenBLAS) is loaded:
+        # entering its limit costs ~0.02 ms against ~0.4 ms for a fresh threadpool_limits
+        self._threadpools = ThreadpoolController()
         self.rtol = float(rtol)
         self.maxiter = int(maxiter)
 
     def solve(self, problem: HeatProblem) -> HeatResult:
         _checked(problem)
+        if len(problem.T_old) == 0:
+            return HeatResult(T=np.zeros(0))
         S, b = problem.symmetric_system()
         x0 = np.array(problem.T_old, dtype=np.float64, copy=True)
         residuals: list[float] = []
-        with self._limits(limits=1, user_api="blas"):
+        with self._threadpools.limit(limits=1, user_api="blas"):
             ml = self._pyamg.smoothed_aggregation_solver(S, symmetry="hermitian")
             T = ml.solve(b, x0=x0, tol=self.rtol, maxiter=self.maxiter, accel="cg", residuals=residuals)
         norm_b = float(np.linalg.norm(b)) or 1.0

@@ -127,6 +127,17 @@ def test_none_returns_old_temperatures():
     assert result.T is not T
 
 
+@pytest.mark.parametrize("name", ["none", "explicit", "cg", "amg"])
+@pytest.mark.parametrize("n", [0, 1])
+def test_empty_and_single_particle(name, n):
+    """The host may call with no fluid particles at all (before the first emission)."""
+    x = np.zeros((n, 3))
+    nbrs = NeighbourList(np.zeros(n + 1, dtype=np.int64), np.zeros(0, dtype=np.int32))
+    T = np.full(n, 1000.0)
+    problem = heat.assemble(x, np.ones(n), 0.5, MASS, C, H, 0.001, nbrs, n, T)
+    np.testing.assert_allclose(solver(name).solve(problem).T, T)
+
+
 # --------------------------------------------------------------------------- operator
 def test_operator_is_eq_2_44():
     """L against a direct dense evaluation of eq. 2.44, with per-particle k (some zero) and
@@ -264,7 +275,7 @@ def test_backward_euler_converges_at_first_order():
             T = cg.solve(problem).T
         errors.append(np.max(np.abs(T - exact)))
     orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
-    # observed orders: 0.90, 0.95, 0.98 (approaching 1 as dt shrinks)
+    # observed orders: 1.057, 1.036, 1.020 (approaching 1 as dt shrinks)
     assert np.all((orders > 0.8) & (orders < 1.2)), orders
 
 
@@ -274,7 +285,9 @@ def test_gaussian_spreads_at_the_continuum_diffusivity():
     so D = 2k/(rho c) and the excess heat's second moment grows as d<r^2>/dt = 6 D in 3D.
 
     The lattice sum replaces that integral by a quadrature on 26 neighbours (h = 1.93 spacings);
-    on this lattice it gives a growth rate 1.049 x 6D (observed), so we allow 10%.
+    on this lattice the quadrature alone is 1.0487 (m/rho sum_q |r|^2 lapW / 6), and the
+    observed growth rates were 1.0487, 1.0482, 1.0446 x 6D over [0, 0.005, 0.01, 0.02] s
+    (the last as the bump starts to feel the lattice's edge): we allow 10%.
     """
     k, sigma = 0.5, 0.2
     x, _, rho, probe = _lattice_problem(21, k, 1.0)  # 9,261 particles; dt = 1: L = K
@@ -342,5 +355,5 @@ def test_explicit_matches_backward_euler_at_small_dt():
         assert lam_true * (1 - 1e-9) <= result.dt_lambda_max <= 2.0  # Gershgorin: an upper bound
         differences.append(np.max(np.abs(T_exp - T_imp)))
     ratios = np.array(differences[:-1]) / np.array(differences[1:])
-    assert np.all((ratios > 1.7) & (ratios < 2.3)), ratios
+    assert np.all((ratios > 1.7) & (ratios < 2.3)), ratios  # observed 2.006, 2.001
     assert differences[-1] < 0.05 * np.max(np.abs(T_imp - T0))

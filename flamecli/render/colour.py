@@ -30,10 +30,10 @@ LUT_SIZE = 256
 
 #: Black-body colour temperatures the ``blackbody`` ramp spans: the flame's own 650-1000 K
 #: are almost invisible deep red, so t in [0, 1] is mapped onto this visible range.
-BLACKBODY_RANGE_K = (1000.0, 6500.0)
+BLACKBODY_RANGE_K = (1000.0, 4500.0)
 #: Brightness of the ramp's cool end relative to its hot end (the colour is normalised to a
 #: maximum channel of 1, then scaled by ``BLACKBODY_FLOOR + (1 - BLACKBODY_FLOOR) t``).
-BLACKBODY_FLOOR = 0.35
+BLACKBODY_FLOOR = 0.6
 
 #: The thesis's ramp (section 2.6, fig. 2.22, whose exact colours are not in the text):
 #: red when cooler, through orange and yellow-white, towards blue when hotter. sRGB stops.

@@ -1,0 +1,50 @@
+"""Compiling kernels: every per-particle kernel exists twice, serial and parallel.
+
+Starting numba's thread team costs more than the whole work of a small flame (the default
+flame has about 1,250 particles), so :class:`Kernel` runs the serial compilation below
+``PARALLEL_MIN`` points and the parallel one above.  Every ``prange`` iteration writes
+only its own row, so the two give bit-identical results: determinism does not depend on
+the thread count or on the threshold.
+"""
+from __future__ import annotations
+
+import types
+
+import numba as nb
+
+_PAR = dict(cache=True, parallel=True, fastmath=False)
+_SER = dict(cache=True, fastmath=False)
+
+#: Below this many points a kernel runs its serial compilation: starting the thread team
+#: costs more than the work of a small flame (measured: README, "Speed").
+PARALLEL_MIN = 8000
+
+
+class Kernel:
+    """One kernel compiled twice, serial and parallel, from the same source; a call runs
+    the parallel one for ``len(first argument) >= PARALLEL_MIN``.  Every iteration of
+    every ``prange`` writes only its own row, so both give bit-identical results."""
+
+    def __init__(self, fn):
+        # numba's cache is keyed by the function's qualified name, not by its flags: the
+        # two compilations need two names or they overwrite each other's cache entries
+        self.serial = nb.njit(**_SER)(_renamed(fn, "_serial"))
+        self.parallel = nb.njit(**_PAR)(_renamed(fn, "_parallel"))
+        self.__doc__ = fn.__doc__
+        self.__name__ = fn.__name__
+
+    def __call__(self, *args):
+        if args[0].shape[0] >= PARALLEL_MIN:
+            return self.parallel(*args)
+        return self.serial(*args)
+
+
+def _renamed(fn, suffix):
+    copy = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + suffix, fn.__defaults__,
+                              fn.__closure__)
+    copy.__qualname__ = fn.__qualname__ + suffix
+    return copy
+
+
+def kernel(fn):
+    return Kernel(fn)

@@ -1,0 +1,206 @@
+"""From particles to a voxel volume (thesis section 2.6: "bin particles into a voxel grid").
+
+Each voxel centre ``x_v`` gets the SPH density estimate of the flame gas (eq. 2.2 with the
+Poly6 kernel of eq. 2.14), normalised by the rest density, and the density-weighted
+temperature::
+
+    rho_v   = sum_i m W(x_v - x_i, h) / rho0
+    rhot_v  = sum_i m W(x_v - x_i, h) t_i / rho0,   t_i = (T_i - T_cool) / (T_hot - T_cool) in [0, 1]
+
+so ``rhot_v / rho_v`` is the density-weighted mean normalised temperature.  Both channels
+are stored (not their ratio) so that trilinear interpolation of the ratio stays a
+density-weighted mean between voxels too.
+
+The grid is fitted once per sequence (:meth:`VolumeGrid.fit`, from the particles after the
+pre-roll) and never refitted per frame: a flame that later leaves it is clipped, and the
+caller is told how many particles fell outside.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numba as nb
+import numpy as np
+
+from ..params import BadInput
+
+#: Voxels per side of an empty-space-skipping block (see :func:`block_occupancy`).
+BLOCK_SHIFT = 2
+BLOCK = 1 << BLOCK_SHIFT
+
+
+@dataclass(frozen=True)
+class VolumeGrid:
+    """A fixed voxel grid: ``shape = (nx, ny, nz)`` voxels of edge ``voxel`` metres, the
+    first voxel's min corner at ``origin``.  ``content_lo/hi`` is the box the flame filled
+    when the grid was fitted (what the default camera frames)."""
+
+    origin: tuple[float, float, float]
+    voxel: float
+    shape: tuple[int, int, int]
+    content_lo: tuple[float, float, float]
+    content_hi: tuple[float, float, float]
+
+    @property
+    def lo(self) -> np.ndarray:
+        return np.asarray(self.origin, dtype=float)
+
+    @property
+    def hi(self) -> np.ndarray:
+        return self.lo + self.voxel * np.asarray(self.shape, dtype=float)
+
+    @classmethod
+    def fit(cls, positions: np.ndarray, support_radius: float, voxel: float,
+            margin: float = 0.1, max_voxels: int = 16_000_000) -> "VolumeGrid":
+        """Cover the particles' box grown by the support radius (where the splat is non-zero)
+        and by ``margin`` times its size on every side."""
+        x = np.asarray(positions, dtype=float)
+        if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
+            raise BadInput("cannot fit a render grid: there are no particles (run a longer pre-roll)")
+        if not (voxel > 0 and math.isfinite(voxel)):
+            raise BadInput(f"render voxel size = {voxel!r} must be a positive number of metres")
+        content_lo = x.min(axis=0) - support_radius
+        content_hi = x.max(axis=0) + support_radius
+        pad = margin * (content_hi - content_lo)
+        lo, hi = content_lo - pad, content_hi + pad
+        shape = np.maximum(np.ceil((hi - lo) / voxel).astype(int), 2)
+        n = int(np.prod(shape))
+        if n > max_voxels:
+            raise BadInput(
+                f"render grid of {shape[0]}x{shape[1]}x{shape[2]} = {n:,} voxels at voxel size "
+                f"{voxel:g} m exceeds the limit of {max_voxels:,}: raise render.voxel_size")
+        centre = (lo + hi) / 2
+        origin = centre - shape * voxel / 2  # centre the whole voxels on the padded box
+        return cls(tuple(map(float, origin)), float(voxel), tuple(map(int, shape)),
+                   tuple(map(float, content_lo)), tuple(map(float, content_hi)))
+
+    def as_dict(self) -> dict:
+        return {"origin_m": list(self.origin), "voxel_m": self.voxel, "shape_xyz": list(self.shape),
+                "content_lo_m": list(self.content_lo), "content_hi_m": list(self.content_hi)}
+
+
+@dataclass
+class Volume:
+    """A frame's voxel data: ``data[z, y, x] = (rho, rho t)`` float32, C-ordered so x is
+    fastest (the layout ``glTexImage3D`` reads).  ``occupied_lo/hi`` bound the region where
+    the trilinear field is non-zero (empty space outside it is skipped by both renderers);
+    ``blocks`` marks the ``BLOCK``-voxel blocks that can hold a non-zero sample."""
+
+    grid: VolumeGrid
+    data: np.ndarray
+    occupied_lo: np.ndarray = field(init=False)
+    occupied_hi: np.ndarray = field(init=False)
+    blocks: np.ndarray = field(init=False, repr=False)
+    clipped: int = 0  # particles outside the grid (their gas is cut off)
+
+    def __post_init__(self) -> None:
+        nx, ny, nz = self.grid.shape
+        if self.data.shape != (nz, ny, nx, 2):
+            raise ValueError(f"volume data shape {self.data.shape} does not match grid {(nz, ny, nx, 2)}")
+        self.data = np.ascontiguousarray(self.data, dtype=np.float32)
+        filled = self.data[..., 0] > 0
+        self.blocks = block_occupancy(filled)
+        if not filled.any():
+            self.occupied_lo = self.occupied_hi = self.grid.lo.copy()
+            return
+        lo_idx, hi_idx = [], []
+        for axis in (2, 1, 0):  # x, y, z
+            other = tuple(a for a in (0, 1, 2) if a != axis)
+            idx = np.flatnonzero(filled.any(axis=other))
+            lo_idx.append(idx[0])
+            hi_idx.append(idx[-1])
+        v = self.grid.voxel
+        # the trilinear field is non-zero up to the centres of the next voxels out
+        lo = self.grid.lo + (np.array(lo_idx) - 0.5) * v
+        hi = self.grid.lo + (np.array(hi_idx) + 1.5) * v
+        self.occupied_lo = np.maximum(lo, self.grid.lo)
+        self.occupied_hi = np.minimum(hi, self.grid.hi)
+
+    @property
+    def empty(self) -> bool:
+        return bool(np.all(self.occupied_hi <= self.occupied_lo))
+
+
+def block_occupancy(filled: np.ndarray, block: int = BLOCK) -> np.ndarray:
+    """``blocks[bz, by, bx]`` is 1 where a sample whose lower interpolation corner lies in the
+    block can touch a filled voxel: the block's voxels and the next one along each axis."""
+    m = filled.copy()
+    for axis in range(3):
+        shifted = np.zeros_like(m)
+        src = [slice(None)] * 3
+        dst = [slice(None)] * 3
+        src[axis] = slice(1, None)
+        dst[axis] = slice(0, -1)
+        shifted[tuple(dst)] = m[tuple(src)]
+        m |= shifted
+    pads = [(0, (-s) % block) for s in m.shape]
+    m = np.pad(m, pads)
+    nz, ny, nx = (s // block for s in m.shape)
+    return m.reshape(nz, block, ny, block, nx, block).any(axis=(1, 3, 5)).astype(np.uint8)
+
+
+@nb.njit(parallel=True, cache=True)
+def _splat(x, t, origin, voxel, nx, ny, nz, h, weight, out):  # pragma: no cover - compiled
+    # One z-plane of voxels per task: every voxel is written by one thread, in particle order,
+    # so the result does not depend on the thread count.
+    h2 = h * h
+    poly6 = 315.0 / (64.0 * math.pi * h ** 9)  # eq. 2.14
+    n = x.shape[0]
+    for k in nb.prange(nz):
+        zc = origin[2] + (k + 0.5) * voxel
+        for p in range(n):
+            dz = zc - x[p, 2]
+            if dz * dz >= h2:
+                continue
+            i0 = max(int(math.floor((x[p, 0] - h - origin[0]) / voxel - 0.5)), 0)
+            i1 = min(int(math.ceil((x[p, 0] + h - origin[0]) / voxel - 0.5)), nx - 1)
+            j0 = max(int(math.floor((x[p, 1] - h - origin[1]) / voxel - 0.5)), 0)
+            j1 = min(int(math.ceil((x[p, 1] + h - origin[1]) / voxel - 0.5)), ny - 1)
+            for j in range(j0, j1 + 1):
+                dy = origin[1] + (j + 0.5) * voxel - x[p, 1]
+                ryz = dy * dy + dz * dz
+                if ryz >= h2:
+                    continue
+                for i in range(i0, i1 + 1):
+                    dx = origin[0] + (i + 0.5) * voxel - x[p, 0]
+                    r2 = dx * dx + ryz
+                    if r2 < h2:
+                        d = h2 - r2
+                        w = weight * poly6 * d * d * d
+                        out[k, j, i, 0] += w
+                        out[k, j, i, 1] += w * t[p]
+
+
+def splat_particles(grid: VolumeGrid, positions: np.ndarray, temperatures: np.ndarray, *,
+                    support_radius: float, particle_mass: float, rest_density: float,
+                    t_cool: float, t_hot: float) -> Volume:
+    """Splat particles into ``grid`` (see the module docstring for the formulas)."""
+    x = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 3)
+    T = np.asarray(temperatures, dtype=np.float64).reshape(-1)
+    if len(T) != len(x):
+        raise ValueError(f"{len(x)} positions but {len(T)} temperatures")
+    if not t_hot > t_cool:
+        raise BadInput(f"render temperature range [{t_cool:g}, {t_hot:g}] K is empty: the hot end must be above the cool end")
+    t = np.clip((T - t_cool) / (t_hot - t_cool), 0.0, 1.0)
+    nx, ny, nz = grid.shape
+    out = np.zeros((nz, ny, nx, 2), dtype=np.float32)
+    if len(x):
+        _splat(x, t, grid.lo, grid.voxel, nx, ny, nz, float(support_radius),
+               float(particle_mass / rest_density), out)
+    outside = np.any((x < grid.lo) | (x > grid.hi), axis=1).sum() if len(x) else 0
+    return Volume(grid, out, clipped=int(outside))
+
+
+def volume_from_fields(density: np.ndarray, t: np.ndarray, origin, voxel: float) -> Volume:
+    """A volume from fields sampled at voxel centres, indexed ``[z, y, x]``: ``density``
+    (relative to rest density) and normalised temperature ``t`` in [0, 1]."""
+    density = np.asarray(density, dtype=np.float64)
+    nz, ny, nx = density.shape
+    data = np.empty((nz, ny, nx, 2), dtype=np.float32)
+    data[..., 0] = density
+    data[..., 1] = density * np.clip(t, 0.0, 1.0)
+    o = tuple(float(v) for v in origin)
+    hi = tuple(float(a + voxel * n) for a, n in zip(o, (nx, ny, nz)))
+    grid = VolumeGrid(o, float(voxel), (nx, ny, nz), o, hi)
+    return Volume(grid, data)
