@@ -130,7 +130,7 @@ def _first_at_least(key, dense, cell_start, occ_key, occ_start):
     return occ_start[lo]
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _stencil_runs(c, dims, occ_key, occ_start, dense, cell_start, run_start, run_stop):
     """The (up to 9) sorted runs [start, stop) of cell c's 27-cell stencil.
 
@@ -172,7 +172,7 @@ def _stencil_sizes(dims, occ_key, occ_start, dense, cell_start):
     return sizes
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _load_stencil(c, sx, sy, sz, order, dims, occ_key, occ_start, dense, cell_start, buf_x, buf_y, buf_z, buf_j):
     """Copy cell c's stencil points into the buffers; returns (size, own position)."""
     run_start = np.empty(9, dtype=np.int64)
@@ -189,7 +189,7 @@ def _load_stencil(c, sx, sy, sz, order, dims, occ_key, occ_start, dense, cell_st
     return size, own
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _row(xi, yi, zi, self_at, size, r2, buf_x, buf_y, buf_z, buf_j, hit, row):
     """Neighbours of one query among the loaded stencil, unsorted, into ``row``; count."""
     for t in range(size):  # the contract's expression, in its order
@@ -205,7 +205,7 @@ def _row(xi, yi, zi, self_at, size, r2, buf_x, buf_y, buf_z, buf_j, hit, row):
     return count
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _rank_into(row, count, out, base):
     """Write ``row[:count]`` (distinct values) to ``out[base:]`` in ascending order.
 

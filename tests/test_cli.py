@@ -1,0 +1,110 @@
+"""The command line as a user types it: CliRunner for most, one real subprocess."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from flamecli.cli import main
+
+
+def invoke(*args):
+    runner = CliRunner()
+    return runner.invoke(main, list(args), catch_exceptions=False)
+
+
+def test_simulate_json_is_one_object_with_schema():
+    res = invoke("simulate", "--preset", "default", "--steps", "30", "--json")
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)  # stdout holds exactly one JSON object
+    for key in ("particles", "steps", "wall_seconds", "compile_seconds", "particle_steps_per_second", "finite",
+                "temperature", "size", "deleted", "stages_run", "stage_seconds", "schema_version"):
+        assert key in data, key
+    assert data["steps"] == 30 and data["finite"] is True and data["particles"] > 0
+    assert set(data["size"]) == {"lx", "ly", "lz", "width", "spread"}
+    assert set(data["deleted"]) == {"cooled", "walls"}
+    assert data["temperature"]["max"] <= 1000.0
+
+
+def test_simulate_table_output():
+    res = invoke("simulate", "--steps", "5", "--volume", "0.5", "--set", "cg.rtol=1e-6")
+    assert res.exit_code == 0
+    assert "particles" in res.stdout and "stage seconds" in res.stdout
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--volume", "1.5"], "'volume' = 1.5 is out of range: allowed [0, 1]"),
+    (["--set", "cg.rtol=7"], "'cg.rtol'"),
+    (["--set", "nonsense=1"], "unknown parameter 'nonsense'"),
+    (["--set", "noequals"], "expected KEY=VALUE"),
+    (["--thermal", "magic"], "unknown thermal plugin 'magic'"),
+    (["--preset", "nope"], "unknown preset 'nope'"),
+    (["--dt", "5"], "'dt'"),
+])
+def test_bad_input_exit_2_with_json_error(args, needle):
+    res = invoke("simulate", "--steps", "2", "--json", *args)
+    assert res.exit_code == 2
+    err = json.loads(res.stdout)["error"]
+    assert err["kind"] == "bad_input" and needle in err["message"]
+    assert needle in res.stderr
+
+
+def test_unstable_run_exits_1_with_named_error():
+    res = invoke("simulate", "--steps", "20", "--thermal", "explicit", "--conductivity", "30", "--dt", "0.01", "--json")
+    assert res.exit_code == 1
+    err = json.loads(res.stdout)["error"]
+    assert err["kind"] == "unstable" and err["stage"] == "heat" and err["step"] >= 1
+    assert "dt*lambda_max" in err["message"]
+    assert "nan" not in res.stdout.lower()
+
+
+def test_save_npz(tmp_path):
+    out = tmp_path / "state.npz"
+    res = invoke("simulate", "--steps", "20", "--save", str(out), "--json")
+    assert res.exit_code == 0
+    data = np.load(out)
+    n = json.loads(res.stdout)["particles"]
+    assert data["x"].shape == (n, 3) and data["T"].shape == (n,)
+    assert [p.name for p in tmp_path.iterdir()] == ["state.npz"]  # no temporary left behind
+
+
+def test_save_into_missing_folder_is_bad_input(tmp_path):
+    res = invoke("simulate", "--steps", "2", "--save", str(tmp_path / "no" / "s.npz"))
+    assert res.exit_code == 2 and "does not exist" in res.stderr
+
+
+def test_params_lists_core_and_plugin_keys():
+    res = invoke("params", "--json")
+    names = {p["name"] for p in json.loads(res.stdout)["params"]}
+    assert {"volume", "dt", "conductivity", "pbf_relaxation", "cg.rtol", "cg.maxiter", "amg.rtol",
+            "amg.maxiter"} <= names
+    table = invoke("params").stdout
+    assert "cg.rtol" in table and "[0, 1]" in table
+
+
+def test_plugins_lists_every_kind():
+    data = json.loads(invoke("plugins", "--json").stdout)["plugins"]
+    assert {"grid", "kdtree", "brute"} <= {p["name"] for p in data["neighbours"]}
+    assert {"none", "explicit", "cg", "amg"} <= {p["name"] for p in data["thermal"]}
+    cg = next(p for p in data["thermal"] if p["name"] == "cg")
+    assert cg["origin"] == "flamecli" and any(p["name"] == "cg.rtol" for p in cg["params"])
+
+
+def test_presets_command():
+    res = invoke("presets")
+    assert res.exit_code == 0 and "thesis" in res.stdout and "default" in res.stdout
+
+
+def test_help_explains():
+    res = invoke("simulate", "--help")
+    for option in ("--preset", "--volume", "--thermal", "--set", "--steps", "--json", "--save"):
+        assert option in res.stdout
+
+
+def test_real_subprocess_json():
+    proc = subprocess.run([sys.executable, "-m", "flamecli", "simulate", "--steps", "10", "--json"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["steps"] == 10
