@@ -119,6 +119,114 @@ def _num(x) -> str:
     return "-" if x is None else f"{x:.2f}"
 
 
+# --------------------------------------------------------------------------- measure
+@main.command()
+@scene_options
+@click.option("--window", default="auto", show_default=True, metavar="auto|thesis|START:END",
+              help="Steps measured: 'auto' starts after 4 particle lifetimes and lasts 10; 'thesis' is "
+                   "steps 71-100 exactly; START:END in simulated seconds.")
+@click.option("--seeds", type=int, default=None, metavar="N",
+              help="Independent seeds --seed .. --seed+N-1 (default 5; 1 with --window thesis).")
+@click.option("--sweep", default=None, metavar="NAME",
+              help="Sweep a knob (volume, height, spread, turbulence) or any declared parameter.")
+@click.option("--points", type=int, default=11, show_default=True, help="Points of a sweep.")
+@click.option("--range", "value_range", default=None, metavar="LO:HI",
+              help="Range of a parameter sweep (knobs: 0:1; parameters: 0.5x to 1.5x of the resolved value).")
+@click.option("--workers", type=int, default=1, show_default=True, help="Processes for a sweep.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@handle_errors
+def measure(window, seeds, sweep, points, value_range, workers, as_json, quiet, **kwargs) -> None:
+    """Measure a flame's size and turbulence (thesis 2.5.1), or sweep one knob or parameter.
+
+    Size is the bounding box of the particles with at least 10% of N_max neighbours,
+    normalised by the domain, per step over the window, reduced by the median and averaged
+    over the seeds (stderr: standard error over seeds). The turbulence metric is the RMS
+    azimuthal (swirling) velocity in m/s. A sweep prints the thesis's table (3.4-3.6) with the
+    straight-line R^2 of the knob's own metric and its cross-talk into the others.
+    """
+    from . import measure as m
+    from .scene import KNOBS
+
+    opts = pop_scene_options(kwargs)
+    scene = scene_from_options(opts)
+    win = m.parse_window(window)
+    if seeds is None:
+        seeds = 1 if win == "thesis" else m.DEFAULT_SEEDS
+    if sweep is None:
+        result = m.measure(scene, window=win, seeds=seeds, threads=opts.get("threads"))
+        result.pop("per_seed")
+        if as_json:
+            print_json(result)
+        else:
+            _print_measure(result)
+        return
+    if points < 2:
+        raise BadInput(f"--points {points}: a sweep needs at least 2")
+    values = _sweep_values(scene, sweep, points, value_range)
+    progress = Progress(len(values), f"sweeping {sweep}", quiet)
+    try:
+        result = m.sweep(scene, sweep, values, window=win, seeds=seeds, workers=workers, progress=progress.update)
+    finally:
+        progress.close()
+    if as_json:
+        print_json(result)
+    else:
+        _print_sweep(result)
+
+
+def _sweep_values(scene, name, points, value_range):
+    import numpy as np
+
+    from .scene import KNOBS, full_space
+    from .plugins import registry
+
+    if name in KNOBS:
+        lo, hi = 0.0, 1.0
+    else:
+        space = full_space(registry())
+        param = space[name]
+        if param.kind not in (int, float) or param.choices is not None:
+            raise BadInput(f"--sweep {name}: only numeric parameters can be swept")
+        base = scene.resolve()[name]
+        lo, hi = 0.5 * base, 1.5 * base
+    if value_range:
+        try:
+            lo, hi = (float(t) for t in value_range.split(":"))
+        except ValueError:
+            raise BadInput(f"--range {value_range!r}: expected LO:HI") from None
+    values = np.linspace(lo, hi, points)
+    if name not in KNOBS and param.kind is int:
+        values = np.unique(np.round(values).astype(int))
+    return [v.item() for v in values]
+
+
+def _print_measure(r):
+    size, err = r["size"], r["stderr"]
+    w = r["window"]
+    click.echo(f"window  steps {w['start_step']}-{w['end_step']} ({w['start_seconds']:.3f}-{w['end_seconds']:.3f} s), "
+               f"seeds {r['seeds'][0]}..{r['seeds'][-1]}")
+    for k in ("lx", "ly", "lz", "width", "spread", "turbulence_metric"):
+        value = size[k] if k in size else r[k]
+        click.echo(f"{k:<18} {value:10.5f}  +- {err[k]:.5f}")
+    click.echo(f"{'steps/s':<18} {r['steps_per_second']:10.1f}")
+
+
+def _print_sweep(r):
+    cols = ("lx", "ly", "lz", "width", "spread", "turbulence_metric", "steps_per_second")
+    click.echo(f"{r['name']:>10} " + " ".join(f"{c[:10]:>10}" for c in cols))
+    for row in r["rows"]:
+        click.echo(f"{row['value']:>10.4g} " + " ".join(f"{row[c]:>10.4f}" for c in cols))
+    a = r["analysis"]
+    if "own_metric" in a:
+        lin = a["linearity"]
+        click.echo(f"\n{r['name']} -> {a['own_metric']}: R^2 {lin['r2']:.4f}, largest deviation from the line "
+                   f"{100 * lin['max_deviation']:.1f}% of its range")
+        for metric, c in a["cross_talk"].items():
+            of_mean = "-" if c["of_mean"] is None else f"{100 * c['of_mean']:+.1f}% of its mean"
+            click.echo(f"cross-talk into {metric}: {c['change']:+.5f} over the sweep ({of_mean})")
+
+
 # --------------------------------------------------------------------------- params / plugins / presets
 @main.command()
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")

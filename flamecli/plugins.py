@@ -109,14 +109,27 @@ class Mapper(Protocol):
 
 @runtime_checkable
 class Renderer(Protocol):
-    """Declared here; filled by the rendering work.  Renders a voxel volume to RGBA."""
+    """Draws a voxel volume (:class:`flamecli.render.Volume`) through a camera
+    (:class:`flamecli.render.Camera`, resolved) and a transfer function
+    (:class:`flamecli.render.Transfer`) at ``size = (width, height)``.
+
+    Returns premultiplied, linear-light RGBA float32 of shape ``(height, width, 4)``, row 0 at
+    the top, transparent background; the caller converts it to 8-bit sRGB with straight
+    alpha.  Every renderer must draw the same picture for the same inputs (the
+    emission-absorption model of :mod:`flamecli.render.colour`); only speed and the
+    discretisation error, set by the plugin's own quality parameters, may differ.
+    Renderers only read the volume: they never drive the simulation."""
 
     name: str
     params: tuple[Param, ...]
 
     def __init__(self, **settings: Any) -> None: ...
 
-    def render(self, volume: Any, camera: Any, ramp: Any, size: tuple[int, int]) -> np.ndarray: ...
+    def render(self, volume: Any, camera: Any, transfer: Any, size: tuple[int, int]) -> np.ndarray: ...
+
+    def close(self) -> None:
+        """Release contexts and buffers (the renderer may not be used afterwards)."""
+        ...
 
 
 PROTOCOLS: dict[str, type] = {

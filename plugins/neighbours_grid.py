@@ -35,7 +35,8 @@ from .neighbours_brute import check_query, empty_list, reject_settings
 _MAX_DIM = 1 << 20  # cells per axis; 2^60 cells in all still fit int64 cell ids
 _MARGIN = 1e-8  # relative growth of a cell over radius, far above the index rounding
 _CELLS_PER_BLOCK = 16  # a unit of parallel work and of scratch reservation
-_JIT = dict(cache=True)
+_BLOCKS_PER_CHUNK = 4  # blocks a thread takes at a time (dynamic scheduling: balance)
+_JIT = dict(cache=True)  # no fastmath: the distance test must round as the contract says
 
 
 def _dense_table_limit(n: int) -> int:
@@ -43,7 +44,26 @@ def _dense_table_limit(n: int) -> int:
     return 32 * n + 65536
 
 
+# Numba note: the hot loops below are written out inside a few kernels on purpose.  A helper
+# that takes arrays and contains a loop costs reference-count traffic on every call, which
+# measured 10-40x slower here than the same code written in place.
+
 # --------------------------------------------------------------------------- sorting by cell
+@nb.njit(**_JIT)
+def _bounds(points):
+    """Per-axis minimum and maximum, and whether every coordinate is finite."""
+    lo = points[0].copy()
+    hi = points[0].copy()
+    finite = True
+    for k in range(points.shape[0]):
+        for a in range(3):
+            v = points[k, a]
+            finite = finite and np.isfinite(v)
+            lo[a] = min(lo[a], v)
+            hi[a] = max(hi[a], v)
+    return lo, hi, finite
+
+
 @nb.njit(**_JIT)
 def _cell_ids(points, lo, cell, dims):
     """Linear cell id of every point (x fastest), coordinates clamped into the grid."""
@@ -114,121 +134,95 @@ def _occupied(sid, order, n_query):
 
 
 # --------------------------------------------------------------------------- stencils
-@nb.njit(inline="always", **_JIT)
-def _first_at_least(key, dense, cell_start, occ_key, occ_start):
-    """First sorted position whose cell id is >= key."""
-    if dense:
-        return cell_start[key]
-    lo = 0
-    hi = occ_key.shape[0]
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if occ_key[mid] < key:
-            lo = mid + 1
-        else:
-            hi = mid
-    return occ_start[lo]
+@nb.njit(**_JIT)
+def _stencils(occ_key, occ_start, dims, dense, cell_start):
+    """The 9 sorted runs [start, stop) of each occupied cell's 27-cell stencil.
 
-
-@nb.njit(inline="always", **_JIT)
-def _stencil_runs(c, dims, occ_key, occ_start, dense, cell_start, run_start, run_stop):
-    """The (up to 9) sorted runs [start, stop) of cell c's 27-cell stencil.
-
-    Returns the number of runs, the number of points in them, and the buffer position of
-    cell c's own first point once the runs are copied one after another.
+    A run is one (y, z) row of cells x-1..x+1, adjacent in the sorted order; rows outside
+    the grid are empty runs.  Also returns each stencil's size and the position of the
+    cell's own first point once the runs are copied one after another.  ``dense`` looks a
+    cell up in ``cell_start``; otherwise by binary search over the occupied cells.
     """
-    key = occ_key[c]
-    cx = key % dims[0]
-    cy = (key // dims[0]) % dims[1]
-    cz = key // (dims[0] * dims[1])
-    x_lo = max(cx - 1, 0)
-    x_hi = min(cx + 1, dims[0] - 1)
-    n_runs = 0
-    size = 0
-    own = 0
-    for zz in range(max(cz - 1, 0), min(cz + 2, dims[2])):
-        for yy in range(max(cy - 1, 0), min(cy + 2, dims[1])):
-            row = dims[0] * (yy + dims[1] * zz)
-            start = _first_at_least(row + x_lo, dense, cell_start, occ_key, occ_start)
-            stop = _first_at_least(row + x_hi + 1, dense, cell_start, occ_key, occ_start)
-            if yy == cy and zz == cz:
-                own = size + occ_start[c] - start
-            run_start[n_runs] = start
-            run_stop[n_runs] = stop
-            n_runs += 1
-            size += stop - start
-    return n_runs, size, own
+    n_occ = occ_key.shape[0]
+    run_start = np.zeros((n_occ, 9), dtype=np.int64)
+    run_stop = np.zeros((n_occ, 9), dtype=np.int64)
+    size = np.zeros(n_occ, dtype=np.int64)
+    own = np.zeros(n_occ, dtype=np.int64)
+    for c in range(n_occ):
+        key = occ_key[c]
+        cx = key % dims[0]
+        cy = (key // dims[0]) % dims[1]
+        cz = key // (dims[0] * dims[1])
+        x_lo = max(cx - 1, 0)
+        x_hi = min(cx + 1, dims[0] - 1)
+        r = 0
+        for zz in range(cz - 1, cz + 2):
+            for yy in range(cy - 1, cy + 2):
+                if 0 <= yy < dims[1] and 0 <= zz < dims[2]:
+                    row = dims[0] * (yy + dims[1] * zz)
+                    for e in range(2):
+                        bound = row + x_lo if e == 0 else row + x_hi + 1
+                        if dense:
+                            found = cell_start[bound]
+                        else:  # the first occupied cell with id >= bound
+                            lo = 0
+                            hi = n_occ
+                            while lo < hi:
+                                mid = (lo + hi) >> 1
+                                if occ_key[mid] < bound:
+                                    lo = mid + 1
+                                else:
+                                    hi = mid
+                            found = occ_start[lo]
+                        if e == 0:
+                            run_start[c, r] = found
+                        else:
+                            run_stop[c, r] = found
+                    if yy == cy and zz == cz:
+                        own[c] = size[c] + occ_start[c] - run_start[c, r]
+                    size[c] += run_stop[c, r] - run_start[c, r]
+                r += 1
+    return run_start, run_stop, size, own
 
 
 @nb.njit(**_JIT)
-def _stencil_sizes(dims, occ_key, occ_start, dense, cell_start):
-    """Points in each occupied cell's stencil."""
-    n_occ = occ_key.shape[0]
-    sizes = np.empty(n_occ, dtype=np.int64)
-    run_start = np.empty(9, dtype=np.int64)
-    run_stop = np.empty(9, dtype=np.int64)
+def _block_reservations(size, occ_queries, share):
+    """Scratch start of each block of cells: its queries times a guessed share of their
+    stencils (never more than a stencil holds)."""
+    n_occ = size.shape[0]
+    n_blocks = (n_occ + _CELLS_PER_BLOCK - 1) // _CELLS_PER_BLOCK
+    block_start = np.zeros(n_blocks + 1, dtype=np.int64)
     for c in range(n_occ):
-        sizes[c] = _stencil_runs(c, dims, occ_key, occ_start, dense, cell_start, run_start, run_stop)[1]
-    return sizes
+        guess = min(size[c] - 1, np.int64(share * size[c]) + 4)
+        block_start[c // _CELLS_PER_BLOCK + 1] += occ_queries[c] * guess
+    for b in range(n_blocks):
+        block_start[b + 1] += block_start[b]
+    return block_start
 
 
-@nb.njit(inline="always", **_JIT)
-def _load_stencil(c, sx, sy, sz, order, dims, occ_key, occ_start, dense, cell_start, buf_x, buf_y, buf_z, buf_j):
-    """Copy cell c's stencil points into the buffers; returns (size, own position)."""
-    run_start = np.empty(9, dtype=np.int64)
-    run_stop = np.empty(9, dtype=np.int64)
-    n_runs, size, own = _stencil_runs(c, dims, occ_key, occ_start, dense, cell_start, run_start, run_stop)
-    t = 0
-    for r in range(n_runs):
-        for m in range(run_start[r], run_stop[r]):
-            buf_x[t] = sx[m]
-            buf_y[t] = sy[m]
-            buf_z[t] = sz[m]
-            buf_j[t] = order[m]
-            t += 1
-    return size, own
-
-
-@nb.njit(inline="always", **_JIT)
-def _row(xi, yi, zi, self_at, size, r2, buf_x, buf_y, buf_z, buf_j, hit, row):
-    """Neighbours of one query among the loaded stencil, unsorted, into ``row``; count."""
-    for t in range(size):  # the contract's expression, in its order
-        dx = xi - buf_x[t]
-        dy = yi - buf_y[t]
-        dz = zi - buf_z[t]
-        hit[t] = dx * dx + dy * dy + dz * dz < r2
-    hit[self_at] = False  # j != i
-    count = 0
-    for t in range(size):  # branch-free compaction
-        row[count] = buf_j[t]
-        count += hit[t]
-    return count
-
-
-@nb.njit(inline="always", **_JIT)
-def _rank_into(row, count, out, base):
-    """Write ``row[:count]`` (distinct values) to ``out[base:]`` in ascending order.
-
-    Rank sort: for rows of ~30 the branch-free O(count^2) comparisons beat an insertion
-    sort's mispredicted branches.
-    """
-    for a in range(count):
-        v = row[a]
-        rank = 0
-        for b in range(count):
-            rank += row[b] < v
-        out[base + rank] = v
-
-
-# --------------------------------------------------------------------------- the two passes
+# --------------------------------------------------------------------------- rows
 @nb.njit(parallel=True, **_JIT)
-def _pass_count(sx, sy, sz, order, dims, r2, n_query, occ_key, occ_start, dense, cell_start,
-                cap, block_start, scratch, counts, kept_at):
-    """Pass 1: exact count of every row; sorted rows kept in their block's scratch area
-    while it has room (``kept_at[i]`` = position, or -1)."""
-    n_occ = occ_key.shape[0]
-    n_blocks = block_start.shape[0] - 1
+def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own, cap,
+          recompute, block_start, scratch, counts, kept_at, offsets, out):
+    """Every query's row, block of cells by block, one thread per block.
+
+    ``recompute`` False (pass 1): ``counts[i]`` for every row, and the sorted row kept in
+    its block's scratch area while that has room (``kept_at[i]`` its position, else -1).
+    ``recompute`` True (pass 2, rare): the rows with ``kept_at[i] < 0`` written straight to
+    ``out[offsets[i]:offsets[i + 1]]``.
+    """
+    n_occ = occ_start.shape[0] - 1
+    n_blocks = (n_occ + _CELLS_PER_BLOCK - 1) // _CELLS_PER_BLOCK
     for b in nb.prange(n_blocks):
+        first = b * _CELLS_PER_BLOCK
+        last = min(n_occ, first + _CELLS_PER_BLOCK)
+        if recompute:
+            todo = False
+            for c in range(first, last):
+                for k in range(occ_start[c], occ_start[c + 1]):
+                    todo = todo or (order[k] < n_query and kept_at[order[k]] < 0)
+            if not todo:
+                continue
         buf_x = np.empty(cap)
         buf_y = np.empty(cap)
         buf_z = np.empty(cap)
@@ -237,80 +231,66 @@ def _pass_count(sx, sy, sz, order, dims, r2, n_query, occ_key, occ_start, dense,
         row = np.empty(cap, dtype=np.int32)
         pos = block_start[b]
         room = True
-        for c in range(b * _CELLS_PER_BLOCK, min(n_occ, (b + 1) * _CELLS_PER_BLOCK)):
-            size, own = _load_stencil(c, sx, sy, sz, order, dims, occ_key, occ_start, dense,
-                                      cell_start, buf_x, buf_y, buf_z, buf_j)
+        for c in range(first, last):
+            # the stencil's points, copied once for all the cell's queries
+            t = 0
+            for r in range(9):
+                for m in range(run_start[c, r], run_stop[c, r]):
+                    buf_x[t] = sx[m]
+                    buf_y[t] = sy[m]
+                    buf_z[t] = sz[m]
+                    buf_j[t] = order[m]
+                    t += 1
+            n_cand = size[c]
             for k in range(occ_start[c], occ_start[c + 1]):
                 i = order[k]
-                if i >= n_query:
+                if i >= n_query or (recompute and kept_at[i] >= 0):
                     continue
-                self_at = own + k - occ_start[c]
-                count = _row(sx[k], sy[k], sz[k], self_at, size, r2, buf_x, buf_y, buf_z, buf_j, hit, row)
-                counts[i] = count
-                room = room and pos + count <= block_start[b + 1]
-                if room:
-                    _rank_into(row, count, scratch, pos)
-                    kept_at[i] = pos
-                    pos += count
+                xi = sx[k]
+                yi = sy[k]
+                zi = sz[k]
+                for t in range(n_cand):  # the contract's expression, in its order
+                    dx = xi - buf_x[t]
+                    dy = yi - buf_y[t]
+                    dz = zi - buf_z[t]
+                    hit[t] = dx * dx + dy * dy + dz * dz < r2
+                hit[own[c] + k - occ_start[c]] = False  # j != i
+                count = 0
+                for t in range(n_cand):  # branch-free compaction
+                    row[count] = buf_j[t]
+                    count += hit[t]
+                if recompute:
+                    base = offsets[i]
+                    dest = out
                 else:
-                    kept_at[i] = -1
+                    counts[i] = count
+                    room = room and pos + count <= block_start[b + 1]
+                    if not room:
+                        kept_at[i] = -1
+                        continue
+                    kept_at[i] = pos
+                    base = pos
+                    dest = scratch
+                    pos += count
+                # Rank sort into ascending j (values are distinct and >= 0): for rows of
+                # ~30 these branch-free comparisons beat an insertion sort's branches.
+                for a in range(count):
+                    v = np.int64(row[a])
+                    rank = 0
+                    for q in range(count):
+                        rank -= (np.int64(row[q]) - v) >> 63  # 1 where row[q] < v
+                    dest[base + rank] = v
 
 
 @nb.njit(parallel=True, **_JIT)
-def _pass_fill(sx, sy, sz, order, dims, r2, n_query, occ_key, occ_start, dense, cell_start,
-               cap, n_blocks, scratch, kept_at, offsets, out):
-    """Pass 2: every row to ``out[offsets[i]:offsets[i+1]]``, copied or recomputed."""
-    n_occ = occ_key.shape[0]
-    for b in nb.prange(n_blocks):
-        buf_x = np.empty(0)
-        buf_y = np.empty(0)
-        buf_z = np.empty(0)
-        buf_j = np.empty(0, dtype=np.int32)
-        hit = np.empty(0, dtype=np.bool_)
-        row = np.empty(0, dtype=np.int32)
-        for c in range(b * _CELLS_PER_BLOCK, min(n_occ, (b + 1) * _CELLS_PER_BLOCK)):
-            loaded = False
-            size = 0
-            own = 0
-            for k in range(occ_start[c], occ_start[c + 1]):
-                i = order[k]
-                if i >= n_query:
-                    continue
-                base = offsets[i]
-                count = offsets[i + 1] - base
-                src = kept_at[i]
-                if src >= 0:
-                    for a in range(count):
-                        out[base + a] = scratch[src + a]
-                    continue
-                if not loaded:  # a block whose scratch guess was too small
-                    if buf_x.shape[0] == 0:
-                        buf_x = np.empty(cap)
-                        buf_y = np.empty(cap)
-                        buf_z = np.empty(cap)
-                        buf_j = np.empty(cap, dtype=np.int32)
-                        hit = np.empty(cap, dtype=np.bool_)
-                        row = np.empty(cap, dtype=np.int32)
-                    size, own = _load_stencil(c, sx, sy, sz, order, dims, occ_key, occ_start, dense,
-                                              cell_start, buf_x, buf_y, buf_z, buf_j)
-                    loaded = True
-                self_at = own + k - occ_start[c]
-                _row(sx[k], sy[k], sz[k], self_at, size, r2, buf_x, buf_y, buf_z, buf_j, hit, row)
-                _rank_into(row, count, out, base)
-
-
-@nb.njit(**_JIT)
-def _block_reservations(sizes, occ_queries, share):
-    """Scratch start of each block: its queries times a guessed share of their stencils."""
-    n_occ = sizes.shape[0]
-    n_blocks = (n_occ + _CELLS_PER_BLOCK - 1) // _CELLS_PER_BLOCK
-    block_start = np.zeros(n_blocks + 1, dtype=np.int64)
-    for c in range(n_occ):
-        guess = min(sizes[c] - 1, np.int64(share * sizes[c]) + 4)
-        block_start[c // _CELLS_PER_BLOCK + 1] += occ_queries[c] * guess
-    for b in range(n_blocks):
-        block_start[b + 1] += block_start[b]
-    return block_start
+def _copy_rows(scratch, kept_at, offsets, out):
+    """Pass 2: the kept rows from the scratch to their final place, in row order."""
+    for i in nb.prange(kept_at.shape[0]):
+        src = kept_at[i]
+        if src >= 0:
+            base = offsets[i]
+            count = offsets[i + 1] - base
+            out[base : base + count] = scratch[src : src + count]
 
 
 # --------------------------------------------------------------------------- the plugin
@@ -331,12 +311,11 @@ class GridNeighbours:
         n = points.shape[0]
         if n_query == 0 or n == 0:
             return empty_list(n_query)
-        lo = points.min(axis=0)
-        hi = points.max(axis=0)
-        if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        lo, hi, finite = _bounds(points)
+        if not finite:
             raise ValueError("points must be finite")
         extent = hi - lo
-        scale = float(np.max(np.maximum(np.abs(lo), np.abs(hi))))
+        scale = float(max(np.abs(lo).max(), np.abs(hi).max()))
         cell = radius * (1.0 + _MARGIN) + 8.0 * float(np.spacing(scale))
         cell = max(cell, float(extent.max()) / (_MAX_DIM - 2))
         dims = (np.floor(extent / cell).astype(np.int64) + 1).clip(1, _MAX_DIM)
@@ -351,23 +330,30 @@ class GridNeighbours:
             cell_start = np.zeros(0, dtype=np.int64)
         sx, sy, sz, sid = _sorted_points(points, ids, order)
         occ_key, occ_start, occ_queries = _occupied(sid, order, n_query)
-        sizes = _stencil_sizes(dims, occ_key, occ_start, dense, cell_start)
-        cap = int(sizes.max())
+        run_start, run_stop, size, own = _stencils(occ_key, occ_start, dims, dense, cell_start)
+        cap = int(size.max())
 
+        # pass 1: count every row (and keep it, sorted, where the scratch has room)
         r2 = radius * radius
-        block_start = _block_reservations(sizes, occ_queries, self._share)
+        block_start = _block_reservations(size, occ_queries, self._share)
         scratch = np.empty(int(block_start[-1]), dtype=np.int32)
         counts = np.zeros(n_query, dtype=np.int64)
         kept_at = np.empty(n_query, dtype=np.int64)
-        _pass_count(sx, sy, sz, order, dims, r2, n_query, occ_key, occ_start, dense, cell_start,
-                    cap, block_start, scratch, counts, kept_at)
+        no_out = np.zeros(0, dtype=np.int32)
+        with nb.parallel_chunksize(_BLOCKS_PER_CHUNK):  # blocks differ in work: hand out a few at a time
+            _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own, cap,
+                  False, block_start, scratch, counts, kept_at, counts, no_out)
         offsets = np.zeros(n_query + 1, dtype=np.int64)
         np.cumsum(counts, out=offsets[1:])
+        # pass 2: every row to its place
         indices = np.empty(int(offsets[-1]), dtype=np.int32)
-        if indices.shape[0] > 0:
-            _pass_fill(sx, sy, sz, order, dims, r2, n_query, occ_key, occ_start, dense, cell_start,
-                       cap, len(block_start) - 1, scratch, kept_at, offsets, indices)
-        candidates = float(np.dot(sizes - 1, occ_queries))
+        _copy_rows(scratch, kept_at, offsets, indices)
+        if kept_at.min() < 0:
+            with nb.parallel_chunksize(_BLOCKS_PER_CHUNK):
+                _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own, cap,
+                      True, block_start, scratch, counts, kept_at, offsets, indices)
+
+        candidates = float(np.dot(size - 1, occ_queries))
         if candidates > 0:
             self._share = min(1.0, 1.2 * indices.shape[0] / candidates + 0.02)
         return NeighbourList(offsets, indices)

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+import numba as nb
 import numpy as np
 
 from ..params import BadInput
@@ -60,18 +61,45 @@ def linear_to_srgb(c: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1.0 / 2.4) - 0.055)
 
 
+_SRGB8_LUT_BITS = 16
+_srgb8_lut: np.ndarray | None = None
+
+
+def _srgb8_table() -> np.ndarray:
+    # 8-bit sRGB of every 16-bit linear level: adjacent levels differ by at most 0.05 of an
+    # 8-bit step (the steepest part of the curve, near black), so the table is exact to rounding
+    global _srgb8_lut
+    if _srgb8_lut is None:
+        levels = np.arange(2 ** _SRGB8_LUT_BITS) / (2 ** _SRGB8_LUT_BITS - 1)
+        _srgb8_lut = np.rint(linear_to_srgb(levels) * 255.0).astype(np.uint8)
+    return _srgb8_lut
+
+
+@nb.njit(cache=True)
+def _encode(p, table, scale, out):  # pragma: no cover - compiled
+    h, w = p.shape[0], p.shape[1]
+    for i in range(h):
+        for j in range(w):
+            a = min(max(p[i, j, 3], 0.0), 1.0)
+            a8 = int(a * 255.0 + 0.5)
+            if a8 == 0:
+                out[i, j, 0] = out[i, j, 1] = out[i, j, 2] = out[i, j, 3] = 0
+                continue
+            inv = 1.0 / a
+            for c in range(3):
+                v = min(max(p[i, j, c] * inv, 0.0), 1.0)
+                out[i, j, c] = table[int(v * scale + 0.5)]
+            out[i, j, 3] = a8
+
+
 def to_srgb8(premultiplied: np.ndarray) -> np.ndarray:
     """Premultiplied linear RGBA (H, W, 4) -> 8-bit sRGB RGBA with straight alpha.
 
-    Colour is un-premultiplied before encoding; fully transparent pixels are (0, 0, 0, 0)."""
-    p = np.asarray(premultiplied, dtype=np.float64)
-    alpha = np.clip(p[..., 3], 0.0, 1.0)
-    safe = np.where(alpha > 1e-8, alpha, 1.0)
-    colour = linear_to_srgb(p[..., :3] / safe[..., None])
+    Colour is un-premultiplied before encoding; pixels whose alpha rounds to 0 are
+    (0, 0, 0, 0)."""
+    p = np.ascontiguousarray(premultiplied, dtype=np.float32)
     out = np.empty(p.shape[:2] + (4,), dtype=np.uint8)
-    out[..., :3] = np.rint(colour * 255.0)
-    out[..., 3] = np.rint(alpha * 255.0)
-    out[out[..., 3] == 0] = 0
+    _encode(p, _srgb8_table(), float(2 ** _SRGB8_LUT_BITS - 1), out)
     return out
 
 
