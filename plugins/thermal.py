@@ -1,4 +1,4 @@
-"""Thermal solvers for one heat step (thesis eqs. 2.39-2.46): ``none``, ``explicit``, ``cg``, ``amg``.
+"""Thermal solvers for one heat step (thesis eqs. 2.39-2.46): none, explicit, cg, amg.
 
 Each takes a :class:`~flamecli.plugins.HeatProblem` (the dt-scaled operator ``L`` of
 :func:`flamecli.heat.assemble`, particle masses as ``weights`` and ``T_old``) and returns a
@@ -18,16 +18,16 @@ from flamecli.plugins import HeatProblem, HeatResult
 _RTOL_HELP = "relative residual ||b - S T|| / ||b|| at which the solve stops"
 
 
-def _checked(problem: HeatProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """CSR arrays of L, weights and T_old as contiguous float64, after checking their sizes."""
+def _checked(problem: HeatProblem):
+    """``(indptr, indices, data, weights, T_old)`` of the problem, sizes checked, float64."""
     L = problem.L.tocsr()
     n = L.shape[0]
     T_old = np.ascontiguousarray(problem.T_old, dtype=np.float64)
     w = np.ascontiguousarray(problem.weights, dtype=np.float64)
     if L.shape != (n, n) or T_old.shape != (n,) or w.shape != (n,):
         raise ValueError(
-            f"heat problem sizes disagree: L {L.shape}, T_old {T_old.shape}, weights {w.shape}"
-            " (set problem.T_old to the fluid temperatures)"
+            f"heat problem sizes disagree: L {L.shape}, T_old {T_old.shape}, "
+            f"weights {w.shape} (set problem.T_old to the fluid temperatures)"
         )
     return L.indptr, L.indices, np.ascontiguousarray(L.data, dtype=np.float64), w, T_old
 
@@ -49,11 +49,12 @@ class NoThermal:
 class ExplicitThermal:
     """Forward Euler, eqs. 2.40-2.41 (the prior work's scheme): ``T_new = T_old - L T_old``.
 
-    Every call checks stability: ``dt * lambda_max(L) <= 2`` (``L`` already carries dt).  The
-    Gershgorin bound ``2 max L_pp`` settles the common case; above 2, power iteration on
-    ``W^{1/2} L W^{-1/2}`` estimates ``lambda_max`` (from below), and an estimate above 2
+    Every call checks stability, ``dt * lambda_max(L) <= 2`` (``L`` already carries dt).  The
+    Gershgorin bound ``2 max L_pp`` settles the common case cheaply; above 2, power iteration
+    on ``W^{1/2} L W^{-1/2}`` estimates ``lambda_max`` (from below), and an estimate above 2
     raises :class:`~flamecli.errors.Unstable` unless ``allow_unstable``.
-    ``HeatResult.dt_lambda_max`` is the Gershgorin bound when that is <= 2, else the estimate.
+    ``HeatResult.dt_lambda_max`` is the Gershgorin bound when that is <= 2 (an upper bound),
+    else the power-iteration estimate.
     """
 
     name = "explicit"
@@ -91,7 +92,7 @@ class ExplicitThermal:
                     f"explicit heat diffusion is unstable: dt*lambda_max = {dt_lambda:.3g} > 2"
                     " (reduce dt or k, or use an implicit solver)"
                 )
-        T_new = T_old - problem.L @ T_old  # eq. 2.40
+        T_new = T_old - problem.L @ T_old  # eq. 2.40: T^{n+1} = T^n + dt f(T^n)
         return HeatResult(T=T_new, iterations=1, residual=0.0, dt_lambda_max=float(dt_lambda))
 
 
@@ -99,14 +100,16 @@ class CGThermal:
     """Backward Euler (eqs. 2.42-2.46) by Jacobi-preconditioned conjugate gradients.
 
     Solves ``W (I + L) T = W T_old`` (SPD), warm-started from ``T_old``, in one numba call
-    (:func:`flamecli.heat.pcg_heat`), deterministic.  Not converging within ``maxiter`` is not
-    an error here: the result carries the residual and the host decides.
+    (:func:`flamecli.heat.pcg_heat`); bit-identical for any thread count.  Not converging
+    within ``maxiter`` is not an error here: the result carries the residual and the host
+    decides.
     """
 
     name = "cg"
     params = (
         Param("rtol", 1e-8, _RTOL_HELP, low=1e-14, high=0.5, group="thermal"),
-        Param("maxiter", 500, "most CG iterations per heat step", low=1, high=100000, kind=int, group="thermal"),
+        Param("maxiter", 500, "most CG iterations per heat step", low=1, high=100000, kind=int,
+              group="thermal"),
     )
     implicit = True
 
@@ -116,22 +119,25 @@ class CGThermal:
 
     def solve(self, problem: HeatProblem) -> HeatResult:
         indptr, indices, data, w, T_old = _checked(problem)
-        T, iterations, residual = heat.pcg_heat(indptr, indices, data, w, T_old, self.rtol, self.maxiter)
+        T, iterations, residual = heat.pcg_heat(
+            indptr, indices, data, w, T_old, self.rtol, self.maxiter
+        )
         return HeatResult(T=T, iterations=int(iterations), residual=float(residual))
 
 
 class AMGThermal:
     """Backward Euler (eqs. 2.42-2.46) by smoothed-aggregation AMG-preconditioned CG (pyamg).
 
-    The hierarchy is rebuilt every call (the matrix changes as particles move), so it pays off
-    only for stiff scenes (large k dt).  BLAS is held to one thread during setup and solve:
-    OpenBLAS threads otherwise make pyamg 10-40x slower on small machines.
+    The hierarchy is rebuilt every call (the matrix changes as particles move), so it pays
+    off only for stiff scenes (large k dt).  BLAS is held to one thread during setup and
+    solve: OpenBLAS threads otherwise make pyamg 10-40x slower on small machines.
     """
 
     name = "amg"
     params = (
         Param("rtol", 1e-8, _RTOL_HELP, low=1e-14, high=0.5, group="thermal"),
-        Param("maxiter", 200, "most AMG-CG iterations per heat step", low=1, high=100000, kind=int, group="thermal"),
+        Param("maxiter", 200, "most AMG-CG iterations per heat step", low=1, high=100000,
+              kind=int, group="thermal"),
     )
     implicit = True
 
@@ -150,12 +156,17 @@ class AMGThermal:
         _checked(problem)
         if len(problem.T_old) == 0:
             return HeatResult(T=np.zeros(0))
-        S, b = problem.symmetric_system()
+        S, b = problem.symmetric_system()  # eq. 2.45, scaled by the masses: SPD
         x0 = np.array(problem.T_old, dtype=np.float64, copy=True)
         residuals: list[float] = []
         with self._threadpools.limit(limits=1, user_api="blas"):
             ml = self._pyamg.smoothed_aggregation_solver(S, symmetry="hermitian")
-            T = ml.solve(b, x0=x0, tol=self.rtol, maxiter=self.maxiter, accel="cg", residuals=residuals)
+            T = ml.solve(b, x0=x0, tol=self.rtol, maxiter=self.maxiter, accel="cg",
+                         residuals=residuals)
         norm_b = float(np.linalg.norm(b)) or 1.0
-        residual = residuals[-1] / norm_b if residuals else float(np.linalg.norm(b - S @ T)) / norm_b
-        return HeatResult(T=np.asarray(T, dtype=np.float64), iterations=max(len(residuals) - 1, 0), residual=residual)
+        if residuals:  # pyamg's cg stops on ||r|| < tol ||b||, with r recomputed every 8 steps
+            residual = residuals[-1] / norm_b
+        else:
+            residual = float(np.linalg.norm(b - S @ T)) / norm_b
+        return HeatResult(T=np.asarray(T, dtype=np.float64), iterations=max(len(residuals) - 1, 0),
+                          residual=residual)

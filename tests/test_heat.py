@@ -30,7 +30,8 @@ SPACING = rest_spacing(MASS, RHO0)  # 0.1 m
 
 
 # --------------------------------------------------------------------------- helpers
-def brute_neighbours(x: np.ndarray, h: float, n_query: int | None = None, seed: int = 0) -> NeighbourList:
+def brute_neighbours(x: np.ndarray, h: float, n_query: int | None = None,
+                     seed: int = 0) -> NeighbourList:
     """All j != i with |x_i - x_j| < h, rows in random order (the assembly must sort them)."""
     n_query = len(x) if n_query is None else n_query
     rng = np.random.default_rng(seed)
@@ -51,7 +52,8 @@ def brute_neighbours(x: np.ndarray, h: float, n_query: int | None = None, seed: 
 
 def poly6_np(r2: np.ndarray, h: float) -> np.ndarray:
     """eq. 2.14, vectorised."""
-    return np.where(r2 < h * h, 315.0 / (64.0 * math.pi * h**9) * np.clip(h * h - r2, 0.0, None) ** 3, 0.0)
+    d = np.clip(h * h - r2, 0.0, None)
+    return np.where(r2 < h * h, 315.0 / (64.0 * math.pi * h**9) * d**3, 0.0)
 
 
 def lap_visc_np(r: np.ndarray, h: float) -> np.ndarray:
@@ -85,7 +87,8 @@ def random_cloud(n: int, seed: int, n_floor: int = 0):
     x = rng.uniform(0.0, side, (n, 3))
     if n_floor:
         floor = np.column_stack(
-            [rng.uniform(0, side, n_floor), np.full(n_floor, -0.3 * H), rng.uniform(0, side, n_floor)]
+            [rng.uniform(0, side, n_floor), np.full(n_floor, -0.3 * H),
+             rng.uniform(0, side, n_floor)]
         )
         x = np.vstack([x, floor])
     nbrs = brute_neighbours(x, H, n_query=n, seed=seed)
@@ -111,7 +114,8 @@ def test_thermal_plugins_load_through_the_registry():
     cg = registry().create("thermal", "cg", {"rtol": 1e-10})
     assert isinstance(cg, ThermalSolver)
     assert cg.rtol == 1e-10 and cg.maxiter == 500
-    flags = {name: registry().get("thermal", name).cls.implicit for name in ("none", "explicit", "cg", "amg")}
+    names = ("none", "explicit", "cg", "amg")
+    flags = {name: registry().get("thermal", name).cls.implicit for name in names}
     assert flags == {"none": False, "explicit": False, "cg": True, "amg": True}
     assert {"cg", "amg"} <= set(implicit_solvers())
     space = registry().param_space()
@@ -301,7 +305,7 @@ def test_gaussian_spreads_at_the_continuum_diffusivity():
         return np.sum(excess * r2) / np.sum(excess)
 
     times = np.array([0.0, 0.005, 0.01, 0.02])
-    moments = [second_moment(expm_multiply(-t * probe.L, T0)) if t else second_moment(T0) for t in times]
+    moments = [second_moment(expm_multiply(-t * probe.L, T0) if t else T0) for t in times]
     rates = np.diff(moments) / np.diff(times)
     ratio = rates / (6.0 * D)
     assert np.all(np.abs(ratio - 1.0) < 0.10), ratio

@@ -72,3 +72,16 @@ def test_round_trip_through_toml(tmp_path, registry):
 def test_preset_from_dict_rejects_plugin_kind():
     with pytest.raises(BadInput, match="plugins: unknown kind"):
         preset_from_dict({"plugins": {"solver": "cg"}})
+
+
+@pytest.mark.parametrize("key", [p["key"] for p in list_presets()])
+def test_every_preset_loads_and_runs(key, registry):
+    from flamecli.solver import Simulation
+
+    sim = Simulation(load_preset(key)).run(5)
+    assert sim.state.n > 0 and sim.report()["finite"]
+
+
+def test_thesis_figure_presets_exist():
+    keys = {p["key"] for p in list_presets()}
+    assert {"wide_spreading", "medium_tall_thin", "small_round", "tall_thin_turbulent", "candle", "campfire"} <= keys
