@@ -45,13 +45,16 @@ SCENE_OPTIONS = [
     click.option("--seed", type=int, default=None, metavar="N", help="Random seed for emission."),
     click.option("--threads", type=int, default=None, metavar="N",
                  help="Worker threads (default: all cores)."),
+    click.option("--control/--no-control", default=None,
+                 help="Closed-loop control: measure the flame while it runs and adjust cooling, "
+                      "buoyancy and vorticity so its sizes follow the knobs' targets."),
     click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
                  help="Set any declared parameter (see `flame params`), plugin ones as PLUGIN.KEY, "
                       "e.g. --set cg.rtol=1e-6. Repeatable; wins over values the mapper derives."),
 ]
 
 SCENE_KEYS = ("preset", "volume", "height", "spread", "turbulence", "mapper", "thermal",
-              "neighbours", "dt", "conductivity", "seed", "threads", "sets")
+              "neighbours", "dt", "conductivity", "seed", "threads", "control", "sets")
 
 
 def scene_options(fn: Callable) -> Callable:
@@ -86,7 +89,8 @@ def scene_from_options(opts: dict[str, Any]):
             overrides[key] = opts[key]
     if opts.get("seed") is not None and opts["seed"] < 0:
         raise BadInput(f"--seed {opts['seed']}: must be a non-negative integer")
-    return scene.with_changes(knobs=knobs, overrides=overrides, plugins=plugins, seed=opts.get("seed"))
+    return scene.with_changes(knobs=knobs, overrides=overrides, plugins=plugins, seed=opts.get("seed"),
+                              control=opts.get("control"))
 
 
 def pop_scene_options(kwargs: dict[str, Any]) -> dict[str, Any]:

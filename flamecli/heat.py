@@ -14,9 +14,12 @@ mass, so ``a_pq = a_qp`` and ``m (I + L)`` is symmetric positive definite: the f
 solve.  This module assembles ``L`` and holds the small deterministic numba kernels the thermal
 plugins share (Jacobi-preconditioned CG, the Gershgorin bound, power iteration).
 
-Determinism: every parallel loop writes disjoint rows, and every reduction (dot product, norm)
-is summed in fixed chunks of :data:`CHUNK` entries whose partial sums are then added serially,
-so results are bit-identical whatever the thread count or schedule.
+Every kernel is compiled twice by :func:`flamecli.jit.kernel` (serial below
+``jit.PARALLEL_MIN`` rows, parallel above), and keeps all its ``prange`` loops in its own
+body, so that the serial compilation never starts numba's thread team.  Determinism: every
+parallel loop writes disjoint rows, and every reduction (dot product, norm) is summed in
+fixed chunks of :data:`CHUNK` rows whose partial sums are then added serially, so results
+are bit-identical whatever the thread count, schedule or threshold.
 """
 from __future__ import annotations
 
@@ -26,14 +29,13 @@ import numba as nb
 import numpy as np
 import scipy.sparse as sp
 
+from .jit import kernel
 from .kernels import viscosity_laplacian
 from .plugins import HeatProblem, NeighbourList
 
-#: Reductions are summed in chunks of this many entries (then serially over the chunks).
+#: Reductions are summed in chunks of this many rows (then serially over the chunks); a
+#: constant, so the summation order, and with it every result, is independent of threads.
 CHUNK = 256
-
-_PAR = dict(cache=True, parallel=True, fastmath=False)
-_SER = dict(cache=True, fastmath=False)
 
 
 # --------------------------------------------------------------------------- assembly
@@ -97,7 +99,7 @@ def assemble(
     return HeatProblem(L=L, weights=np.full(n, float(mass)), T_old=T, dt=float(dt))
 
 
-@nb.njit(**_PAR)
+@kernel
 def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid):
     """CSR arrays ``(data, indices, indptr)`` of ``L`` (see :func:`assemble`), rows in parallel.
 
@@ -105,13 +107,16 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid):
 
         a_pq = dt/(rho_p c) * 4 k_p k_q/(k_p + k_q) * m/rho_q * lapW(|x_p - x_q|, h)
 
-    evaluated as ``(dt m / c) * hk * lapW / (rho_p rho_q)`` with ``hk = 4 (k_p k_q)/(k_p + k_q)``
-    so that ``a_pq == a_qp`` holds bit for bit and ``m (I + L)`` is exactly symmetric.
+    evaluated as ``(dt m / c) * hk * lapW * (1/rho_p * 1/rho_q)`` with
+    ``hk = 4 (k_p k_q)/(k_p + k_q)``: every product is commutative in p and q, so
+    ``a_pq == a_qp`` holds bit for bit and ``m (I + L)`` is exactly symmetric.
     """
     n = n_fluid
+    inv_rho = np.empty(n)
     # pass 1: row lengths (fluid neighbours + the diagonal)
     length = np.empty(n, dtype=np.int32)
     for p in nb.prange(n):
+        inv_rho[p] = 1.0 / rho[p]
         count = 1
         for jj in range(offsets[p], offsets[p + 1]):
             if nbr_indices[jj] < n:
@@ -128,14 +133,13 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid):
     # pass 2: columns (sorted), then values in column order
     for p in nb.prange(n):
         start = indptr[p]
-        end = indptr[p + 1]
         m = start
         indices[m] = p
         m += 1
         for jj in range(offsets[p], offsets[p + 1]):
             q = nbr_indices[jj]
             if q < n:  # boundary neighbours skipped: adiabatic floor
-                # insertion sort: neighbour rows are short (~30-40) and often nearly sorted
+                # insertion sort: neighbour rows are short (~30-40) and often already sorted
                 pos = m
                 while pos > start and indices[pos - 1] > q:
                     indices[pos] = indices[pos - 1]
@@ -143,30 +147,32 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid):
                 indices[pos] = q
                 m += 1
         kp = k[p]
-        diag_at = start
+        xp, yp, zp = x[p, 0], x[p, 1], x[p, 2]
+        # unsigned entry and column indices: no wraparound checks (see _row_dot)
+        diag_at = np.uint64(start)
         diag = 0.0
-        for jj in range(start, end):
-            q = indices[jj]
+        for jj in range(np.uint64(start), np.uint64(indptr[p + 1])):
+            q = np.uint64(indices[jj])
             if q == p:
                 diag_at = jj
                 continue
-            dx = x[p, 0] - x[q, 0]
-            dy = x[p, 1] - x[q, 1]
-            dz = x[p, 2] - x[q, 2]
+            dx = xp - x[q, 0]
+            dy = yp - x[q, 1]
+            dz = zp - x[q, 2]
             r = math.sqrt(dx * dx + dy * dy + dz * dz)
             kq = k[q]
             ksum = kp + kq
             a = 0.0
             if ksum != 0.0:
                 hk = 4.0 * (kp * kq) / ksum  # harmonic-mean conductivity of eq. 2.39
-                a = coef * hk * viscosity_laplacian(r, h) / (rho[p] * rho[q])  # eq. 2.44
+                a = coef * hk * viscosity_laplacian(r, h) * (inv_rho[p] * inv_rho[q])  # eq. 2.44
             data[jj] = -a
             diag += a
         data[diag_at] = diag
     return data, indices, indptr
 
 
-# --------------------------------------------------------------------------- reductions
+# --------------------------------------------------------------------------- helpers
 @nb.njit(cache=True, inline="always")
 def _chunk_sum(partial):
     total = 0.0
@@ -189,38 +195,29 @@ def _row_dot(indptr, indices, data, v, p):
     return s
 
 
-@nb.njit(**_PAR)
-def _s_matvec_dot(indptr, indices, data, w, v, out):
-    """``out = W (I + L) v`` and return ``v . out`` (chunked, deterministic)."""
-    n = v.shape[0]
-    nchunks = (n + CHUNK - 1) // CHUNK
-    partial = np.empty(nchunks)
-    for c in nb.prange(nchunks):
-        s_dot = 0.0
-        for p in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
-            y = w[p] * (v[p] + _row_dot(indptr, indices, data, v, p))
-            out[p] = y
-            s_dot += v[p] * y
-        partial[c] = s_dot
-    return _chunk_sum(partial)
+@nb.njit(cache=True, inline="always")
+def _chunk_rows(c, n):
+    """Rows of reduction chunk c, as unsigned bounds (no wraparound checks, see _row_dot)."""
+    return np.uint64(c * CHUNK), np.uint64(min(n, (c + 1) * CHUNK))
 
 
 # --------------------------------------------------------------------------- Jacobi PCG
-@nb.njit(**_PAR)
+@kernel
 def pcg_heat(indptr, indices, data, w, T_old, rtol, maxiter):
     """Solve ``W (I + L) T = W T_old`` (eqs. 2.45-2.46) by Jacobi-preconditioned CG.
 
-    Warm-started from ``T_old``.  ``(I + L)`` is applied from the CSR arrays of ``L`` directly,
-    so neither ``S`` nor its diagonal is formed.  Stops when ``||b - S T|| <= rtol ||b||``
-    (``b = W T_old``, 2-norms, the recursively updated residual) or after ``maxiter``
-    iterations.  Returns ``(T, iterations, relative_residual)``; never raises: a breakdown
-    (``p . S p <= 0``, impossible for an SPD system) simply ends the iteration.
+    Warm-started from ``T_old``.  ``S = W (I + L)`` is applied from the CSR arrays of ``L``
+    directly, so neither ``S`` nor its diagonal is formed.  Stops when
+    ``||b - S T|| <= rtol ||b||`` (``b = W T_old``, 2-norms, the recursively updated
+    residual) or after ``maxiter`` iterations.  Returns ``(T, iterations,
+    relative_residual)``; never raises: a breakdown (``p . S p <= 0``, impossible for an SPD
+    system) simply ends the iteration.
     """
     n = T_old.shape[0]
     nchunks = (n + CHUNK - 1) // CHUNK
-    part_a = np.empty(nchunks)
-    part_b = np.empty(nchunks)
-    part_c = np.empty(nchunks)
+    part_a = np.zeros(nchunks)
+    part_b = np.zeros(nchunks)
+    part_c = np.zeros(nchunks)
     T = T_old.copy()
     r = np.empty(n)
     z = np.empty(n)
@@ -232,7 +229,8 @@ def pcg_heat(indptr, indices, data, w, T_old, rtol, maxiter):
         rz = 0.0
         rr = 0.0
         bb = 0.0
-        for p in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+        lo, hi = _chunk_rows(c, n)
+        for p in range(lo, hi):
             s = _row_dot(indptr, indices, data, T, p)
             d = 0.0
             for jj in range(indptr[p], indptr[p + 1]):
@@ -260,14 +258,24 @@ def pcg_heat(indptr, indices, data, w, T_old, rtol, maxiter):
     target = rtol * norm_b
     it = 0
     while norm_r > target and it < maxiter:
-        pq = _s_matvec_dot(indptr, indices, data, w, p_dir, q)
+        # q = S p and p . q
+        for c in nb.prange(nchunks):
+            pq_c = 0.0
+            lo, hi = _chunk_rows(c, n)
+            for p in range(lo, hi):
+                y = w[p] * (p_dir[p] + _row_dot(indptr, indices, data, p_dir, p))
+                q[p] = y
+                pq_c += p_dir[p] * y
+            part_a[c] = pq_c
+        pq = _chunk_sum(part_a)
         if not pq > 0.0:
             break
         alpha = rz / pq
         for c in nb.prange(nchunks):
             rz_c = 0.0
             rr_c = 0.0
-            for p in range(np.uint64(c * CHUNK), np.uint64(min(n, (c + 1) * CHUNK))):
+            lo, hi = _chunk_rows(c, n)
+            for p in range(lo, hi):
                 T[p] += alpha * p_dir[p]
                 rp = r[p] - alpha * q[p]
                 r[p] = rp
@@ -285,13 +293,14 @@ def pcg_heat(indptr, indices, data, w, T_old, rtol, maxiter):
         beta = rz_new / rz
         rz = rz_new
         for c in nb.prange(nchunks):
-            for p in range(np.uint64(c * CHUNK), np.uint64(min(n, (c + 1) * CHUNK))):
+            lo, hi = _chunk_rows(c, n)
+            for p in range(lo, hi):
                 p_dir[p] = z[p] + beta * p_dir[p]
     return T, it, norm_r / norm_b
 
 
 # --------------------------------------------------------------------------- stability
-@nb.njit(**_PAR)
+@kernel
 def gershgorin_max(indptr, indices, data):
     """Upper bound on the eigenvalues of ``L``: ``max_p (L_pp + sum_{q != p} |L_pq|)``.
 
@@ -310,60 +319,57 @@ def gershgorin_max(indptr, indices, data):
     return bound.max() if n > 0 else 0.0
 
 
-@nb.njit(**_PAR)
-def _sym_matvec_dot(indptr, indices, data, sqrt_w, v, out):
-    """``out = W^{1/2} L W^{-1/2} v`` and return ``v . out`` (chunked, deterministic)."""
-    n = v.shape[0]
-    nchunks = (n + CHUNK - 1) // CHUNK
-    partial = np.empty(nchunks)
-    for c in nb.prange(nchunks):
-        s_dot = 0.0
-        for p in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
-            s = 0.0
-            for jj in range(np.uint64(indptr[p]), np.uint64(indptr[p + 1])):
-                col = np.uint64(indices[jj])  # unsigned: see _row_dot
-                s += data[jj] * (v[col] / sqrt_w[col])
-            y = sqrt_w[p] * s
-            out[p] = y
-            s_dot += v[p] * y
-        partial[c] = s_dot
-    return _chunk_sum(partial)
-
-
-@nb.njit(**_SER)
+@kernel
 def power_lambda_max(indptr, indices, data, w, iterations):
-    """Largest eigenvalue of ``L`` by power iteration on ``W^{1/2} L W^{-1/2}``.
+    """Largest eigenvalue of ``L`` by power iteration on ``B = W^{1/2} L W^{-1/2}``.
 
-    That operator is symmetric positive semi-definite (``W L`` is symmetric), so the Rayleigh
-    quotient converges to ``lambda_max`` from below.  The start vector is a fixed pseudo-random
-    sequence (no RNG state), so the estimate is deterministic.
+    ``B`` is symmetric positive semi-definite (``W L`` is symmetric), so the Rayleigh
+    quotient converges to ``lambda_max`` from below.  The start vector is a fixed
+    pseudo-random sequence (splitmix64, no RNG state), so the estimate is deterministic.
     """
     n = w.shape[0]
     if n == 0:
         return 0.0
+    nchunks = (n + CHUNK - 1) // CHUNK
+    part_a = np.zeros(nchunks)
+    part_b = np.zeros(nchunks)
     sqrt_w = np.sqrt(w)
-    v = np.empty(n)
-    seed = np.uint64(0x9E3779B97F4A7C15)
-    state = np.uint64(12345)
-    for i in range(n):  # splitmix64, mapped to [-1, 1)
-        state = state + seed
-        zbits = state
-        zbits = (zbits ^ (zbits >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        zbits = (zbits ^ (zbits >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        zbits = zbits ^ (zbits >> np.uint64(31))
-        v[i] = (zbits >> np.uint64(11)) * (2.0 / 9007199254740992.0) - 1.0
+    v = np.empty(n)  # v holds W^{-1/2} times the unit iterate, ready for L
     y = np.empty(n)
-    norm = math.sqrt(np.sum(v * v))
-    v /= norm
+    state = np.uint64(12345)
+    for i in range(n):
+        state = state + np.uint64(0x9E3779B97F4A7C15)
+        bits = state
+        bits = (bits ^ (bits >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        bits = (bits ^ (bits >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        bits = bits ^ (bits >> np.uint64(31))
+        y[i] = (bits >> np.uint64(11)) * (2.0 / 9007199254740992.0) - 1.0  # [-1, 1)
+    norm = 0.0
+    for i in range(n):
+        norm += y[i] * y[i]
+    norm = math.sqrt(norm)
+    for i in range(n):
+        v[i] = y[i] / norm / sqrt_w[i]
     lam = 0.0
     for _ in range(iterations):
-        lam = _sym_matvec_dot(indptr, indices, data, sqrt_w, v, y)  # Rayleigh quotient, |v| = 1
-        norm = 0.0
-        for i in range(n):
-            norm += y[i] * y[i]
-        norm = math.sqrt(norm)
+        # y = B u with u = W^{1/2} v (unit); lam = u . y; |y|^2
+        for c in nb.prange(nchunks):
+            uy = 0.0
+            yy = 0.0
+            lo, hi = _chunk_rows(c, n)
+            for p in range(lo, hi):
+                yp = sqrt_w[p] * _row_dot(indptr, indices, data, v, p)
+                y[p] = yp
+                uy += sqrt_w[p] * v[p] * yp
+                yy += yp * yp
+            part_a[c] = uy
+            part_b[c] = yy
+        lam = _chunk_sum(part_a)
+        norm = math.sqrt(_chunk_sum(part_b))
         if norm == 0.0:
             return 0.0
-        for i in range(n):
-            v[i] = y[i] / norm
+        for c in nb.prange(nchunks):
+            lo, hi = _chunk_rows(c, n)
+            for p in range(lo, hi):
+                v[p] = y[p] / norm / sqrt_w[p]
     return lam

@@ -23,7 +23,7 @@ from typing import Any, Mapping
 from .params import BadInput
 from .scene import KNOB_SPACE, KNOBS, PLUGIN_DEFAULTS, Scene
 
-_TOP_KEYS = {"name", "description", "seed", "knobs", "plugins", "params"}
+_TOP_KEYS = {"name", "description", "seed", "control", "knobs", "plugins", "params"}
 
 
 def normalise(name: str) -> str:
@@ -100,6 +100,9 @@ def preset_from_dict(data: Mapping[str, Any], where: str = "<preset>") -> Scene:
     seed = data.get("seed", 0)
     if not isinstance(seed, int) or seed < 0:
         raise BadInput(f"preset {where}: 'seed' must be a non-negative integer, got {seed!r}")
+    control = data.get("control", False)
+    if not isinstance(control, bool):
+        raise BadInput(f"preset {where}: 'control' must be true or false, got {control!r}")
     name = data.get("name") or Path(where).stem
     return Scene(
         name=str(name),
@@ -108,6 +111,7 @@ def preset_from_dict(data: Mapping[str, Any], where: str = "<preset>") -> Scene:
         overrides=dict(data.get("params", {})),
         plugins={**PLUGIN_DEFAULTS, **plugins},
         seed=seed,
+        control=control,
     )
 
 
@@ -123,7 +127,8 @@ def to_toml(scene_dict: Mapping[str, Any]) -> str:
             return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
         raise TypeError(f"cannot write {type(v).__name__} to a preset")
 
-    lines = [f"{k} = {value(scene_dict[k])}" for k in ("name", "description", "seed") if k in scene_dict]
+    lines = [f"{k} = {value(scene_dict[k])}" for k in ("name", "description", "seed", "control")
+             if k in scene_dict]
     for table in ("knobs", "plugins", "params"):
         entries = scene_dict.get(table) or {}
         if entries:

@@ -204,7 +204,11 @@ class Recorder:
                 raise BadInput(f"--rerun-connect {self.url!r}: the URL must start with "
                                f"{', '.join(_URL_SCHEMES)} (e.g. {DEFAULT_URL})")
         start = time.perf_counter()
-        import rerun as rr  # only here: no rerun import while recording is off
+        try:
+            import rerun as rr  # only here: no rerun import while recording is off
+        except ImportError as exc:
+            raise BadInput(f"recording needs rerun-sdk ({exc}); install it with "
+                           "`pip install 'flamecli[rerun]'`") from None
 
         self._rr = rr
         self.stream = rr.RecordingStream(application_id, recording_id=recording_id)
@@ -238,7 +242,9 @@ class Recorder:
             preset = f"# scene not representable as TOML: {exc}\n"
         rs.log("scene/preset", rr.TextDocument(f"```toml\n{preset}```", media_type=rr.MediaType.MARKDOWN),
                static=True)
-        params = json.dumps(_jsonable(dict(p)), indent=2, sort_keys=True)
+        from .cli_common import clean_json
+
+        params = json.dumps(clean_json(dict(p)), indent=2, sort_keys=True)
         rs.log("scene/params", rr.TextDocument(f"```json\n{params}\n```", media_type=rr.MediaType.MARKDOWN),
                static=True)
         if len(sim.boundary):
@@ -354,18 +360,6 @@ class Recorder:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close(ok=exc_type is None)
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):
-        return value.item()
-    return value
 
 
 def _warn(message: str) -> None:

@@ -115,11 +115,14 @@ class Scene:
     overrides: Mapping[str, Any] = field(default_factory=dict)
     plugins: Mapping[str, str] = field(default_factory=lambda: dict(PLUGIN_DEFAULTS))
     seed: int = 0
+    control: bool = False  # closed-loop control of the shape towards the knobs' targets
 
-    def with_changes(self, *, knobs=None, overrides=None, plugins=None, seed=None, name=None) -> "Scene":
+    def with_changes(self, *, knobs=None, overrides=None, plugins=None, seed=None, name=None,
+                     control=None) -> "Scene":
         return replace(
             self,
             name=self.name if name is None else name,
+            control=self.control if control is None else bool(control),
             knobs={**self.knobs, **KNOB_SPACE.validate(knobs or {})},
             overrides={**self.overrides, **(overrides or {})},
             plugins={**self.plugins, **{k: v for k, v in (plugins or {}).items() if v}},
@@ -135,6 +138,7 @@ class Scene:
             "name": self.name,
             "description": self.description,
             "seed": self.seed,
+            "control": self.control,
             "knobs": dict(self.knobs),
             "plugins": dict(self.plugins),
             "params": dict(self.overrides),

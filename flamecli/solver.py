@@ -36,6 +36,7 @@ STAGES = (
     "heat",  # eqs. 2.39-2.46 via the thermal plugin
     "cooling",  # Delta_T as a rate
     "deletion",  # below T_min, outside the side and top walls
+    "control",  # feedback control of the shape (--control; the thesis's future work)
 )
 
 
@@ -78,6 +79,12 @@ class Simulation:
         self.domain_low = np.array([-half, 0.0, -half])
         self.domain_high = np.array([half, p["domain_size"], half])
         self.rng = np.random.Generator(np.random.PCG64(self.scene.seed))
+        self.controller = None
+        if self.scene.control:
+            from .control import Controller
+
+            self.controller = Controller(self.scene.knobs)
+            self.controller.apply_open_loop(p)
         self.state = ParticleState(capacity=max(1024, int(p["emission_rate"] * 0.1)))
         self.time = 0.0
         self.step_index = 0
@@ -128,10 +135,11 @@ class Simulation:
             "velocity_update": True,
             "density": True,
             "xsph": p["xsph"] > 0,
-            "vorticity": p["vorticity"] > 0,
+            "vorticity": p["vorticity"] > 0 or self.controller is not None,
             "heat": heat,
             "cooling": p["cooling_rate"] > 0,
             "deletion": True,
+            "control": self.controller is not None,
         }
 
     @property
@@ -290,6 +298,9 @@ class Simulation:
     def _cooling(self) -> None:
         self.state.T[:] -= self.params["cooling_rate"] * self.dt
 
+    def _control(self) -> None:
+        self.controller(self)
+
     def _deletion(self) -> None:
         s = self.state
         if s.n == 0:
@@ -346,6 +357,7 @@ class Simulation:
             "plugins": dict(self.scene.plugins),
             "support_radius": self.h,
             "boundary_particles": int(len(self.boundary)),
+            **({"control": self.controller.report()} if self.controller is not None else {}),
         }
 
 

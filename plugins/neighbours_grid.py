@@ -216,13 +216,13 @@ def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, 
     for b in nb.prange(n_blocks):
         first = b * _CELLS_PER_BLOCK
         last = min(n_occ, first + _CELLS_PER_BLOCK)
-        if recompute:
-            todo = False
-            for c in range(first, last):
-                for k in range(occ_start[c], occ_start[c + 1]):
-                    todo = todo or (order[k] < n_query and kept_at[order[k]] < 0)
-            if not todo:
-                continue
+        todo = np.zeros(last - first, dtype=np.bool_)  # cells with rows to compute
+        for c in range(first, last):
+            for k in range(occ_start[c], occ_start[c + 1]):
+                i = order[k]
+                todo[c - first] |= i < n_query and not (recompute and kept_at[i] >= 0)
+        if not todo.any():
+            continue
         buf_x = np.empty(cap)
         buf_y = np.empty(cap)
         buf_z = np.empty(cap)
@@ -232,6 +232,8 @@ def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, 
         pos = block_start[b]
         room = True
         for c in range(first, last):
+            if not todo[c - first]:
+                continue
             # the stencil's points, copied once for all the cell's queries
             t = 0
             for r in range(9):

@@ -153,8 +153,12 @@ class Context:
         config, count = EGL.EGLConfig(), EGL.EGLint()
         if not EGL.eglChooseConfig(dpy, attribs, ctypes.pointer(config), 1, ctypes.pointer(count)) or count.value < 1:
             raise RuntimeError("eglChooseConfig found no OpenGL pbuffer configuration")
+        # a 1x1 pbuffer where the driver offers one, else no surface at all
+        # (EGL_KHR_surfaceless_context): all drawing goes to our own FBO either way
         surface = EGL.eglCreatePbufferSurface(
             dpy, config, (EGL.EGLint * 5)(EGL.EGL_WIDTH, 1, EGL.EGL_HEIGHT, 1, EGL.EGL_NONE))
+        if not surface:
+            surface = EGL.EGL_NO_SURFACE
         if not EGL.eglBindAPI(EGL.EGL_OPENGL_API):
             raise RuntimeError("eglBindAPI(EGL_OPENGL_API) failed")
         ctx = EGL.eglCreateContext(dpy, config, EGL.EGL_NO_CONTEXT, None)
@@ -241,7 +245,7 @@ class GLRenderer:
     # ---------------------------------------------------------------- setup
     @property
     def info(self) -> dict:
-        return dict(self._ctx.info) if self._ctx else {"platform": choose_platform(self.platform)}
+        return dict(self._ctx.info) if self._ctx else {"platform": self.platform}
 
     def _setup(self) -> None:
         try:
@@ -308,6 +312,10 @@ class GLRenderer:
     def _upload(self, volume, transfer) -> None:
         GL = self.GL
         nz, ny, nx = volume.data.shape[:3]
+        limit = int(GL.glGetIntegerv(GL.GL_MAX_3D_TEXTURE_SIZE))
+        if max(nx, ny, nz) > limit:
+            raise BadInput(f"render grid {nx}x{ny}x{nz} exceeds this OpenGL's 3D texture limit of "
+                           f"{limit} voxels per side: raise render.voxel_size or use --renderer raymarch")
         GL.glActiveTexture(GL.GL_TEXTURE0)
         GL.glBindTexture(GL.GL_TEXTURE_3D, self._tex3d)
         GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 4)
@@ -369,6 +377,9 @@ class GLRenderer:
         GL.glDrawArrays(GL.GL_TRIANGLES, 0, len(verts))
         GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 4)
         pixels = GL.glReadPixels(0, 0, width, height, GL.GL_RGBA, GL.GL_FLOAT)
+        error = GL.glGetError()
+        if error != GL.GL_NO_ERROR:
+            raise RuntimeError(f"OpenGL error {error:#x} while rendering a {width}x{height} frame")
         image = np.frombuffer(pixels, dtype=np.float32).reshape(height, width, 4)
         return np.ascontiguousarray(image[::-1])  # GL's first row is the bottom one
 

@@ -12,12 +12,13 @@ from __future__ import annotations
 import math
 import re
 
+import numba
 import numpy as np
 import pytest
 import scipy.linalg
 from scipy.sparse.linalg import expm_multiply
 
-from flamecli import heat
+from flamecli import heat, jit
 from flamecli.errors import Unstable
 from flamecli.kernels import rest_spacing, support_radius
 from flamecli.plugins import HeatProblem, NeighbourList, ThermalSolver, registry
@@ -229,15 +230,28 @@ def test_implicit_agrees_with_dense_solve(name, k, dt):
     np.testing.assert_array_equal(problem.T_old, T)  # the input is not modified
 
 
-def test_cg_is_deterministic_and_reports_non_convergence():
+def test_cg_is_deterministic_and_reports_non_convergence(monkeypatch):
+    """Serial and parallel compilations, at any thread count, give bit-identical results:
+    rows are written independently and reductions are summed in fixed chunks."""
     n = 1000
     x, nbrs, rho = random_cloud(n, seed=7)
     T = np.random.default_rng(7).uniform(300.0, 1000.0, n)
     problem = heat.assemble(x, rho, 3.0, MASS, C, H, 0.01, nbrs, n, T)
     a = solver("cg").solve(problem)
-    b = solver("cg").solve(problem)
-    np.testing.assert_array_equal(a.T, b.T)
-    assert a.iterations == b.iterations and a.residual <= 1e-8
+    monkeypatch.setattr(jit, "PARALLEL_MIN", 0)  # the parallel compilation from here on
+    threads = numba.get_num_threads()
+    runs = []
+    try:
+        for count in sorted({1, threads}):
+            numba.set_num_threads(count)
+            parallel = heat.assemble(x, rho, 3.0, MASS, C, H, 0.01, nbrs, n, T)
+            runs.append((parallel, solver("cg").solve(parallel)))
+    finally:
+        numba.set_num_threads(threads)
+    for parallel, b in runs:
+        assert (parallel.L != problem.L).nnz == 0
+        np.testing.assert_array_equal(a.T, b.T)
+        assert a.iterations == b.iterations and a.residual <= 1e-8
     capped = solver("cg", maxiter=2).solve(problem)  # returns, does not raise
     assert capped.iterations == 2 and capped.residual > 1e-8
     assert capped.residual < 1.0  # but it did improve on the warm start's residual

@@ -177,6 +177,35 @@ def test_distance_exactly_radius_is_excluded_and_just_below_included(search):
     assert rows == [[], [], [], [], [5], [4], [7], [6]]
 
 
+def test_pairs_just_inside_the_radius_across_cell_borders(search):
+    # Pairs a hair inside the radius whose first point lies a hair below a multiple of the
+    # radius from the lowest point (where a grid puts its cell borders).  Cells even
+    # slightly smaller than the radius (by any relative amount from 1e-16 to 1e-8), or a
+    # cell index that rounds carelessly, put such a pair two cells apart and lose it.
+    radius = 0.19
+    anchor = [-2.0 * radius, -10.0 * radius, 0.0]  # fixes the lowest x: borders at -2r + m*cell
+    pairs = []
+    for k in range(0, 12):
+        for e in np.concatenate([[0.0], np.geomspace(1e-16, 1e-8, 100)]):
+            for sign in (-1.0, 1.0):
+                a = k * radius + sign * e * radius
+                b = a + radius
+                while (b - a) * (b - a) >= radius * radius:  # step inside the contract
+                    b = np.nextafter(b, -np.inf)
+                pairs.append((a, b))
+    points = [anchor]
+    for p, (a, b) in enumerate(pairs):
+        y = 3.0 * radius * p  # pairs far apart from each other in y
+        points += [[a, y, 0.0], [b, y, 0.0]]
+    points = np.array(points)
+    nl = search.find(points, radius, len(points))
+    assert_well_formed(nl, len(points), len(points))
+    assert nl.row(0).size == 0
+    lost = [p for p in range(len(pairs)) if nl.row(1 + 2 * p).tolist() != [2 + 2 * p]]
+    assert not lost, f"{len(lost)} pairs lost, e.g. x = {pairs[lost[0]]}"
+    assert all(nl.row(2 + 2 * p).tolist() == [1 + 2 * p] for p in range(len(pairs)))
+
+
 def test_duplicates_are_neighbours_of_each_other(search):
     points = np.array([[1.0, 2.0, 3.0]] * 4 + [[9.0, 9.0, 9.0]])
     nl = search.find(points, 0.1, 5)

@@ -359,8 +359,10 @@ def test_out_dir_rules(tmp_path):
     assert (foreign / "notes.txt").read_text() == "mine", "other files are never touched"
     ours = tmp_path / "ours"
     _render(ours, steps=24)
+    (ours / ".frame_00009.png.999.part").write_bytes(b"left by a killed run")
     _render(ours, steps=6)  # a folder this command made may be reused; stale frames go
     assert sorted(p.name for p in ours.glob("frame_*")) == ["frame_00000.png", "frame_00001.png"]
+    assert not list(ours.glob("*.part"))
 
 
 def test_unwritable_out_dir_is_bad_input(tmp_path):
@@ -422,3 +424,20 @@ def test_probe_and_discovery_never_import_opengl_in_the_main_process():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split()[-1] == "False"
+
+
+def test_run_render_with_the_real_simulation(tmp_path):
+    from flamecli.presets import load_preset, preset_from_dict
+    from flamecli.solver import Simulation
+
+    m = run_render(lambda: Simulation(load_preset("default")), steps=4, every=2, preroll=30,
+                   out_dir=tmp_path / "real", size=(48, 64), renderer="raymarch", quiet=True)
+    assert [f["step"] for f in m["frames"]] == [32, 34]
+    assert m["frames"][1]["time"] == pytest.approx(34 * 0.001)
+    scene = preset_from_dict(m["scene"])  # the manifest's scene loads back as a preset
+    assert scene.plugins["renderer"] == "raymarch" and scene.name == "default"
+    assert m["plugins"]["thermal"]["name"] and m["plugins"]["thermal"]["version"]
+    assert m["simulation"]["stage_seconds"], "the simulation's own per-stage timings are kept"
+    with Image.open(tmp_path / "real" / "frame_00001.png") as im:
+        a = np.asarray(im)[..., 3]
+    assert a.max() > 100 and a[0].max() == 0 and a[:, 0].max() == 0, "lit inside, clear border"

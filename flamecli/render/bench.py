@@ -6,8 +6,9 @@ Each renderer is timed at its given quality and at matched quality: the GL slice
 equal to the ray marcher's step, so both sample the flame equally densely.  Quality is
 reported as the mean absolute difference of premultiplied RGBA (percent of full scale,
 over pixels lit in either image) from a fine reference (ray marcher, step 0.125 voxels).
-Frames: median over ``repeats`` after one warm-up render (which includes compilation and
-context creation, reported separately).
+Frames: median (and best) over ``repeats`` rounds, the cases interleaved within each round
+so that a busy machine slows all alike, after one warm-up render each (which includes
+compilation and context creation, reported as ``first_frame_ms``).
 """
 from __future__ import annotations
 
@@ -52,7 +53,8 @@ def bench_render(sizes: Sequence[tuple[int, int]] = ((256, 256), (512, 512)),
 
         {"particles", "grid", "splat_ms", "reference_step",
          "cases": [{"renderer", "size", "quality": "given"|"matched", "settings",
-                    "ms_per_frame", "first_frame_ms", "error_percent"} | {"renderer", "skipped"}],
+                    "ms_per_frame", "best_ms", "first_frame_ms", "error_percent"}
+                   | {"renderer", "size", "skipped"}],
          "encode_ms": {"256x256": ...}, "frame_ms": {"raymarch 256x256": splat+render+encode}}
     """
     from ..plugins import registry
@@ -101,37 +103,53 @@ def bench_render(sizes: Sequence[tuple[int, int]] = ((256, 256), (512, 512)),
         view = cam.view(size)
         z0, z1 = view.depth_range(volume.occupied_lo, volume.occupied_hi)
         matched_slices = max(2, math.ceil((z1 - z0) / (step * grid.voxel)))
+        variants = []
         for name in renderers:
             if name == "gl":
                 probe = probe_gl()
                 if not probe.ok:
-                    result["cases"].append({"renderer": "gl", "size": label, "skipped": f"no OpenGL context: {probe.reason}"})
+                    result["cases"].append({"renderer": "gl", "size": label,
+                                            "skipped": f"no OpenGL context: {probe.reason}"})
                     continue
-                variants = [("given", {**own("gl"), "platform": probe.platform})]
-                if variants[0][1]["slices"] != matched_slices:
-                    variants.append(("matched", {**variants[0][1], "slices": matched_slices}))
+                given = {**own("gl"), "platform": probe.platform}
+                variants.append(("gl", "given", given))
+                if given["slices"] != matched_slices:
+                    variants.append(("gl", "matched", {**given, "slices": matched_slices}))
             else:
-                variants = [("given", own(name))]
-            for quality, kw in variants:
-                engine = reg.get("renderer", name).cls(**kw)
-                try:
+                variants.append((name, "given", own(name)))
+        engines = [reg.get("renderer", name).cls(**kw) for name, _, kw in variants]
+        try:
+            cases = []
+            for (name, quality, kw), engine in zip(variants, engines):
+                t0 = time.perf_counter()
+                image = engine.render(volume, cam, transfer, size)  # compiles / creates the context
+                first = 1e3 * (time.perf_counter() - t0)
+                case = {"renderer": name, "size": label, "quality": quality, "settings": kw,
+                        "first_frame_ms": first, "error_percent": 100.0 * lit_mad(image, reference),
+                        "_times": []}
+                info = getattr(engine, "info", None)
+                if info:
+                    case["info"] = info
+                cases.append(case)
+            # interleaved rounds, so that a busy machine slows every case alike
+            for _ in range(repeats):
+                for case, engine in zip(cases, engines):
                     t0 = time.perf_counter()
-                    image = engine.render(volume, cam, transfer, size)
-                    first = 1e3 * (time.perf_counter() - t0)
-                    ms = _median_ms(lambda: engine.render(volume, cam, transfer, size), repeats)
-                    case = {"renderer": name, "size": label, "quality": quality, "settings": kw,
-                            "ms_per_frame": ms, "first_frame_ms": first,
-                            "error_percent": 100.0 * lit_mad(image, reference)}
-                    info = getattr(engine, "info", None)
-                    if info:
-                        case["info"] = info
-                    result["cases"].append(case)
-                    if quality == "given":
-                        result["frame_ms"][f"{name} {label}"] = splat_ms + ms + result["encode_ms"][label]
-                finally:
-                    close = getattr(engine, "close", None)
-                    if close:
-                        close()
+                    engine.render(volume, cam, transfer, size)
+                    case["_times"].append(time.perf_counter() - t0)
+            for case in cases:
+                times = case.pop("_times")
+                case["ms_per_frame"] = 1e3 * statistics.median(times)
+                case["best_ms"] = 1e3 * min(times)
+                result["cases"].append(case)
+                if case["quality"] == "given":
+                    result["frame_ms"][f"{case['renderer']} {label}"] = (
+                        splat_ms + case["ms_per_frame"] + result["encode_ms"][label])
+        finally:
+            for engine in engines:
+                close = getattr(engine, "close", None)
+                if close:
+                    close()
     return result
 
 
@@ -139,14 +157,17 @@ def format_bench(result: dict) -> str:
     """A short table of :func:`bench_render`'s result for the terminal."""
     lines = [f"render bench: {result['particles']} particles, grid {result['grid']['shape_xyz']} "
              f"({result['voxels']:,} voxels), splat {result['splat_ms']:.2f} ms/frame"]
-    lines.append(f"{'renderer':<10} {'size':<9} {'quality':<8} {'settings':<28} {'ms/frame':>9} {'error %':>8}")
+    lines.append(f"{'renderer':<10} {'size':<9} {'quality':<8} {'settings':<28} "
+                 f"{'ms/frame':>9} {'best':>7} {'error %':>8}")
     for c in result["cases"]:
         if "skipped" in c:
             lines.append(f"{c['renderer']:<10} {c['size']:<9} skipped: {c['skipped']}")
             continue
         s = ",".join(f"{k}={v}" for k, v in c["settings"].items())
         lines.append(f"{c['renderer']:<10} {c['size']:<9} {c['quality']:<8} {s:<28} "
-                     f"{c['ms_per_frame']:>9.1f} {c['error_percent']:>8.3f}")
+                     f"{c['ms_per_frame']:>9.1f} {c['best_ms']:>7.1f} {c['error_percent']:>8.3f}")
     enc = ", ".join(f"{k} {v:.1f} ms" for k, v in result["encode_ms"].items())
     lines.append(f"PNG encode: {enc}")
+    frame = ", ".join(f"{k} {v:.1f} ms" for k, v in result["frame_ms"].items())
+    lines.append(f"whole frame (splat + render + encode, medians): {frame}")
     return "\n".join(lines)

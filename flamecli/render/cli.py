@@ -242,10 +242,12 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, pr
         stage["flipbook"] = time.perf_counter() - t0
     stage["total"] = time.perf_counter() - t_start
 
+    scene = sim.scene.to_preset()
+    scene.setdefault("plugins", {})["renderer"] = engine_info["name"]  # as resolved, not "auto"
     manifest = {
         "format": MANIFEST_FORMAT,
         "flamecli_version": __version__,
-        "scene": sim.scene.to_preset(),
+        "scene": scene,
         "seed": _seed(sim),
         "plugins": _plugin_versions(sim, engine_info),
         "renderer": {**engine_info, "info": runtime_info},

@@ -179,7 +179,8 @@ def ramp_from_stops(stops: Sequence[Sequence[float]], name: str = "stops") -> Ra
     try:
         rows = [[float(v) for v in s] for s in stops]
     except (TypeError, ValueError):
-        raise BadInput(f"ramp stops must be lists of numbers [t, r, g, b] (or [t, r, g, b, a]); got {stops!r}") from None
+        raise BadInput(f"ramp stops must be lists of numbers [t, r, g, b] (or [t, r, g, b, a]); "
+                       f"got {stops!r}") from None
     if len(rows) < 2:
         raise BadInput(f"a colour ramp needs at least 2 stops [t, r, g, b]; got {len(rows)}")
     for i, row in enumerate(rows):

@@ -42,6 +42,9 @@ PREVIEW_MAX_SIDE = 512
 PNG_COMPRESS_LEVEL = 1
 
 _OUR_FILES = re.compile(r"^(frame_\d{5,}\.png|manifest\.json|preview\.(gif|apng)|flipbook\.(png|json))$")
+#: temporary files of an interrupted write that could not clean up (killed process)
+_OUR_TEMPS = re.compile(r"^\.(frame_\d{5,}\.png|manifest\.json|preview\.(gif|apng)|flipbook\.(png|json)|"
+                        r"\.flamecli-render)\.\d+\.part$")
 
 
 def _clean_json(value: Any) -> Any:
@@ -75,7 +78,7 @@ def prepare_out_dir(path: str | os.PathLike, overwrite: bool) -> Path:
                            f"pass --overwrite")
         _atomic_write_bytes(out / MARKER, b"made by flame render; its outputs here may be replaced\n")
         for entry in entries:
-            if _OUR_FILES.match(entry.name) and entry.is_file():
+            if (_OUR_FILES.match(entry.name) or _OUR_TEMPS.match(entry.name)) and entry.is_file():
                 entry.unlink()
     except BadInput:
         raise

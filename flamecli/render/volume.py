@@ -26,6 +26,8 @@ import numpy as np
 from ..params import BadInput
 
 #: Voxels per side of an empty-space-skipping block (see :func:`block_occupancy`).
+#: How far beyond the outermost particles (in support radii) the default camera frames.
+VISIBLE_REACH = 0.5
 BLOCK_SHIFT = 2
 BLOCK = 1 << BLOCK_SHIFT
 
@@ -33,8 +35,8 @@ BLOCK = 1 << BLOCK_SHIFT
 @dataclass(frozen=True)
 class VolumeGrid:
     """A fixed voxel grid: ``shape = (nx, ny, nz)`` voxels of edge ``voxel`` metres, the
-    first voxel's min corner at ``origin``.  ``content_lo/hi`` is the box the flame filled
-    when the grid was fitted (what the default camera frames)."""
+    first voxel's min corner at ``origin``.  ``content_lo/hi`` is the box the visible flame
+    filled when the grid was fitted (what the default camera frames)."""
 
     origin: tuple[float, float, float]
     voxel: float
@@ -60,10 +62,14 @@ class VolumeGrid:
             raise BadInput("cannot fit a render grid: there are no particles (run a longer pre-roll)")
         if not (voxel > 0 and math.isfinite(voxel)):
             raise BadInput(f"render voxel size = {voxel!r} must be a positive number of metres")
-        content_lo = x.min(axis=0) - support_radius
-        content_hi = x.max(axis=0) + support_radius
-        pad = margin * (content_hi - content_lo)
-        lo, hi = content_lo - pad, content_hi + pad
+        support_lo = x.min(axis=0) - support_radius  # where the splat is non-zero
+        support_hi = x.max(axis=0) + support_radius
+        pad = margin * (support_hi - support_lo)
+        lo, hi = support_lo - pad, support_hi + pad
+        # what the camera frames: the gas fades out well inside the support (the Poly6
+        # kernel is down to 42% of its peak at h/2 and 2% at 0.85 h)
+        content_lo = x.min(axis=0) - VISIBLE_REACH * support_radius
+        content_hi = x.max(axis=0) + VISIBLE_REACH * support_radius
         shape = np.maximum(np.ceil((hi - lo) / voxel).astype(int), 2)
         n = int(np.prod(shape))
         if n > max_voxels:
@@ -84,14 +90,13 @@ class VolumeGrid:
 class Volume:
     """A frame's voxel data: ``data[z, y, x] = (rho, rho t)`` float32, C-ordered so x is
     fastest (the layout ``glTexImage3D`` reads).  ``occupied_lo/hi`` bound the region where
-    the trilinear field is non-zero (empty space outside it is skipped by both renderers);
-    ``blocks`` marks the ``BLOCK``-voxel blocks that can hold a non-zero sample."""
+    the trilinear field is non-zero (empty space outside it is skipped by both renderers).
+    Renderers may cache derived data on the volume: do not modify ``data`` afterwards."""
 
     grid: VolumeGrid
     data: np.ndarray
     occupied_lo: np.ndarray = field(init=False)
     occupied_hi: np.ndarray = field(init=False)
-    blocks: np.ndarray = field(init=False, repr=False)
     clipped: int = 0  # particles outside the grid (their gas is cut off)
 
     def __post_init__(self) -> None:
@@ -100,7 +105,6 @@ class Volume:
             raise ValueError(f"volume data shape {self.data.shape} does not match grid {(nz, ny, nx, 2)}")
         self.data = np.ascontiguousarray(self.data, dtype=np.float32)
         filled = self.data[..., 0] > 0
-        self.blocks = block_occupancy(filled)
         if not filled.any():
             self.occupied_lo = self.occupied_hi = self.grid.lo.copy()
             return
@@ -140,14 +144,17 @@ def block_occupancy(filled: np.ndarray, block: int = BLOCK) -> np.ndarray:
     return m.reshape(nz, block, ny, block, nx, block).any(axis=(1, 3, 5)).astype(np.uint8)
 
 
-@nb.njit(parallel=True, cache=True)
-def _splat(x, t, origin, voxel, nx, ny, nz, h, weight, out):  # pragma: no cover - compiled
-    # One z-plane of voxels per task: every voxel is written by one thread, in particle order,
-    # so the result does not depend on the thread count.
+@nb.njit(fastmath=True, error_model="numpy", cache=True)
+def _splat(x, t, origin, voxel, nx, ny, nz, h, weight, rho, rhot):  # pragma: no cover - compiled
+    # One z-plane of voxels at a time, particles in order.  Single-threaded on purpose: it
+    # takes about 2 ms for the default flame, and a parallel region this short cost 4-8 ms
+    # whenever the other core was busy (the simulation, or any other process).  The
+    # innermost loop is branch-free (the kernel is clamped at zero outside the support)
+    # so that it vectorises.
     h2 = h * h
-    poly6 = 315.0 / (64.0 * math.pi * h ** 9)  # eq. 2.14
+    poly6 = weight * 315.0 / (64.0 * math.pi * h ** 9)  # eq. 2.14, times m / rho0
     n = x.shape[0]
-    for k in nb.prange(nz):
+    for k in range(nz):
         zc = origin[2] + (k + 0.5) * voxel
         for p in range(n):
             dz = zc - x[p, 2]
@@ -157,19 +164,19 @@ def _splat(x, t, origin, voxel, nx, ny, nz, h, weight, out):  # pragma: no cover
             i1 = min(int(math.ceil((x[p, 0] + h - origin[0]) / voxel - 0.5)), nx - 1)
             j0 = max(int(math.floor((x[p, 1] - h - origin[1]) / voxel - 0.5)), 0)
             j1 = min(int(math.ceil((x[p, 1] + h - origin[1]) / voxel - 0.5)), ny - 1)
+            xp = x[p, 0] - origin[0] - 0.5 * voxel
+            tp = t[p]
             for j in range(j0, j1 + 1):
                 dy = origin[1] + (j + 0.5) * voxel - x[p, 1]
-                ryz = dy * dy + dz * dz
-                if ryz >= h2:
+                rest = h2 - dy * dy - dz * dz
+                if rest <= 0.0:
                     continue
                 for i in range(i0, i1 + 1):
-                    dx = origin[0] + (i + 0.5) * voxel - x[p, 0]
-                    r2 = dx * dx + ryz
-                    if r2 < h2:
-                        d = h2 - r2
-                        w = weight * poly6 * d * d * d
-                        out[k, j, i, 0] += w
-                        out[k, j, i, 1] += w * t[p]
+                    dx = i * voxel - xp
+                    d = max(rest - dx * dx, 0.0)
+                    w = poly6 * d * d * d
+                    rho[k, j, i] += w
+                    rhot[k, j, i] += w * tp
 
 
 def splat_particles(grid: VolumeGrid, positions: np.ndarray, temperatures: np.ndarray, *,
@@ -181,13 +188,16 @@ def splat_particles(grid: VolumeGrid, positions: np.ndarray, temperatures: np.nd
     if len(T) != len(x):
         raise ValueError(f"{len(x)} positions but {len(T)} temperatures")
     if not t_hot > t_cool:
-        raise BadInput(f"render temperature range [{t_cool:g}, {t_hot:g}] K is empty: the hot end must be above the cool end")
+        raise BadInput(f"render temperature range [{t_cool:g}, {t_hot:g}] K is empty: the hot end "
+                       f"must be above the cool end")
     t = np.clip((T - t_cool) / (t_hot - t_cool), 0.0, 1.0)
     nx, ny, nz = grid.shape
-    out = np.zeros((nz, ny, nx, 2), dtype=np.float32)
+    rho = np.zeros((nz, ny, nx), dtype=np.float32)
+    rhot = np.zeros((nz, ny, nx), dtype=np.float32)
     if len(x):
         _splat(x, t, grid.lo, grid.voxel, nx, ny, nz, float(support_radius),
-               float(particle_mass / rest_density), out)
+               float(particle_mass / rest_density), rho, rhot)
+    out = np.stack([rho, rhot], axis=-1)
     outside = np.any((x < grid.lo) | (x > grid.hi), axis=1).sum() if len(x) else 0
     return Volume(grid, out, clipped=int(outside))
 

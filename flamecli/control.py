@@ -1,0 +1,168 @@
+"""Feedback control of the flame's shape (the thesis's future work, chapter 4).
+
+While the flame runs, a :class:`Controller` measures it every ``interval`` (a fraction of a
+particle lifetime), smooths each metric with an exponential moving average over one
+lifetime, and corrects one physical parameter per metric by integral action:
+
+====================  ======================  ==========================================
+metric (target)       parameter               update per control interval
+====================  ======================  ==========================================
+``ly``                ``cooling_rate``        ``log c += g * (ly - ly*) / ly*``
+``spread``            ``buoyancy`` (beta)     ``log b -= g * (s* - s) / range_s``
+``turbulence_metric`` ``vorticity`` (eps)     ``eps += g_v * eps_max * (w* - w) / range_w``
+width                 ``emitter_radius``      open loop: 2R = width* - spread*
+====================  ======================  ==========================================
+
+``g`` is the gain per lifetime (0.35 by default) times the interval in lifetimes, divided
+by ``1 + n / N`` after ``n`` corrections (``N`` = 15 lifetimes' worth): with the plant's
+response delayed by about one lifetime, that loop gain settles without overshoot, and the
+decreasing gain then averages the measurement noise (stochastic approximation) so the
+parameters converge instead of wandering.  ``ly`` depends on cooling as about
+``cooling^-2`` and on buoyancy as ``beta^0.7``; the buoyancy loop moves cooling along with
+beta (feed-forward) so that spread corrections do not disturb the height.  Each parameter
+is clamped to its bounds; a clamped parameter is *saturated*: the controller stops
+pushing it (the integrator is the parameter itself, so there is no wind-up), reports it,
+and never oscillates or diverges.  ``emitter_radius`` and ``emission_rate`` (n ~ R^2, eq.
+2.48) are set once at the start: the floor is built for them.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from . import targets as tg
+from .measure import filtered_aabb, lifetime, min_neighbours, size_from_extent, swirl
+
+#: vorticity confinement above this blows the flame apart on this solver (METHOD.md 9.6; measured)
+EPS_VORT_MAX = 0.05
+
+#: measured sensitivities of ly (d log ly / d log parameter) on this solver
+LY_PER_COOLING = 2.0
+LY_PER_BETA = 0.7
+
+BOUNDS = {
+    "cooling_rate": (500.0, 60000.0),
+    "buoyancy": (0.02, 2.0),
+    "vorticity": (0.0, EPS_VORT_MAX),
+}
+
+
+@dataclass
+class LoopState:
+    metric: str
+    param: str
+    target: float
+    value: float | None = None  # smoothed measurement
+    saturated: bool = False
+    history: list = field(default_factory=list)  # (step, smoothed metric, parameter)
+
+
+class Controller:
+    """Integral feedback on cooling, buoyancy and vorticity towards the knobs' targets."""
+
+    def __init__(self, knobs: Mapping[str, float], *, gain: float = 0.35, interval_lifetimes: float = 0.25,
+                 decay_lifetimes: float = 15.0,
+                 loops: tuple[str, ...] = ("spread", "ly", "turbulence_metric")):
+        self.knobs = dict(knobs)
+        self.gain = gain
+        self.interval_lifetimes = interval_lifetimes
+        self.targets = tg.targets(knobs)
+        param_of = {"ly": "cooling_rate", "spread": "buoyancy", "turbulence_metric": "vorticity"}
+        self.loops = {m: LoopState(m, param_of[m], self.targets[m]) for m in loops}
+        self._next = None
+        self._interval = None
+        self._feedforward = 0.0
+        self.corrections = 0
+        self.decay_corrections = decay_lifetimes / interval_lifetimes
+
+    # ------------------------------------------------------------------ set-up
+    def apply_open_loop(self, params: dict[str, Any], base_rate_per_area: float | None = None) -> None:
+        """Set the emitter radius from the targets, and the emission rate with n ~ R^2."""
+        radius = tg.emitter_radius(self.knobs, params["domain_size"])
+        if base_rate_per_area is None:
+            base_rate_per_area = params["emission_rate"] / params["emitter_radius"] ** 2
+        params["emitter_radius"] = radius
+        params["emission_rate"] = base_rate_per_area * radius ** 2
+
+    # ------------------------------------------------------------------ the loop
+    def __call__(self, sim) -> None:
+        """Callback for ``Simulation.run``: measure and correct every ``interval``."""
+        p = sim.params
+        tau = lifetime(p)
+        if self._interval is None:
+            self._interval = max(1, int(round(self.interval_lifetimes * tau / p["dt"])))
+            self._next = sim.step_index + self._interval
+        # exponential moving average over one lifetime, updated every step
+        alpha = min(1.0, p["dt"] / tau) if math.isfinite(tau) else 1.0
+        metrics = self.measure(sim)
+        for loop in self.loops.values():
+            m = metrics[loop.metric]
+            loop.value = m if loop.value is None else (1 - alpha) * loop.value + alpha * m
+        if sim.step_index < self._next:
+            return
+        # wait one lifetime before the first correction: the flame must exist first
+        if sim.time < tau:
+            self._next = sim.step_index + self._interval
+            return
+        # decreasing gain (stochastic approximation): fast at first, then it averages the
+        # measurement noise instead of following it, so the parameters converge
+        g = self.gain * self.interval_lifetimes / (1.0 + self.corrections / self.decay_corrections)
+        self.corrections += 1
+        for loop in self.loops.values():
+            self._correct(loop, p, g)
+            loop.history.append((sim.step_index, loop.value, p[loop.param]))
+        # the interval follows the lifetime as cooling changes
+        self._interval = max(1, int(round(self.interval_lifetimes * lifetime(p) / p["dt"])))
+        self._next = sim.step_index + self._interval
+
+    @staticmethod
+    def measure(sim) -> dict[str, float]:
+        counts = sim.fluid_neighbour_counts()
+        keep = counts >= min_neighbours(sim.params["n_max"])
+        size = size_from_extent(filtered_aabb(sim.state.x, counts, sim.params["n_max"]), sim.params)
+        return {**size, "turbulence_metric": swirl(sim.state.x, sim.state.v, keep)}
+
+    def _correct(self, loop: LoopState, p: dict[str, Any], g: float) -> None:
+        lo, hi = BOUNDS[loop.param]
+        target, value = loop.target, loop.value
+        if loop.param == "cooling_rate":
+            # ly ~ cooling^-2 (measured), so the log-gain is divided by 2
+            step = g * (value - target) / target / LY_PER_COOLING
+            new = p["cooling_rate"] * math.exp(float(np.clip(step, -0.3, 0.3)) + self._feedforward)
+            self._feedforward = 0.0
+        elif loop.param == "buoyancy":
+            lo_s, hi_s = tg.RANGES["spread"]
+            step = g * (target - value) / (hi_s - lo_s)
+            log_step = -float(np.clip(step, -0.3, 0.3))
+            new = p["buoyancy"] * math.exp(log_step)
+            new_c = min(max(new, lo), hi)
+            # decoupling: ly ~ beta^0.7, so hold ly by moving cooling with beta
+            self._feedforward = LY_PER_BETA / LY_PER_COOLING * math.log(new_c / p["buoyancy"])
+        else:
+            lo_w, hi_w = tg.RANGES["turbulence_metric"]
+            step = g * (target - value) / (hi_w - lo_w)
+            new = p["vorticity"] + EPS_VORT_MAX * float(np.clip(step, -0.1, 0.1))
+        clamped = min(max(new, lo), hi)
+        loop.saturated = clamped != new or (clamped in (lo, hi) and _pushing_out(loop, clamped, lo, hi, step))
+        p[loop.param] = clamped
+
+    def report(self) -> dict[str, Any]:
+        return {
+            "targets": dict(self.targets),
+            "loops": {m: {"param": l.param, "target": l.target, "measured": l.value, "saturated": l.saturated,
+                          "error": None if l.value is None else l.value - l.target}
+                      for m, l in self.loops.items()},
+            "saturated": [m for m, l in self.loops.items() if l.saturated],
+        }
+
+
+def _pushing_out(loop: LoopState, value: float, lo: float, hi: float, step: float) -> bool:
+    """At a bound and the error still pushes past it."""
+    if loop.param == "cooling_rate":
+        return (value == hi and step > 0) or (value == lo and step < 0)
+    if loop.param == "buoyancy":
+        return (value == lo and step > 0) or (value == hi and step < 0)
+    return (value == hi and step > 0) or (value == lo and step < 0)

@@ -1,0 +1,42 @@
+"""What the knobs promise: each knob's own metric, linear in the knob (issue 3).
+
+``volume`` -> width, ``height`` -> ly, ``spread`` -> spread (width - 2R),
+``turbulence`` -> the swirl metric (m/s).  The ranges below are what the calibrated mapper
+and the feedback controller aim at; they were chosen inside what this solver can reach
+with stable flames (see the README's "Visual parameters" section for the measurements):
+
+- width 0.06 .. 0.16 of the domain (0.6 m .. 1.6 m), with spread at its own target: volume
+  sets the emitter radius open-loop, 2R = width - spread, which may go below the thesis's
+  R_min = 0.5 m (a width below 2 R_min is otherwise unreachable);
+- ly 0.12 .. 0.50;
+- spread 0.004 .. 0.030 (the thesis's table 3.6 spans 0.005 .. 0.073 with its own solver);
+- swirl 0.8 .. 2.0 m/s (vorticity confinement becomes explosive above eps_vort ~ 0.05 here).
+"""
+from __future__ import annotations
+
+from typing import Mapping
+
+OWN = {"volume": "width", "height": "ly", "spread": "spread", "turbulence": "turbulence_metric"}
+
+RANGES: dict[str, tuple[float, float]] = {
+    "width": (0.06, 0.16),
+    "ly": (0.12, 0.50),
+    "spread": (0.004, 0.030),
+    "turbulence_metric": (0.8, 2.0),
+}
+
+
+def target(knob: str, value: float) -> float:
+    lo, hi = RANGES[OWN[knob]]
+    return lo + value * (hi - lo)
+
+
+def targets(knobs: Mapping[str, float]) -> dict[str, float]:
+    """Target of each metric for the given knobs."""
+    return {OWN[k]: target(k, knobs[k]) for k in OWN}
+
+
+def emitter_radius(knobs: Mapping[str, float], domain_size: float) -> float:
+    """Open-loop radius: 2R = width - spread (both targets, normalised by the domain)."""
+    t = targets(knobs)
+    return 0.5 * (t["width"] - t["spread"]) * domain_size

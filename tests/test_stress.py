@@ -1,0 +1,97 @@
+"""``flame stress``: the grid, the verdicts, and the quick run through the CLI (implicit
+solvers pass every case; explicit's failures are reported as failures where
+dt*lambda_max > 3)."""
+from __future__ import annotations
+
+import json
+import math
+
+import click
+import pytest
+from click.testing import CliRunner
+
+from flamecli import stress
+from flamecli.cli_inspect import register
+
+
+def flame_cli() -> click.Group:
+    main = click.Group("flame")
+    bench = click.Group("bench")
+    main.add_command(bench)
+    register(main, bench)
+    return main
+
+
+def test_full_grid_covers_every_corner():
+    cases = stress.grid()
+    assert len(cases) == 3 * 16 * 4 * 4 * 2
+    corners = {tuple(c["knobs"][k] for k in stress.KNOB_NAMES) for c in cases}
+    assert len(corners) == 16
+    assert {c["k"] for c in cases} == {0.01, 0.5, 3.0, 30.0}
+    assert {c["dt"] for c in cases} == {0.0005, 0.001, 0.004, 0.01}
+    assert {c["emission_factor"] for c in cases} == {1, 10}
+    assert {c["sim_time"] for c in cases} == {stress.SIM_TIME}
+    assert len(stress.grid(quick=True)) == 3 * 2 * 2 * 2
+
+
+def test_ten_times_emission_scales_the_emitter():
+    case = dict(stress.grid()[0], knobs={"volume": 1.0, "height": 0.0, "spread": 0.0, "turbulence": 0.0})
+    one = stress.case_scene(dict(case, emission_factor=1)).resolve()
+    ten = stress.case_scene(dict(case, emission_factor=10)).resolve()
+    assert ten["emission_rate"] == pytest.approx(10 * one["emission_rate"])
+    assert ten["emitter_radius"] == pytest.approx(math.sqrt(10) * one["emitter_radius"])
+    assert one["emitter_radius"] == pytest.approx(0.75)  # the mapper's value at volume 1 (eq. 2.47)
+
+
+def test_verdict_band():
+    assert stress._expected(True, 500.0) is True
+    assert stress._expected(False, 3.5) is False
+    assert stress._expected(False, 0.5) is True
+    assert stress._expected(False, 2.0) is None
+    assert stress._expected(False, None) is None
+
+
+def test_explicit_failure_is_a_clean_named_failure():
+    case = dict(thermal="explicit", knobs=dict.fromkeys(stress.KNOB_NAMES, 0.0), k=30.0, dt=0.01,
+                emission_factor=1, sim_time=0.02, preset="default", seed=0)
+    r = stress.run_case(case)
+    assert r["stable"] is False and r["passed"] is False and r["expected"] is False and r["as_expected"] is True
+    assert "dt*lambda_max" in r["reason"] and r["failure"]["kind"] == "unstable"
+    assert r["dt_lambda_max"] > 3
+
+
+@pytest.mark.slow
+def test_quick_stress_through_the_cli():
+    res = CliRunner().invoke(flame_cli(), ["stress", "--quick", "--json", "--workers", "2"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    cases = out["cases"]
+    assert len(cases) == 24
+    keys = {"thermal", "knobs", "k", "dt", "emission_factor", "stable", "reason", "dt_lambda_max", "size",
+            "deleted_walls", "meaningless"}
+    assert all(keys <= set(c) for c in cases)
+    for c in cases:
+        assert c["dt_lambda_max"] is not None and c["dt_lambda_max"] >= 0
+        if c["thermal"] in ("cg", "amg"):
+            assert c["stable"] is True, c
+            assert c["size"] is not None and c["density_error"] is not None
+        elif c["dt_lambda_max"] > stress.MUST_FAIL_ABOVE:
+            assert c["stable"] is False and "dt*lambda_max" in c["reason"], c
+        elif c["dt_lambda_max"] < stress.MUST_PASS_BELOW:
+            assert c["stable"] is True, c
+        else:
+            assert c["stable"] is None
+    explicit = [c for c in cases if c["thermal"] == "explicit"]
+    assert any(c["stable"] is False for c in explicit)  # k = 30 is beyond explicit's reach
+    assert any(c["stable"] is True for c in explicit)  # k = 0.01 is not
+    assert out["summary"]["ok"] and out["summary"]["unexpected"] == 0
+    table = stress.format_table(out)
+    assert "explicit" in table and "unexpected" in table and "every verdict as expected" in table
+
+
+def test_cli_bad_input_exits_2():
+    res = CliRunner().invoke(flame_cli(), ["stress", "--quick", "--thermal", "nope", "--json"])
+    assert res.exit_code == 2
+    assert json.loads(res.stdout)["error"]["kind"] == "bad_input"
+    res = CliRunner().invoke(flame_cli(), ["stress", "--workers", "0"])
+    assert res.exit_code == 2
