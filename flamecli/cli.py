@@ -119,6 +119,76 @@ def _num(x) -> str:
     return "-" if x is None else f"{x:.2f}"
 
 
+# --------------------------------------------------------------------------- render
+@main.command()
+@scene_options
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), metavar="DIR",
+              help="Folder for frame_00000.png ..., manifest.json and the optional preview and flipbook.")
+@click.option("--steps", type=int, default=60, show_default=True, help="Steps simulated after the pre-roll.")
+@click.option("--every", type=int, default=1, show_default=True, help="Render a frame every K steps.")
+@click.option("--preroll", type=float, default=None, metavar="SECONDS",
+              help="Simulated seconds before the first frame (default: 4 particle lifetimes, a settled flame).")
+@click.option("--size", default="512x512", show_default=True, metavar="WxH", help="Frame size in pixels.")
+@click.option("--renderer", default=None, metavar="NAME",
+              help="gl (OpenGL texture slices, OSMesa/EGL), raymarch (CPU) or auto (gl where a context "
+                   "can be created, else raymarch). Default: the preset's, else auto.")
+@click.option("--ramp", default=None, metavar="NAME|FILE",
+              help="Colour ramp: blackbody (default), thesis (bluer when hotter), or a PNG strip.")
+@click.option("--camera", default=None, metavar="KEY=VALUE,...",
+              help="distance=METRES|auto, elevation=DEGREES (above the horizon), azimuth=DEGREES (about "
+                   "the vertical axis), fov=DEGREES (vertical field of view); e.g. "
+                   "--camera elevation=15,azimuth=30,fov=35. Default: the flame upright and whole.")
+@click.option("--fps", type=float, default=30.0, show_default=True, help="Playback rate of preview and flipbook.")
+@click.option("--preview", default=None, metavar="gif|apng", help="Also write an animated preview.")
+@click.option("--flipbook", default=None, metavar="COLSxROWS",
+              help="Also write a sprite sheet (flipbook.png + flipbook.json) of the last COLS*ROWS frames.")
+@click.option("--overwrite", is_flag=True, help="Allow writing into a non-empty folder this command did not make.")
+@click.option("--json", "as_json", is_flag=True, help="Print the manifest as one JSON object on stdout.")
+@click.option("--quiet", is_flag=True, help="No progress bar and no renderer notice.")
+@handle_errors
+def render(out_dir, steps, every, preroll, size, renderer, ramp, camera, fps, preview, flipbook, overwrite,
+           as_json, quiet, **kwargs) -> None:
+    """Simulate a flame and render it to PNG frames (RGBA, sRGB, straight alpha, transparent).
+
+    The voxel grid and the camera are fitted once, after the pre-roll, and kept for the
+    whole sequence. Every file is written under a temporary name and renamed; manifest.json
+    (the resolved scene, loadable as a preset, plugins and versions, timings, each frame's
+    step and simulated time) is written last.
+    """
+    import math
+
+    from .measure import lifetime
+    from .render.cli import run_render
+    from .solver import Simulation
+
+    opts = pop_scene_options(kwargs)
+    scene = scene_from_options(opts)
+    resolved = scene.resolve()
+    dt = resolved["dt"]
+    if preroll is None:
+        tau = lifetime(resolved.params)
+        preroll = 4.0 * (tau if math.isfinite(tau) else 0.05)
+    if preroll < 0:
+        raise BadInput(f"--preroll {preroll}: must be zero or more seconds")
+    settings = {k: v for k, v in resolved.params.items()}
+    manifest = run_render(
+        lambda: Simulation(resolved, threads=opts.get("threads")),
+        steps=steps, every=every, preroll=int(math.ceil(preroll / dt - 1e-9)), out_dir=out_dir, size=size,
+        renderer=renderer or scene.plugins.get("renderer") or "auto", ramp=ramp or scene.ramp or "blackbody",
+        camera=camera, fps=fps, preview=preview, flipbook=flipbook, overwrite=overwrite, quiet=quiet,
+        settings=settings)
+    if as_json:
+        print_json(manifest)
+        return
+    ms = manifest["ms_per_frame"]
+    click.echo(f"{manifest['sequence']['frame_count']} frames in {out_dir} ({manifest['renderer']['name']}, "
+               f"{manifest['render']['size'][0]}x{manifest['render']['size'][1]})")
+    click.echo(f"ms per frame: simulate {ms['simulate']:.1f}, splat {ms['splat']:.1f}, render {ms['render']:.1f}, "
+               f"encode {ms['encode']:.1f}")
+    click.echo(f"playback: {manifest['fps']:g} fps shows {manifest['simulated_seconds_per_playback_second']:.4g} "
+               f"simulated seconds per second")
+
+
 # --------------------------------------------------------------------------- measure
 @main.command()
 @scene_options
@@ -225,6 +295,92 @@ def _print_sweep(r):
         for metric, c in a["cross_talk"].items():
             of_mean = "-" if c["of_mean"] is None else f"{100 * c['of_mean']:+.1f}% of its mean"
             click.echo(f"cross-talk into {metric}: {c['change']:+.5f} over the sweep ({of_mean})")
+
+
+# --------------------------------------------------------------------------- calibrate
+@main.command()
+@click.option("--preset", default="default", show_default=True, metavar="NAME|PATH",
+              help="Scene whose solver settings the calibration is fitted for.")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, metavar="FILE",
+              help="Where to write the calibration (default: print the tables only, write nothing).")
+@click.option("--points", type=int, default=6, show_default=True, help="Controlled runs per knob.")
+@click.option("--lifetimes", type=float, default=40.0, show_default=True,
+              help="Length of each controlled run, in particle lifetimes.")
+@click.option("--check-points", type=int, default=6, show_default=True,
+              help="Points per knob of the before/after linearity sweeps (0: skip them).")
+@click.option("--check-seeds", type=int, default=2, show_default=True, help="Seeds of the check sweeps.")
+@click.option("--workers", type=int, default=None, help="Processes (default: all cores).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@handle_errors
+def calibrate(preset, out, points, lifetimes, check_points, check_seeds, workers, as_json, quiet) -> None:
+    """Fit the calibrated mapper to this solver, and show linearity before and after.
+
+    For each knob, a sweep of flames held at the knobs' linear targets by the feedback
+    controller (the other knobs at 0.5) records the physical parameters they need; monotone
+    curves per knob with compensation for the knobs' interactions are fitted to those.
+    Then each knob is swept with the thesis mapper (before) and the new calibration (after):
+    straight-line R^2 of its own metric and cross-talk into the others, as a fraction of
+    their own ranges. Use the result with --calibration FILE (or ship it as
+    flamecli/data/calibration.json).
+    """
+    import json as _json
+    import os
+    import tempfile
+
+    from . import calibration as cal
+    from .presets import load_preset
+
+    if points < 3:
+        raise BadInput(f"--points {points}: need at least 3")
+    workers = workers or os.cpu_count() or 1
+    scene = load_preset(preset).with_changes(plugins={"mapper": "thesis"}, control=False)
+    resolved = scene.resolve()
+    total = 4 * points + (2 * 4 * check_points if check_points else 0)
+    progress = Progress(total, "calibrating", quiet)
+    try:
+        runs = cal.run_controlled(scene, points, workers, lifetimes, progress.update)
+        base_rate = resolved["emission_rate"] / resolved["emitter_radius"] ** 2
+        import flamecli
+
+        data = cal.fit(runs, cal.fingerprint(resolved.params),
+                       {"emission_per_area": base_rate, "points": points, "lifetimes": lifetimes,
+                        "flamecli_version": flamecli.__version__, "preset": scene.name})
+        result = {"calibration": {k: data[k] for k in ("curves", "compensation", "fingerprint")},
+                  "saturated_runs": [r for r in runs if r["saturated"]]}
+        if check_points:
+            before = cal.check_sweeps(scene, check_points, check_seeds, workers, progress=progress.update)
+            with tempfile.TemporaryDirectory() as tmp:
+                path = os.path.join(tmp, "calibration.json")
+                with open(path, "w") as fh:
+                    _json.dump(data, fh)
+                after_scene = scene.with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": path})
+                after = cal.check_sweeps(after_scene, check_points, check_seeds, workers, progress=progress.update)
+            result["before"] = cal.summary_rows(before)
+            result["after"] = cal.summary_rows(after)
+            data["check"] = {"before": result["before"], "after": result["after"],
+                             "points": check_points, "seeds": check_seeds}
+    finally:
+        progress.close()
+    if out:
+        with atomic_path(out) as tmp:
+            tmp.write_text(_json.dumps(data, indent=1))
+        result["written"] = out
+    if as_json:
+        print_json(result)
+        return
+    for label in ("before", "after"):
+        if label not in result:
+            continue
+        click.echo(f"{label} ({'thesis mapper' if label == 'before' else 'calibrated mapper'}):")
+        click.echo(f"  {'knob':<11} {'metric':<18} {'R^2':>7} {'max dev':>8}  cross-talk (fraction of own range)")
+        for row in result[label]:
+            ct = ", ".join(f"{m} {v:+.3f}" if v is not None else f"{m} -" for m, v in row["cross_talk"].items())
+            click.echo(f"  {row['knob']:<11} {row['metric']:<18} {row['r2']:7.4f} {100 * row['max_deviation']:7.1f}%  {ct}")
+    if result["saturated_runs"]:
+        click.echo(f"saturated controlled runs: {len(result['saturated_runs'])}", err=True)
+    if out:
+        click.echo(f"written: {out}")
 
 
 # --------------------------------------------------------------------------- params / plugins / presets
@@ -347,6 +503,28 @@ def bench_speed(cases, particles, iterations, steps, repeats, threads, as_json) 
         total = sum(r["stage_seconds_per_step"].values()) or 1.0
         for stage, secs in r["stage_seconds_per_step"].items():
             click.echo(f"    {stage:<20} {1000 * secs:8.3f} ms/step  {100 * secs / total:5.1f}%")
+
+
+@bench.command("render")
+@click.option("--size", "sizes", multiple=True, default=("256x256", "512x512"), show_default=True,
+              help="Frame sizes (repeatable).")
+@click.option("--renderer", "renderers", multiple=True, default=("raymarch", "gl"), show_default=True,
+              help="Renderers (repeatable).")
+@click.option("--particles", type=int, default=1250, show_default=True, help="Particles of the flame-like cloud.")
+@click.option("--repeats", type=int, default=10, show_default=True, help="Frames timed per case.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
+@handle_errors
+def bench_render_cmd(sizes, renderers, particles, repeats, as_json) -> None:
+    """Milliseconds per frame for each renderer and size, PNG encoding reported separately."""
+    from .render.bench import bench_render, format_bench
+    from .render.cli import parse_size
+
+    result = bench_render(tuple(parse_size(s) for s in sizes), tuple(renderers), particles=particles,
+                          repeats=repeats)
+    if as_json:
+        print_json(result)
+    else:
+        click.echo(format_bench(result))
 
 
 def run() -> None:  # pragma: no cover - console entry

@@ -35,6 +35,8 @@ class Param:
             return "one of " + ", ".join(repr(c) for c in self.choices)
         if self.kind is bool:
             return "true or false"
+        if self.kind is str:
+            return "text"
         lo = "-inf" if self.low is None else _fmt(self.low)
         hi = "inf" if self.high is None else _fmt(self.high)
         return f"[{lo}, {hi}]"
@@ -42,6 +44,10 @@ class Param:
     def coerce(self, value: Any) -> Any:
         """Convert ``value`` (possibly a string from the command line) and check its range."""
         where = f"parameter '{self.name}'"
+        if self.kind is str and self.choices is None:
+            if not isinstance(value, str):
+                raise BadInput(f"{where} = {value!r} is not text")
+            return value
         if self.choices is not None:
             text = str(value)
             if text not in self.choices:

@@ -12,6 +12,9 @@ Format::
     thermal = "cg"
     [params]                       # optional: any declared key, "PLUGIN.KEY" quoted
     "cg.rtol" = 1e-8
+
+Optional top-level keys: ``control = true`` (feedback control) and ``ramp`` (a colour
+ramp name, a PNG strip path relative to the preset, or ``[[t, r, g, b], ...]`` stops).
 """
 from __future__ import annotations
 
@@ -23,7 +26,7 @@ from typing import Any, Mapping
 from .params import BadInput
 from .scene import KNOB_SPACE, KNOBS, PLUGIN_DEFAULTS, Scene
 
-_TOP_KEYS = {"name", "description", "seed", "control", "knobs", "plugins", "params"}
+_TOP_KEYS = {"name", "description", "seed", "control", "ramp", "knobs", "plugins", "params"}
 
 
 def normalise(name: str) -> str:
@@ -103,6 +106,14 @@ def preset_from_dict(data: Mapping[str, Any], where: str = "<preset>") -> Scene:
     control = data.get("control", False)
     if not isinstance(control, bool):
         raise BadInput(f"preset {where}: 'control' must be true or false, got {control!r}")
+    ramp = data.get("ramp")
+    if ramp is not None:
+        from .render.colour import parse_ramp
+
+        try:
+            parse_ramp(ramp, base_dir=Path(where).parent if Path(where).exists() else None)
+        except BadInput as exc:
+            raise BadInput(f"preset {where}: ramp: {exc}") from None
     name = data.get("name") or Path(where).stem
     return Scene(
         name=str(name),
@@ -112,6 +123,7 @@ def preset_from_dict(data: Mapping[str, Any], where: str = "<preset>") -> Scene:
         plugins={**PLUGIN_DEFAULTS, **plugins},
         seed=seed,
         control=control,
+        ramp=ramp,
     )
 
 
@@ -125,9 +137,11 @@ def to_toml(scene_dict: Mapping[str, Any]) -> str:
             return repr(v)
         if isinstance(v, str):
             return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
         raise TypeError(f"cannot write {type(v).__name__} to a preset")
 
-    lines = [f"{k} = {value(scene_dict[k])}" for k in ("name", "description", "seed", "control")
+    lines = [f"{k} = {value(scene_dict[k])}" for k in ("name", "description", "seed", "control", "ramp")
              if k in scene_dict]
     for table in ("knobs", "plugins", "params"):
         entries = scene_dict.get(table) or {}

@@ -116,13 +116,15 @@ class Scene:
     plugins: Mapping[str, str] = field(default_factory=lambda: dict(PLUGIN_DEFAULTS))
     seed: int = 0
     control: bool = False  # closed-loop control of the shape towards the knobs' targets
+    ramp: Any = None  # colour ramp for rendering: a name, a PNG path or [t, r, g, b] stops
 
     def with_changes(self, *, knobs=None, overrides=None, plugins=None, seed=None, name=None,
-                     control=None) -> "Scene":
+                     control=None, ramp=None) -> "Scene":
         return replace(
             self,
             name=self.name if name is None else name,
             control=self.control if control is None else bool(control),
+            ramp=self.ramp if ramp is None else ramp,
             knobs={**self.knobs, **KNOB_SPACE.validate(knobs or {})},
             overrides={**self.overrides, **(overrides or {})},
             plugins={**self.plugins, **{k: v for k, v in (plugins or {}).items() if v}},
@@ -139,6 +141,7 @@ class Scene:
             "description": self.description,
             "seed": self.seed,
             "control": self.control,
+            **({"ramp": self.ramp} if self.ramp is not None else {}),
             "knobs": dict(self.knobs),
             "plugins": dict(self.plugins),
             "params": dict(self.overrides),
@@ -165,7 +168,9 @@ class Resolved:
 
 
 def full_space(reg: Registry) -> ParamSpace:
-    return core_space().merge(reg.param_space())
+    from .render.settings import render_space
+
+    return core_space().merge(reg.param_space()).merge(render_space())
 
 
 def resolve(scene: Scene, reg: Registry | None = None) -> Resolved:

@@ -165,10 +165,12 @@ def run_case(case: Mapping[str, Any], threads: int | None = 1) -> dict[str, Any]
     }
     try:
         sim = Simulation(case_scene(case), threads=threads, warmup=False)
-    except BadInput as exc:
+    except Exception as exc:  # bad input (e.g. an emitter wider than the domain) or a bug
+        kind = "bad_input" if isinstance(exc, BadInput) else "error"
+        message = str(exc) if kind == "bad_input" else f"{type(exc).__name__}: {exc}"
         return {**out, "stable": False, "passed": False, "expected": None, "as_expected": False,
-                "reason": f"bad input: {exc}", "failure": {"kind": "bad_input", "message": str(exc),
-                                                           "stage": None, "step": None}}
+                "reason": f"{kind}: {message}", "failure": {"kind": kind, "message": message,
+                                                             "stage": None, "step": None}}
     p = sim.params
     probe = _Probe(sim.thermal, p["burnout_temperature"], p["emit_temperature"],
                    getattr(sim.thermal, "power_iterations", 30))

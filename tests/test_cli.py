@@ -108,3 +108,28 @@ def test_real_subprocess_json():
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["steps"] == 10
+
+
+def test_render_command_writes_frames_and_manifest(tmp_path):
+    from flamecli.presets import preset_from_dict
+
+    out = tmp_path / "frames"
+    res = invoke("render", "--preset", "default", "--steps", "4", "--every", "2", "--preroll", "0.03",
+                 "--size", "48x64", "--renderer", "raymarch", "--out", str(out), "--json", "--quiet")
+    assert res.exit_code == 0, res.output
+    manifest = json.loads(res.stdout)
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(["frame_00000.png", "frame_00001.png", "manifest.json", ".flamecli-render"])
+    assert [f["step"] for f in manifest["frames"]] == [32, 34]
+    from PIL import Image
+
+    im = Image.open(out / "frame_00000.png")
+    assert im.mode == "RGBA" and im.size == (48, 64)
+    assert preset_from_dict(manifest["scene"]).resolve().params["emitter_radius"] > 0
+
+
+def test_render_refuses_non_empty_folder(tmp_path):
+    (tmp_path / "precious.txt").write_text("keep me")
+    res = invoke("render", "--steps", "2", "--renderer", "raymarch", "--size", "32x32", "--out", str(tmp_path))
+    assert res.exit_code == 2 and "--overwrite" in res.stderr
+    assert [p.name for p in tmp_path.iterdir()] == ["precious.txt"]

@@ -1,0 +1,233 @@
+"""Calibration of the visual parameters to this solver (issue 3).
+
+``flame calibrate`` runs, for each knob, a sweep of *controlled* flames (the feedback
+controller of :mod:`flamecli.control` holds every metric at the knobs' linear targets of
+:mod:`flamecli.targets`) with the other knobs at 0.5, and records the physical parameters
+each settles at.  From those it fits, per physical parameter ``p_j`` owned by knob ``o(j)``:
+
+- a monotone curve ``f_j(knob_o(j))`` (isotonic, then PCHIP interpolation), and
+- a compensation factor ``c_kj(knob_k) = P_j(k, knob_k) / P_j(k, 0.5)`` for every other knob
+  ``k`` (a quadratic fit; the generalisation of eq. 2.52, which compensates spread's effect
+  on height),
+
+and the calibrated mapper evaluates ``p_j = f_j(knob_o(j)) * prod_k c_kj(knob_k)``.  The
+emitter radius is open-loop (``2R = width* - spread*``) and the emission rate follows
+``n ~ R^2`` (eq. 2.48).  The file records the solver settings it was fitted for; a scene
+whose settings differ is reported (stderr and the run's report), never silently used.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .scene import CORE_PARAMS
+
+OWNER = {"cooling_rate": "height", "buoyancy": "spread", "vorticity": "turbulence"}
+INCREASING = {"cooling_rate": False, "buoyancy": False, "vorticity": True}
+FORMAT_VERSION = 1
+
+#: settings a calibration depends on: every core parameter the mapper does not set, except
+#: time-step-like numerics that the rates already make irrelevant and drawing-only ones
+_NOT_FINGERPRINTED = {"dt", "particle_radius", "temperature_tolerance", "emitter_radius", "emission_rate",
+                      "buoyancy", "cooling_rate", "vorticity"}
+FINGERPRINT_KEYS = tuple(p.name for p in CORE_PARAMS if p.name not in _NOT_FINGERPRINTED)
+
+
+def fingerprint(params: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: params[k] for k in FINGERPRINT_KEYS}
+
+
+def mismatches(recorded: Mapping[str, Any], params: Mapping[str, Any]) -> list[str]:
+    out = []
+    for k, v in recorded.items():
+        if k in params and params[k] != v:
+            out.append(f"{k}: calibrated for {v!r}, scene has {params[k]!r}")
+    return out
+
+
+def default_path() -> Path:
+    import importlib.resources as resources
+
+    return Path(str(resources.files("flamecli") / "data" / "calibration.json"))
+
+
+def load(path: str | Path | None = None) -> dict[str, Any]:
+    from .params import BadInput
+
+    path = Path(path) if path else default_path()
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise BadInput(f"calibration file {path} does not exist (make one with `flame calibrate --out FILE`)") from None
+    except json.JSONDecodeError as exc:
+        raise BadInput(f"calibration file {path} is not valid JSON: {exc}") from None
+    if data.get("format") != FORMAT_VERSION:
+        raise BadInput(f"calibration file {path}: format {data.get('format')!r}, expected {FORMAT_VERSION}")
+    return data
+
+
+# --------------------------------------------------------------------------- fitting
+def isotonic(y: np.ndarray, increasing: bool) -> np.ndarray:
+    """Pool-adjacent-violators: the closest monotone sequence (least squares)."""
+    y = np.asarray(y, float)
+    sign = 1.0 if increasing else -1.0
+    vals = list(sign * y)
+    blocks = [[v, 1] for v in vals]
+    i = 0
+    while i < len(blocks) - 1:
+        if blocks[i][0] > blocks[i + 1][0]:
+            v = (blocks[i][0] * blocks[i][1] + blocks[i + 1][0] * blocks[i + 1][1]) / (blocks[i][1] + blocks[i + 1][1])
+            blocks[i] = [v, blocks[i][1] + blocks[i + 1][1]]
+            del blocks[i + 1]
+            i = max(i - 1, 0)
+        else:
+            i += 1
+    out = []
+    for v, n in blocks:
+        out += [v] * n
+    return sign * np.array(out)
+
+
+def fit(runs: list[dict[str, Any]], fingerprint_params: Mapping[str, Any], meta: Mapping[str, Any]) -> dict[str, Any]:
+    """Calibration data from controlled runs: each ``{"knob", "value", "params": {...}}``."""
+    from .scene import KNOBS
+
+    curves: dict[str, Any] = {}
+    compensation: dict[str, dict[str, Any]] = {}
+    for param, owner in OWNER.items():
+        own = sorted((r["value"], r["params"][param]) for r in runs if r["knob"] == owner)
+        x = np.array([v for v, _ in own])
+        y = isotonic(np.array([p for _, p in own]), INCREASING[param])
+        if param != "vorticity":
+            y = np.maximum(y, 1e-9)
+        curves[param] = {"knob": owner, "x": x.tolist(), "y": y.tolist()}
+        compensation[param] = {}
+        for k in KNOBS:
+            if k == owner:
+                continue
+            pts = sorted((r["value"], r["params"][param]) for r in runs if r["knob"] == k)
+            if not pts:
+                continue
+            xs = np.array([v for v, _ in pts])
+            ys = np.array([p for _, p in pts])
+            centre = float(np.interp(0.5, xs, ys))
+            if centre <= 0:
+                continue
+            ratio = ys / centre
+            coef = np.polyfit(xs - 0.5, ratio, min(2, len(xs) - 1))
+            # the quadratic is pinned to 1 at the centre, where the own curve was measured
+            coef[-1] = 1.0
+            compensation[param][k] = coef.tolist()
+    return {"format": FORMAT_VERSION, "fingerprint": dict(fingerprint_params), "curves": curves,
+            "compensation": compensation, "runs": runs, **meta}
+
+
+def evaluate(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> dict[str, float]:
+    """Physical parameters for ``knobs`` (the calibrated mapper's core)."""
+    from scipy.interpolate import PchipInterpolator
+
+    out = {}
+    for param, curve in cal["curves"].items():
+        x, y = np.array(curve["x"]), np.array(curve["y"])
+        value = float(PchipInterpolator(x, y)(np.clip(knobs[curve["knob"]], x[0], x[-1])))
+        for k, coef in cal["compensation"].get(param, {}).items():
+            value *= max(0.05, float(np.polyval(coef, knobs[k] - 0.5)))
+        out[param] = max(value, 0.0)
+    return out
+
+
+# --------------------------------------------------------------------------- running
+SETTLE_LIFETIMES = 40.0  # controlled runs last this many particle lifetimes ...
+AVERAGE_FRACTION = 0.4  # ... and the parameters are averaged over the last 40% of them
+
+
+def controlled_run(args) -> dict[str, Any]:
+    """One controlled flame: the knob ``knob`` at ``value``, the others at 0.5."""
+    from .measure import lifetime
+    from .solver import Simulation
+
+    scene, knob, value, lifetimes = args
+    knobs = {k: 0.5 for k in scene.knobs}
+    knobs[knob] = value
+    sim = Simulation(scene.with_changes(knobs=knobs, control=True), threads=1)
+    elapsed = 0.0
+    sums = {p: 0.0 for p in OWNER}
+    weight = 0.0
+    start_avg = (1.0 - AVERAGE_FRACTION) * lifetimes
+    while elapsed < lifetimes:
+        sim.step()
+        dl = sim.params["dt"] / lifetime(sim.params)
+        elapsed += dl
+        if elapsed >= start_avg:
+            for p in OWNER:
+                sums[p] += sim.params[p] * dl
+            weight += dl
+    report = sim.controller.report()
+    return {"knob": knob, "value": value, "params": {p: s / weight for p, s in sums.items()},
+            "saturated": report["saturated"], "measured": {m: l["measured"] for m, l in report["loops"].items()},
+            "steps": sim.step_index}
+
+
+def run_controlled(scene, points: int, workers: int, lifetimes: float = SETTLE_LIFETIMES, progress=None):
+    from .scene import KNOBS
+
+    jobs = [(scene, k, float(v), lifetimes) for k in KNOBS if k != "volume" for v in np.linspace(0, 1, points)]
+    # volume is open-loop in R; its sweep still measures how the other parameters must move
+    jobs += [(scene, "volume", float(v), lifetimes) for v in np.linspace(0, 1, points)]
+    return _parallel(controlled_run, jobs, workers, progress)
+
+
+def _parallel(fn, jobs, workers, progress=None):
+    if workers <= 1:
+        out = []
+        for j in jobs:
+            out.append(fn(j))
+            if progress:
+                progress()
+        return out
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        out = []
+        for r in pool.map(fn, jobs):
+            out.append(r)
+            if progress:
+                progress()
+        return out
+
+
+def check_sweeps(scene, points: int, seeds: int, workers: int, window="auto", progress=None) -> dict[str, Any]:
+    """Linearity and cross-talk of every knob for ``scene``'s mapper: a sweep per knob, the
+    others at their preset values; cross-talk relative to each metric's own range."""
+    from . import measure as m
+    from .scene import KNOBS
+
+    values = [float(v) for v in np.linspace(0, 1, points)]
+    jobs = [(scene.with_changes(knobs={k: v}), window, seeds, 1) for k in KNOBS for v in values]
+    results = _parallel(m._measure_point, jobs, workers, progress)
+    sweeps = {}
+    for i, k in enumerate(KNOBS):
+        rows = [{"value": v, **r["size"], "turbulence_metric": r["turbulence_metric"]}
+                for v, r in zip(values, results[i * points:(i + 1) * points])]
+        sweeps[k] = rows
+    own_ranges = {}
+    for k, rows in sweeps.items():
+        metric = m.OWN_METRIC[k]
+        own_ranges[metric] = m.line_fit([r["value"] for r in rows], [r[metric] for r in rows])["range"]
+    return {k: {"rows": rows, "analysis": m.analyse(k, rows, own_ranges)} for k, rows in sweeps.items()}
+
+
+def summary_rows(checks: Mapping[str, Any]) -> list[dict[str, Any]]:
+    out = []
+    for k, c in checks.items():
+        a = c["analysis"]
+        row = {"knob": k, "metric": a["own_metric"], "r2": a["linearity"]["r2"],
+               "max_deviation": a["linearity"]["max_deviation"]}
+        row["cross_talk"] = {m: v.get("of_own_range") for m, v in a["cross_talk"].items()}
+        out.append(row)
+    return out

@@ -1,0 +1,58 @@
+"""The calibrated mapper: the knobs mapped to this solver's physical parameters by a
+calibration measured with ``flame calibrate`` (see :mod:`flamecli.calibration`).
+
+The emitter radius is open-loop (``2R = width* - spread*`` of the knobs' linear targets,
+which may go below the thesis's R_min) and the emission rate follows n ~ R^2 (eq. 2.48);
+cooling, buoyancy and vorticity come from the fitted curves with the knobs' interaction
+compensation.  A calibration fitted for other solver settings is reported, not silently
+used: a warning on stderr, and an error with ``calibrated.strict = true``.
+"""
+from __future__ import annotations
+
+import sys
+from typing import Any, Mapping
+
+from flamecli import calibration, targets
+from flamecli.params import BadInput, Param
+
+_CACHE: dict[str, dict] = {}
+
+
+class CalibratedMapper:
+    name = "calibrated"
+    params = (
+        Param("file", "", "calibration file from `flame calibrate --out FILE` (empty: the one shipped "
+              "with flamecli); also --calibration FILE", kind=str),
+        Param("strict", False, "refuse a calibration fitted for other solver settings instead of warning",
+              kind=bool),
+    )
+
+    def __init__(self, file: str = "", strict: bool = False):
+        self.file = file
+        self.strict = strict
+
+    def calibration(self) -> dict[str, Any]:
+        key = self.file or str(calibration.default_path())
+        if key not in _CACHE:
+            _CACHE[key] = calibration.load(self.file or None)
+        return _CACHE[key]
+
+    def physical(self, knobs: Mapping[str, float], fixed: Mapping[str, Any]) -> dict[str, Any]:
+        cal = self.calibration()
+        stale = calibration.mismatches(cal["fingerprint"], fixed)
+        if stale:
+            message = (f"calibration {self.file or 'shipped with flamecli'} was fitted for other solver settings ("
+                       + "; ".join(stale) + "); run `flame calibrate --out FILE` for this scene and pass "
+                       "--calibration FILE, or use --mapper thesis")
+            if self.strict:
+                raise BadInput(message)
+            print(f"flamecli: warning: {message}", file=sys.stderr)
+        radius = targets.emitter_radius(knobs, fixed["domain_size"])
+        out = calibration.evaluate(cal, knobs)
+        out["emitter_radius"] = radius
+        out["emission_rate"] = cal["emission_per_area"] * radius ** 2  # eq. 2.48: n ~ R^2
+        return out
+
+    @staticmethod
+    def stale(fixed: Mapping[str, Any], file: str = "") -> list[str]:
+        return calibration.mismatches(calibration.load(file or None)["fingerprint"], fixed)
