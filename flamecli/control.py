@@ -65,11 +65,12 @@ class Controller:
 
     def __init__(self, knobs: Mapping[str, float], *, gain: float = 0.35, interval_lifetimes: float = 0.25,
                  decay_lifetimes: float = 15.0,
-                 loops: tuple[str, ...] = ("spread", "ly", "turbulence_metric")):
+                 loops: tuple[str, ...] = ("spread", "ly", "turbulence_metric"),
+                 target_values: Mapping[str, float] | None = None):
         self.knobs = dict(knobs)
         self.gain = gain
         self.interval_lifetimes = interval_lifetimes
-        self.targets = tg.targets(knobs)
+        self.targets = {**tg.targets(knobs), **(target_values or {})}
         param_of = {"ly": "cooling_rate", "spread": "buoyancy", "turbulence_metric": "vorticity"}
         self.loops = {m: LoopState(m, param_of[m], self.targets[m]) for m in loops}
         self._next = None

@@ -35,6 +35,7 @@ from .neighbours_brute import check_query, empty_list, reject_settings
 _MAX_DIM = 1 << 20  # cells per axis; 2^60 cells in all still fit int64 cell ids
 _MARGIN = 1e-8  # relative growth of a cell over radius, far above the index rounding
 _CELLS_PER_BLOCK = 16  # a unit of parallel work and of scratch reservation
+_RANK_SORT_MAX = 256  # longest row sorted by ranks (measured crossover with quicksort ~300)
 _BLOCKS_PER_CHUNK = 4  # blocks a thread takes at a time (dynamic scheduling: balance)
 _JIT = dict(cache=True)  # no fastmath: the distance test must round as the contract says
 
@@ -274,14 +275,19 @@ def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, 
                     base = pos
                     dest = scratch
                     pos += count
-                # Rank sort into ascending j (values are distinct and >= 0): for rows of
-                # ~30 these branch-free comparisons beat an insertion sort's branches.
-                for a in range(count):
-                    v = np.int64(row[a])
-                    rank = 0
-                    for q in range(count):
-                        rank -= (np.int64(row[q]) - v) >> 63  # 1 where row[q] < v
-                    dest[base + rank] = v
+                # Ascending j.  Rank sort for short rows (values are distinct and >= 0):
+                # at ~30 its branch-free comparisons beat an insertion sort's branches;
+                # it is quadratic, so long rows (compressed fluid) take a quicksort.
+                if count <= _RANK_SORT_MAX:
+                    for a in range(count):
+                        v = np.int64(row[a])
+                        rank = 0
+                        for q in range(count):
+                            rank -= (np.int64(row[q]) - v) >> 63  # 1 where row[q] < v
+                        dest[base + rank] = v
+                else:
+                    row[:count].sort()
+                    dest[base : base + count] = row[:count]
 
 
 @nb.njit(parallel=True, **_JIT)

@@ -99,7 +99,9 @@ def huge_sparse_box(rng):
 
 
 def one_cell(rng):
-    return rng.uniform(0.3, 0.4, size=(120, 3)), 1.0
+    # Everyone in one cell and everyone's neighbour: rows of 299, longer than the grid's
+    # rank sort takes (it switches to a quicksort).
+    return rng.uniform(0.3, 0.4, size=(300, 3)), 1.0
 
 
 def duplicates(rng):

@@ -1,0 +1,65 @@
+"""Feedback control: settles on a reachable target, saturates cleanly on an unreachable one."""
+import numpy as np
+import pytest
+
+from flamecli import targets as tg
+from flamecli.control import BOUNDS, Controller
+from flamecli.measure import lifetime
+from flamecli.presets import load_preset
+from flamecli.solver import Simulation
+
+
+def controlled(target_ly, lifetimes):
+    sim = Simulation(load_preset("thesis"))
+    ctl = Controller(sim.scene.knobs, loops=("ly",), target_values={"ly": target_ly})
+    elapsed = 0.0
+    while elapsed < lifetimes:
+        sim.step()
+        ctl(sim)
+        elapsed += sim.params["dt"] / lifetime(sim.params)
+    return sim, ctl
+
+
+@pytest.mark.slow
+def test_settles_on_reachable_target_without_oscillating():
+    target = 0.30  # the uncontrolled thesis flame is about 0.22 tall
+    sim, ctl = controlled(target, 30)
+    loop = ctl.loops["ly"]
+    assert not loop.saturated
+    history = np.array([h[1] for h in loop.history])
+    params = np.array([h[2] for h in loop.history])
+    late = history[-len(history) // 4:]
+    lo, hi = tg.RANGES["ly"]
+    assert abs(late.mean() - target) < 0.05 * (hi - lo), late.mean()
+    # converged: the cooling rate moves by less than 3% over the last quarter of the run
+    tail = params[-len(params) // 4:]
+    assert (tail.max() - tail.min()) / tail.mean() < 0.03
+    assert sim.params["cooling_rate"] < 8448  # taller needs slower cooling
+
+
+def test_saturates_cleanly_on_unreachable_target():
+    sim, ctl = controlled(0.002, 40)  # shorter than one particle spacing: impossible
+    loop = ctl.loops["ly"]
+    _, lo = BOUNDS["cooling_rate"]  # the fastest cooling allowed
+    assert loop.saturated and sim.params["cooling_rate"] == lo
+    assert ctl.report()["saturated"] == ["ly"]
+    tail = [h[2] for h in loop.history[-10:]]
+    assert all(v == lo for v in tail)  # pinned at the bound: no oscillation, no divergence
+    assert sim.report()["finite"]
+
+
+def test_open_loop_radius_follows_targets():
+    params = dict(Simulation(load_preset("thesis"), warmup=False).params)
+    rate_per_area = params["emission_rate"] / params["emitter_radius"] ** 2
+    ctl = Controller({"volume": 0.0, "height": 0.5, "spread": 0.0, "turbulence": 0.0})
+    ctl.apply_open_loop(params)
+    lo_w, _ = tg.RANGES["width"]
+    lo_s, _ = tg.RANGES["spread"]
+    assert params["emitter_radius"] == pytest.approx(0.5 * (lo_w - lo_s) * 10.0)
+    assert params["emission_rate"] / params["emitter_radius"] ** 2 == pytest.approx(rate_per_area)  # n ~ R^2
+
+
+def test_control_scene_option_runs_the_controller():
+    sim = Simulation(load_preset("default").with_changes(control=True)).run(80)
+    assert "control" in sim.stages_run and "vorticity" in sim.stages_run
+    assert set(sim.report()["control"]["loops"]) == {"ly", "spread", "turbulence_metric"}
