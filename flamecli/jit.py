@@ -22,10 +22,11 @@ PARALLEL_MIN = 8000
 
 class Kernel:
     """One kernel compiled twice, serial and parallel, from the same source; a call runs
-    the parallel one for ``len(first argument) >= PARALLEL_MIN``.  Every iteration of
+    the parallel one for ``len(args[size_arg]) >= PARALLEL_MIN`` (the first argument by default).  Every iteration of
     every ``prange`` writes only its own row, so both give bit-identical results."""
 
-    def __init__(self, fn):
+    def __init__(self, fn, size_arg: int = 0):
+        self.size_arg = size_arg
         # numba's cache is keyed by the function's qualified name, not by its flags: the
         # two compilations need two names or they overwrite each other's cache entries
         self.serial = nb.njit(**_SER)(_renamed(fn, "_serial"))
@@ -34,7 +35,7 @@ class Kernel:
         self.__name__ = fn.__name__
 
     def __call__(self, *args):
-        if args[0].shape[0] >= PARALLEL_MIN:
+        if args[self.size_arg].shape[0] >= PARALLEL_MIN:
             return self.parallel(*args)
         return self.serial(*args)
 
@@ -46,5 +47,8 @@ def _renamed(fn, suffix):
     return copy
 
 
-def kernel(fn):
-    return Kernel(fn)
+def kernel(fn=None, *, size_arg: int = 0):
+    """Decorator: ``@kernel`` or ``@kernel(size_arg=1)``."""
+    if fn is None:
+        return lambda f: Kernel(f, size_arg)
+    return Kernel(fn, size_arg)

@@ -13,13 +13,38 @@ _JIT = dict(cache=True, fastmath=False, inline="always")
 
 
 @nb.njit(**_JIT)
-def poly6(r2: float, h: float) -> float:
-    """eq. 2.14: W(r, h) = 315 / (64 pi h^9) (h^2 - |r|^2)^3, for |r| < h; takes |r|^2."""
-    h2 = h * h
+def poly6_coef(h: float) -> float:
+    return 315.0 / (64.0 * math.pi * h ** 9)
+
+
+@nb.njit(**_JIT)
+def poly6_c(r2: float, h2: float, coef: float) -> float:
+    """Poly6 with its constants precomputed (``h2 = h^2``, ``coef = poly6_coef(h)``): the form
+    the solver's loops use, so the constant is not recomputed for every pair."""
     if r2 >= h2:
         return 0.0
     d = h2 - r2
-    return 315.0 / (64.0 * math.pi * h ** 9) * d * d * d
+    return coef * d * d * d
+
+
+@nb.njit(**_JIT)
+def poly6(r2: float, h: float) -> float:
+    """eq. 2.14: W(r, h) = 315 / (64 pi h^9) (h^2 - |r|^2)^3, for |r| < h; takes |r|^2."""
+    return poly6_c(r2, h * h, poly6_coef(h))
+
+
+@nb.njit(**_JIT)
+def spiky_coef(h: float) -> float:
+    return -45.0 / (math.pi * h ** 6)
+
+
+@nb.njit(**_JIT)
+def spiky_grad_scale_c(r: float, h: float, coef: float) -> float:
+    """Spiky gradient scale with its constant precomputed (``coef = spiky_coef(h)``)."""
+    if r >= h or r <= 0.0:
+        return 0.0
+    d = h - r
+    return coef * d * d / r
 
 
 @nb.njit(**_JIT)
@@ -29,10 +54,7 @@ def spiky_grad_scale(r: float, h: float) -> float:
     Multiply by the vector r = x_i - x_j.  Zero at r = 0 (the gradient is undefined there and
     its contribution to any sum over neighbours vanishes by symmetry).
     """
-    if r >= h or r <= 0.0:
-        return 0.0
-    d = h - r
-    return -45.0 / (math.pi * h ** 6) * d * d / r
+    return spiky_grad_scale_c(r, h, spiky_coef(h))
 
 
 @nb.njit(**_JIT)

@@ -19,7 +19,7 @@ import numba as nb
 import numpy as np
 
 from .jit import kernel
-from .kernels import poly6, spiky_grad_scale
+from .kernels import poly6, poly6_c, poly6_coef, spiky_coef, spiky_grad_scale_c
 
 _PAR = dict(cache=True, parallel=True, fastmath=False)
 _SER = dict(cache=True, fastmath=False)
@@ -81,7 +81,9 @@ def predict(x, v, dt, x_prev, pts):
 def density(pts, n, offsets, indices, mass, psi, h, rho_out):
     """eq. 2.2: rho_i = sum_j m_j W(x_i - x_j, h), self included; boundary particles count
     with mass psi_b = rho0 V_b."""
-    w0 = poly6(0.0, h)
+    h2 = h * h
+    wc = poly6_coef(h)
+    w0 = poly6_c(0.0, h2, wc)
     for i in nb.prange(n):
         s = mass * w0
         for e in range(offsets[i], offsets[i + 1]):
@@ -89,7 +91,7 @@ def density(pts, n, offsets, indices, mass, psi, h, rho_out):
             dx = pts[i, 0] - pts[j, 0]
             dy = pts[i, 1] - pts[j, 1]
             dz = pts[i, 2] - pts[j, 2]
-            w = poly6(dx * dx + dy * dy + dz * dz, h)
+            w = poly6_c(dx * dx + dy * dy + dz * dz, h2, wc)
             s += (mass if j < n else psi[j - n]) * w
         rho_out[i] = s
 
@@ -100,7 +102,11 @@ def constraint_lambda(pts, n, offsets, indices, mass, psi, h, rho0, eps, rho_out
     grad_{p_k} C_i = (m_k / rho0) grad W (k = i: the sum over j; k = j: minus one term),
     lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps).  Fixed boundary particles enter the
     density and the gradient at i, but not the sum over movable k."""
-    w0 = poly6(0.0, h)
+    h2 = h * h
+    wc = poly6_coef(h)
+    sc = spiky_coef(h)
+    inv_rho0 = 1.0 / rho0
+    w0 = poly6_c(0.0, h2, wc)
     for i in nb.prange(n):
         s = mass * w0
         gx = 0.0
@@ -114,8 +120,8 @@ def constraint_lambda(pts, n, offsets, indices, mass, psi, h, rho0, eps, rho_out
             dz = pts[i, 2] - pts[j, 2]
             r2 = dx * dx + dy * dy + dz * dz
             mj = mass if j < n else psi[j - n]
-            s += mj * poly6(r2, h)
-            g = spiky_grad_scale(math.sqrt(r2), h) * mj / rho0
+            s += mj * poly6_c(r2, h2, wc)
+            g = spiky_grad_scale_c(math.sqrt(r2), h, sc) * mj * inv_rho0
             gx += g * dx
             gy += g * dy
             gz += g * dz
@@ -134,6 +140,10 @@ def constraint_delta(pts, n, offsets, indices, mass, psi, h, rho0, lam, relaxati
     omega the named relaxation factor (0.001 = thesis-literal unit-mass form; 1 =
     mass-consistent).  Boundary particles have no lambda of their own: their term uses
     lambda_i.  s_corr = -k (W(r) / W(dq))^4 (Macklin's tensile term, off at k = 0)."""
+    h2 = h * h
+    wc = poly6_coef(h)
+    sc = spiky_coef(h)
+    inv_rho0 = 1.0 / rho0
     for i in nb.prange(n):
         ax = 0.0
         ay = 0.0
@@ -151,9 +161,9 @@ def constraint_delta(pts, n, offsets, indices, mass, psi, h, rho0, lam, relaxati
                 coef = lam[i]
                 mj = psi[j - n]
             if scorr_k > 0.0:
-                q = poly6(r2, h) / scorr_w
+                q = poly6_c(r2, h2, wc) / scorr_w
                 coef -= scorr_k * q * q * q * q
-            g = spiky_grad_scale(math.sqrt(r2), h) * coef * mj / rho0
+            g = spiky_grad_scale_c(math.sqrt(r2), h, sc) * coef * mj * inv_rho0
             ax += g * dx
             ay += g * dy
             az += g * dz
@@ -188,6 +198,8 @@ def velocity_update(x, v, pts, dt):
 def xsph(x, v, n, offsets, indices, h, c, v_out):
     """eq. 2.13: v_i += eps_visc sum_j (v_j - v_i) W(x_i - x_j, h), over fluid neighbours, in
     the thesis-literal form (no m/rho weight; METHOD.md section 9 item 6)."""
+    h2 = h * h
+    wc = poly6_coef(h)
     for i in nb.prange(n):
         sx = 0.0
         sy = 0.0
@@ -199,7 +211,7 @@ def xsph(x, v, n, offsets, indices, h, c, v_out):
             dx = x[i, 0] - x[j, 0]
             dy = x[i, 1] - x[j, 1]
             dz = x[i, 2] - x[j, 2]
-            w = poly6(dx * dx + dy * dy + dz * dz, h)
+            w = poly6_c(dx * dx + dy * dy + dz * dz, h2, wc)
             sx += (v[j, 0] - v[i, 0]) * w
             sy += (v[j, 1] - v[i, 1]) * w
             sz += (v[j, 2] - v[i, 2]) * w
@@ -212,6 +224,7 @@ def xsph(x, v, n, offsets, indices, h, c, v_out):
 def vorticity(x, v, n, offsets, indices, h, omega):
     """eq. 2.37: omega_i = sum_j v_ij x grad_{p_j} W(p_i - p_j), v_ij = v_j - v_i, over fluid
     neighbours (thesis-literal form, no m/rho)."""
+    sc = spiky_coef(h)
     for i in nb.prange(n):
         ox = 0.0
         oy = 0.0
@@ -223,7 +236,7 @@ def vorticity(x, v, n, offsets, indices, h, omega):
             dx = x[i, 0] - x[j, 0]
             dy = x[i, 1] - x[j, 1]
             dz = x[i, 2] - x[j, 2]
-            s = -spiky_grad_scale(math.sqrt(dx * dx + dy * dy + dz * dz), h)  # grad_{p_j}
+            s = -spiky_grad_scale_c(math.sqrt(dx * dx + dy * dy + dz * dz), h, sc)  # grad_{p_j}
             gx = s * dx
             gy = s * dy
             gz = s * dz
@@ -243,6 +256,7 @@ def confinement(x, v, n, offsets, indices, h, omega, eps_vort, dt):
     """eq. 2.38: eta = grad |omega| (SPH gradient sum_j (|w_j| - |w_i|) grad W; its scale
     does not matter since only N = eta / |eta| is used), F = eps_vort (N x omega_i),
     applied as an acceleration (decision, METHOD.md section 9 item 6)."""
+    sc = spiky_coef(h)
     for i in nb.prange(n):
         wi = math.sqrt(omega[i, 0] ** 2 + omega[i, 1] ** 2 + omega[i, 2] ** 2)
         ex = 0.0
@@ -256,7 +270,7 @@ def confinement(x, v, n, offsets, indices, h, omega, eps_vort, dt):
             dy = x[i, 1] - x[j, 1]
             dz = x[i, 2] - x[j, 2]
             wj = math.sqrt(omega[j, 0] ** 2 + omega[j, 1] ** 2 + omega[j, 2] ** 2)
-            s = spiky_grad_scale(math.sqrt(dx * dx + dy * dy + dz * dz), h) * (wj - wi)
+            s = spiky_grad_scale_c(math.sqrt(dx * dx + dy * dy + dz * dz), h, sc) * (wj - wi)
             ex += s * dx
             ey += s * dy
             ez += s * dz

@@ -22,7 +22,8 @@ entity                         what
 ``stats/heat/residual``        its relative residual
 ``stats/heat/dt_lambda_max``   dt * lambda_max, where the thermal solver reports it
 ``stats/pbf/density_error``    mean ``|C|`` after each PBF iteration of this step (eq. 2.33)
-``timing/stage/<stage>``       seconds spent in each stage this step
+``timing/stages``              seconds spent in each stage this step (one named series per
+                               stage that runs, in the step's order)
 ``timing/step``                seconds of the whole step
 ``timing/recorder``            seconds the recorder itself spent on the previous step
 ``frames/image``               ``Image`` from :meth:`Recorder.log_frame` (rendered frames)
@@ -220,6 +221,7 @@ class Recorder:
             self.stream.connect_grpc(self.url)  # returns at once, even with no viewer yet
         self._began = False
         self._closed = False
+        self._stages: list[str] = []
         self._last_stages: dict[str, float] = {}
         self._last_wall = 0.0
         self._last_cost = 0.0
@@ -262,6 +264,8 @@ class Recorder:
         if n_iter > 0:
             rs.log("stats/pbf/density_error",
                    rr.SeriesLines(names=[f"iteration {i + 1}" for i in range(n_iter)]), static=True)
+        self._stages = list(sim.stages_run)
+        rs.log("timing/stages", rr.SeriesLines(names=self._stages), static=True)
         self._last_stages = dict(sim.stats.stage_seconds)
         self._last_wall = sim.stats.wall_seconds
         self._began = True
@@ -298,9 +302,8 @@ class Recorder:
                 rs.log("stats/heat/dt_lambda_max", rr.Scalars(float(st.dt_lambda_max)))
         if st.density_error:
             rs.log("stats/pbf/density_error", rr.Scalars([float(e) for e in st.density_error]))
-        for stage, total in st.stage_seconds.items():
-            if sim.enabled.get(stage, True):
-                rs.log(f"timing/stage/{stage}", rr.Scalars(total - self._last_stages.get(stage, 0.0)))
+        rs.log("timing/stages", rr.Scalars([st.stage_seconds[name] - self._last_stages.get(name, 0.0)
+                                            for name in self._stages]))
         self._last_stages = dict(st.stage_seconds)
         rs.log("timing/step", rr.Scalars(st.wall_seconds - self._last_wall))
         self._last_wall = st.wall_seconds

@@ -319,7 +319,7 @@ def _knob_code(knobs: Mapping[str, float]) -> str:
     return "".join(f"{knobs[k]:g}" if knobs[k] in (0.0, 1.0) else f"{knobs[k]:.2g}," for k in KNOB_NAMES)
 
 
-def format_table(result: Mapping[str, Any], *, reason_width: int = 60) -> str:
+def format_table(result: Mapping[str, Any], *, reason_width: int = 80) -> str:
     """A readable table of the cases and the counts (knobs as volume/height/spread/turbulence
     digits, e.g. 1011)."""
     head = (f"{'thermal':<8} {'vhst':<4} {'k':>5} {'dt':>7} {'em':>3} {'stable':<6} {'expect':<6} "
@@ -332,6 +332,10 @@ def format_table(result: Mapping[str, Any], *, reason_width: int = 60) -> str:
             expect += "!"
         size = c.get("size") or {}
         note = c["reason"] or ""
+        failure = c.get("failure")
+        if failure and failure.get("message"):  # the message, without its advice in parentheses
+            where = f"step {failure['step']}: " if failure.get("step") else ""
+            note = where + failure["message"].split(" (")[0] + note[len(c["reason"].split(";")[0]):]
         if c.get("meaningless"):
             note = ("[meaningless] " + note).strip()
         if len(note) > reason_width:

@@ -15,9 +15,10 @@ a Markdown report and a PNG plot of cost against error:
     the direct solve at the same ``dt`` (the solver's own error); ``error_vs_exact`` from the
     exact solution of the semi-discrete system, ``exp(-t_end L/dt) T`` (``expm_multiply``),
     and ``time_error``, the direct solve's own distance from it (the time-discretisation error
-    of backward Euler at that ``dt``: a solver tolerance far below it buys nothing).  Explicit
-    where ``dt*lambda_max > 2`` is run anyway (``allow_unstable``) and marked unstable; its
-    numbers are not reported.
+    of backward Euler at that ``dt``: a solver tolerance far below it buys nothing).
+    ``dt_lambda_max`` is the operator's, estimated as the explicit plugin does (every row of
+    a problem carries it).  Explicit where ``dt*lambda_max > 2`` is run anyway
+    (``allow_unstable``) and marked unstable; its numbers are not reported.
 ``pbf``
     Density-constraint iterations 1..10 (eqs. 2.33-2.36), at the thesis's relaxation 0.001
     and at 1 (mass-consistent): the density error (mean ``|C|`` after the last iteration,
@@ -64,7 +65,7 @@ class Grid:
     snapshot_steps: int
     initials: tuple[str, ...]  # "flame", "random"
     cg_rtols: tuple[float, ...] = CG_RTOLS
-    repeats: int = 5  # thermal: the fastest of this many runs
+    repeats: int = 3  # thermal: the fastest of this many runs
     pbf_iterations: tuple[int, ...] = tuple(range(1, 11))
     pbf_relaxations: tuple[float, ...] = (0.001, 1.0)
     pbf_preroll: int = 100
@@ -196,13 +197,26 @@ def _integrate(solver, problem, T0: np.ndarray, steps: int, repeats: int):
     return T, best, iterations / steps, dlm
 
 
+def _dt_lambda_max(problem) -> float:
+    """``dt * lambda_max`` of the problem's operator as the explicit plugin estimates it: the
+    Gershgorin bound, sharpened by 30 deterministic power iterations (from below)."""
+    from . import heat
+
+    L = problem.L.tocsr()
+    data = np.ascontiguousarray(L.data, dtype=np.float64)
+    bound = float(heat.gershgorin_max(L.indptr, L.indices, data))
+    w = np.ascontiguousarray(problem.weights, dtype=np.float64)
+    return min(bound, float(heat.power_lambda_max(L.indptr, L.indices, data, w, 30)))
+
+
 def _max_abs(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(a - b))) if len(a) else 0.0
 
 
 def thermal_rows(snapshots: Sequence[Snapshot], grid: Grid, *, seed: int = 0,
-                 progress: Callable[[], None] | None = None) -> list[dict[str, Any]]:
-    """The ``thermal`` section over ``grid.ks x grid.dts`` for each snapshot and initial field."""
+                 progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+    """The ``thermal`` section over ``grid.ks x grid.dts`` for each snapshot and initial field;
+    ``progress`` gets a message before each (snapshot, initial field, k)."""
     from scipy.sparse.linalg import expm_multiply
 
     from .plugins import registry
@@ -217,6 +231,8 @@ def thermal_rows(snapshots: Sequence[Snapshot], grid: Grid, *, seed: int = 0,
         for init in grid.initials:
             T_init = initial_temperatures(snap, init, seed)
             for k in grid.ks:
+                if progress:
+                    progress(f"thermal: snapshot {snap.name} ({snap.n} particles), initial {init}, k {k:g}")
                 exact_at: dict[float, np.ndarray] = {}  # by simulated time: L is linear in dt
                 for dt in grid.dts:
                     steps = max(1, int(round(grid.t_end / dt)))
@@ -225,7 +241,9 @@ def thermal_rows(snapshots: Sequence[Snapshot], grid: Grid, *, seed: int = 0,
                     if t_run not in exact_at:  # exact solution of dT/dt = -(L/dt) T
                         exact_at[t_run] = expm_multiply(-(t_run / dt) * problem.L.tocsc(), T_init)
                     exact = exact_at[t_run]
-                    base = dict(section="thermal", snapshot=snap.name, initial=init, k=k, dt=dt, steps=steps)
+                    dlm_problem = _dt_lambda_max(problem)
+                    base = dict(section="thermal", snapshot=snap.name, initial=init, k=k, dt=dt, steps=steps,
+                                dt_lambda_max=dlm_problem)
                     T_ref, secs, _, _ = _integrate(direct, problem, T_init, steps, grid.repeats)
                     time_error = _max_abs(T_ref, exact)
                     rows.append(_row(**base, choice="direct", setting="splu", stable=True, seconds_per_step=secs,
@@ -235,16 +253,13 @@ def thermal_rows(snapshots: Sequence[Snapshot], grid: Grid, *, seed: int = 0,
                         T, secs, its, dlm = _integrate(solver, problem, T_init, steps, grid.repeats)
                         stable = bool(np.isfinite(T).all()) and (dlm is None or dlm <= 2.0)
                         row = _row(**base, choice=name, setting=setting, stable=stable, seconds_per_step=secs,
-                                   iterations_per_step=its, error_unit="K", time_error=time_error,
-                                   dt_lambda_max=dlm)
+                                   iterations_per_step=its, error_unit="K", time_error=time_error)
                         if stable:
                             row.update(error=_max_abs(T, T_ref), error_vs_exact=_max_abs(T, exact))
                         else:
                             row["note"] = (f"unstable: dt*lambda_max = {dlm:.3g} > 2" if dlm is not None
                                            else "unstable: non-finite temperatures")
                         rows.append(row)
-                    if progress:
-                        progress()
     return rows
 
 
@@ -268,7 +283,7 @@ class _StepClock:
 
 
 def pbf_rows(grid: Grid, *, preset: str = "thesis", threads: int | None = None, seed: int = 0,
-             progress: Callable[[], None] | None = None) -> list[dict[str, Any]]:
+             progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
     """The ``pbf`` section: one running flame per (relaxation, iteration count)."""
     from .presets import load_preset
     from .solver import Simulation
@@ -277,6 +292,8 @@ def pbf_rows(grid: Grid, *, preset: str = "thesis", threads: int | None = None, 
     base = load_preset(preset).with_changes(seed=seed)
     for relax in grid.pbf_relaxations:
         for its in grid.pbf_iterations:
+            if progress:
+                progress(f"pbf: relaxation {relax:g}, {its} iterations")
             sim = Simulation(base.with_changes(overrides={"pbf_iterations": its, "pbf_relaxation": relax}),
                              threads=threads)
             sim.run(grid.pbf_preroll)
@@ -298,13 +315,11 @@ def pbf_rows(grid: Grid, *, preset: str = "thesis", threads: int | None = None, 
                              error=statistics.fmean(last) if last else None, error_unit="mean |C|",
                              note=(f"density_constraint {1e3 * pbf_secs:.2f} ms/step; first iteration "
                                    f"{statistics.fmean(first):.4f}; {sim.state.n} particles" if first else None)))
-            if progress:
-                progress()
     return rows
 
 
 def neighbour_rows(grid: Grid, *, preset: str = "thesis", threads: int | None = None, seed: int = 0,
-                   progress: Callable[[], None] | None = None) -> list[dict[str, Any]]:
+                   progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
     """The ``neighbours`` section: the same flame with every neighbour plugin, which must give
     bit-identical runs (rows are by ascending j, so every sum is taken in the same order)."""
     from .plugins import registry
@@ -315,6 +330,8 @@ def neighbour_rows(grid: Grid, *, preset: str = "thesis", threads: int | None = 
     reference = None
     base = load_preset(preset).with_changes(seed=seed)
     for name in registry().names("neighbours"):
+        if progress:
+            progress(f"neighbours: {name}")
         sim = Simulation(base.with_changes(plugins={"neighbours": name}), threads=threads)
         sim.run(grid.neighbour_preroll)
         clock = _StepClock(sim, "neighbours")
@@ -335,8 +352,6 @@ def neighbour_rows(grid: Grid, *, preset: str = "thesis", threads: int | None = 
                          error=diff, error_unit="max |difference| from " + reference[0],
                          note=(f"whole step {1e3 * statistics.median(clock.wall):.2f} ms; "
                                f"{sim.state.n} particles; " + ("identical" if same else "DIFFERS"))))
-        if progress:
-            progress()
     return rows
 
 
@@ -387,15 +402,13 @@ def run_trade(grid: Grid, *, sections: Iterable[str] = SECTIONS, threads: int | 
             say(f"snapshot {name}: {grid.snapshot_steps} steps")
             snaps.append(take_snapshot(name, knobs, steps=grid.snapshot_steps, seed=seed, threads=threads))
         say(f"thermal: {len(snaps) * len(grid.initials) * len(grid.ks) * len(grid.dts)} (k, dt) problems")
-        rows += thermal_rows(snaps, grid, seed=seed)
+        rows += thermal_rows(snaps, grid, seed=seed, progress=say)
     if "pbf" in sections:
-        say(f"pbf: {len(grid.pbf_relaxations) * len(grid.pbf_iterations)} runs")
-        rows += pbf_rows(grid, threads=threads, seed=seed)
+        rows += pbf_rows(grid, threads=threads, seed=seed, progress=say)
     if "neighbours" in sections:
-        say("neighbours")
-        rows += neighbour_rows(grid, threads=threads, seed=seed)
+        rows += neighbour_rows(grid, threads=threads, seed=seed, progress=say)
     if "render" in sections:
-        say("render")
+        say("render: the renderers' own benchmark")
         rows += render_rows(grid)
     return {"rows": rows, "grid": _grid_dict(grid), "sections": list(sections),
             "wall_seconds": time.perf_counter() - start}

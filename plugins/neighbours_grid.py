@@ -5,8 +5,8 @@
    never put two points closer than ``radius`` more than one cell apart.  An axis has at
    most 2^20 cells (cells grow beyond ``radius`` past that), so cell ids fit int64.
 2. Points sorted by cell id (x fastest), stably: a counting sort over a dense table of
-   cells, or, for a huge sparse box, a merge sort, with binary searches over the occupied
-   cells in place of the table (no allocation proportional to the box's volume).
+   cells, or, for a huge sparse box, a stable argsort, with binary searches over the
+   occupied cells in place of the table (no allocation proportional to the box's volume).
 3. Rows, cell by cell: the points of a cell's 27-cell stencil (9 runs, since cells x-1..x+1
    are adjacent in the sorted order) are copied once into a small contiguous buffer; each
    query of the cell tests the whole buffer in one vectorisable loop, compacts its hits and
@@ -27,6 +27,7 @@ from typing import Any
 import numba as nb
 import numpy as np
 
+from flamecli.jit import kernel
 from flamecli.params import Param
 from flamecli.plugins import NeighbourList
 
@@ -202,7 +203,7 @@ def _block_reservations(size, occ_queries, share):
 
 
 # --------------------------------------------------------------------------- rows
-@nb.njit(parallel=True, **_JIT)
+@kernel
 def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own, cap,
           recompute, block_start, scratch, counts, kept_at, offsets, out):
     """Every query's row, block of cells by block, one thread per block.
@@ -290,7 +291,7 @@ def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, 
                     dest[base : base + count] = row[:count]
 
 
-@nb.njit(parallel=True, **_JIT)
+@kernel(size_arg=1)
 def _copy_rows(scratch, kept_at, offsets, out):
     """Pass 2: the kept rows from the scratch to their final place, in row order."""
     for i in nb.prange(kept_at.shape[0]):
@@ -348,7 +349,8 @@ class GridNeighbours:
         counts = np.zeros(n_query, dtype=np.int64)
         kept_at = np.empty(n_query, dtype=np.int64)
         no_out = np.zeros(0, dtype=np.int32)
-        with nb.parallel_chunksize(_BLOCKS_PER_CHUNK):  # blocks differ in work: hand out a few at a time
+        # blocks differ in work: threads take a few at a time, not a fixed half each
+        with nb.parallel_chunksize(_BLOCKS_PER_CHUNK):
             _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own, cap,
                   False, block_start, scratch, counts, kept_at, counts, no_out)
         offsets = np.zeros(n_query + 1, dtype=np.int64)
@@ -358,8 +360,8 @@ class GridNeighbours:
         _copy_rows(scratch, kept_at, offsets, indices)
         if kept_at.min() < 0:
             with nb.parallel_chunksize(_BLOCKS_PER_CHUNK):
-                _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own, cap,
-                      True, block_start, scratch, counts, kept_at, offsets, indices)
+                _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own,
+                      cap, True, block_start, scratch, counts, kept_at, offsets, indices)
 
         candidates = float(np.dot(size - 1, occ_queries))
         if candidates > 0:

@@ -211,7 +211,8 @@ def test_pairs_just_inside_the_radius_across_cell_borders(search):
 def test_duplicates_are_neighbours_of_each_other(search):
     points = np.array([[1.0, 2.0, 3.0]] * 4 + [[9.0, 9.0, 9.0]])
     nl = search.find(points, 0.1, 5)
-    assert [nl.row(i).tolist() for i in range(5)] == [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2], []]
+    rows = [nl.row(i).tolist() for i in range(5)]
+    assert rows == [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2], []]
 
 
 def test_no_queries_and_no_points(search):

@@ -76,7 +76,7 @@ def test_records_every_step_and_renames_on_close(tmp_path, sim_factory):
     rows = rows_by_entity(final)
     for entity in ("/world/particles", "/stats/particles", "/stats/deleted", "/stats/heat/iterations",
                    "/stats/heat/residual", "/stats/pbf/density_error", "/timing/step", "/timing/recorder",
-                   "/timing/stage/heat", "/timing/stage/neighbours"):
+                   "/timing/stages"):
         assert rows[entity] == STEPS, entity
     assert rows["/stats/size"] == STEPS // 2  # every second step
     assert rows["/frames/image"] == 1
@@ -84,7 +84,9 @@ def test_records_every_step_and_renames_on_close(tmp_path, sim_factory):
 
     entities = set(RrdReader(str(final)).store().schema().entity_paths())
     assert {"/world/floor", "/world/emitter", "/world/domain", "/scene/preset", "/scene/params"} <= entities
-    assert "/timing/stage/vorticity" in entities  # default preset: eps_vort > 0
+    names = [c for c in RrdReader(str(final)).store().stream().to_chunks()
+             if c.entity_path == "/timing/stages" and c.is_static]
+    assert names, "the stage series are named"
 
 
 def test_failed_run_keeps_only_the_partial_file(tmp_path, sim_factory):
