@@ -45,6 +45,8 @@ SCENE_OPTIONS = [
     click.option("--seed", type=int, default=None, metavar="N", help="Random seed for emission."),
     click.option("--threads", type=int, default=None, metavar="N",
                  help="Worker threads (default: all cores)."),
+    click.option("--calibration", default=None, metavar="FILE",
+                 help="Calibration for the calibrated mapper (from `flame calibrate --out FILE`)."),
     click.option("--control/--no-control", default=None,
                  help="Closed-loop control: measure the flame while it runs and adjust cooling, "
                       "buoyancy and vorticity so its sizes follow the knobs' targets."),
@@ -54,7 +56,7 @@ SCENE_OPTIONS = [
 ]
 
 SCENE_KEYS = ("preset", "volume", "height", "spread", "turbulence", "mapper", "thermal",
-              "neighbours", "dt", "conductivity", "seed", "threads", "control", "sets")
+              "neighbours", "dt", "conductivity", "seed", "threads", "calibration", "control", "sets")
 
 
 def scene_options(fn: Callable) -> Callable:
@@ -87,6 +89,8 @@ def scene_from_options(opts: dict[str, Any]):
     for key in ("dt", "conductivity"):
         if opts.get(key) is not None:
             overrides[key] = opts[key]
+    if opts.get("calibration"):
+        overrides["calibrated.file"] = opts["calibration"]
     if opts.get("seed") is not None and opts["seed"] < 0:
         raise BadInput(f"--seed {opts['seed']}: must be a non-negative integer")
     return scene.with_changes(knobs=knobs, overrides=overrides, plugins=plugins, seed=opts.get("seed"),

@@ -155,6 +155,7 @@ class Resolved:
     scene: Scene
     params: Mapping[str, Any]
     source: Mapping[str, str]  # "default" | "mapper" | "override"
+    warnings: tuple[str, ...] = ()  # e.g. a calibration fitted for other solver settings
 
     def __getitem__(self, key: str) -> Any:
         return self.params[key]
@@ -194,7 +195,7 @@ def resolve(scene: Scene, reg: Registry | None = None) -> Resolved:
         values[key] = value
         source[key] = "override"
     _check_consistency(values)
-    return Resolved(replace(scene, knobs=knobs), values, source)
+    return Resolved(replace(scene, knobs=knobs), values, source, tuple(getattr(mapper, "warnings", ())))
 
 
 def _check_consistency(p: Mapping[str, Any]) -> None:

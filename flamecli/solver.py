@@ -357,6 +357,7 @@ class Simulation:
             "plugins": dict(self.scene.plugins),
             "support_radius": self.h,
             "boundary_particles": int(len(self.boundary)),
+            "warnings": list(self.resolved.warnings),
             **({"control": self.controller.report()} if self.controller is not None else {}),
         }
 

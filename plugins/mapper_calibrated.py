@@ -40,6 +40,7 @@ class CalibratedMapper:
     def physical(self, knobs: Mapping[str, float], fixed: Mapping[str, Any]) -> dict[str, Any]:
         cal = self.calibration()
         stale = calibration.mismatches(cal["fingerprint"], fixed)
+        self.warnings = []
         if stale:
             message = (f"calibration {self.file or 'shipped with flamecli'} was fitted for other solver settings ("
                        + "; ".join(stale) + "); run `flame calibrate --out FILE` for this scene and pass "
@@ -47,6 +48,7 @@ class CalibratedMapper:
             if self.strict:
                 raise BadInput(message)
             print(f"flamecli: warning: {message}", file=sys.stderr)
+            self.warnings.append(message)
         radius = targets.emitter_radius(knobs, fixed["domain_size"])
         out = calibration.evaluate(cal, knobs)
         out["emitter_radius"] = radius

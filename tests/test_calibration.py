@@ -1,0 +1,116 @@
+"""Calibration: monotone fits, interaction compensation, stale calibrations reported, and the
+shipped calibration keeps the knobs monotone (a reduced linearity check)."""
+import json
+
+import numpy as np
+import pytest
+
+from flamecli import calibration as cal
+from flamecli.params import BadInput
+from flamecli.presets import load_preset
+from flamecli.scene import KNOBS, Scene
+
+
+def test_isotonic_is_monotone_and_identity_on_monotone_input():
+    rng = np.random.default_rng(0)
+    y = np.linspace(1, 0, 9) + rng.normal(0, 0.1, 9)
+    dec = cal.isotonic(y, increasing=False)
+    assert np.all(np.diff(dec) <= 1e-15)
+    inc = cal.isotonic(np.arange(5.0), increasing=True)
+    np.testing.assert_array_equal(inc, np.arange(5.0))
+    # least squares: the mean is preserved by pooling
+    assert dec.sum() == pytest.approx(y.sum())
+
+
+def model(knobs):
+    """A known separable truth: each parameter's own curve times the others' factors."""
+    return {
+        "cooling_rate": 9000.0 * (1 - 0.6 * knobs["height"]) * (1 + 0.3 * (knobs["spread"] - 0.5)),
+        "buoyancy": 0.4 * (1 - 0.7 * knobs["spread"]) * (1 + 0.1 * (knobs["volume"] - 0.5)),
+        "vorticity": 0.03 * knobs["turbulence"] * (1 - 0.2 * (knobs["height"] - 0.5)) + 0.001,
+    }
+
+
+def synthetic_runs(points=6):
+    runs = []
+    for k in KNOBS:
+        for v in np.linspace(0, 1, points):
+            knobs = {q: 0.5 for q in KNOBS}
+            knobs[k] = float(v)
+            runs.append({"knob": k, "value": float(v), "params": model(knobs)})
+    return runs
+
+
+def test_fit_recovers_a_separable_model():
+    data = cal.fit(synthetic_runs(), {"conductivity": 0.5}, {"emission_per_area": 1.2e5})
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        knobs = dict(zip(KNOBS, rng.uniform(0, 1, 4)))
+        got, want = cal.evaluate(data, knobs), model(knobs)
+        for p in want:
+            assert got[p] == pytest.approx(want[p], rel=0.03), (p, knobs)
+
+
+def test_fit_enforces_monotone_own_curves():
+    runs = synthetic_runs()
+    for r in runs:  # a noisy bump in the height curve
+        if r["knob"] == "height" and r["value"] == pytest.approx(0.6):
+            r["params"]["cooling_rate"] *= 1.5
+    data = cal.fit(runs, {}, {"emission_per_area": 1.0})
+    y = data["curves"]["cooling_rate"]["y"]
+    assert np.all(np.diff(y) <= 0)
+
+
+def test_stale_calibration_is_reported(tmp_path, capsys, registry):
+    resolved = Scene().with_changes(plugins={"mapper": "thesis"}).resolve(registry)
+    data = cal.fit(synthetic_runs(), cal.fingerprint(resolved.params), {"emission_per_area": 1.2e5})
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(data))
+    scene = Scene().with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": str(path)})
+    scene.resolve(registry)  # matching settings: silent
+    assert "warning" not in capsys.readouterr().err
+    stale = scene.with_changes(overrides={"conductivity": 3.0})
+    res = stale.resolve(registry)
+    err = capsys.readouterr().err
+    assert "conductivity: calibrated for 0.5, scene has 3.0" in err
+    assert any("conductivity" in w for w in res.warnings)
+    with pytest.raises(BadInput, match="conductivity"):
+        stale.with_changes(overrides={"calibrated.strict": True}).resolve(registry)
+
+
+def test_missing_calibration_file_is_bad_input(registry):
+    scene = Scene().with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": "/no/such.json"})
+    with pytest.raises(BadInput, match="does not exist"):
+        scene.resolve(registry)
+
+
+def shipped_available():
+    return cal.default_path().is_file()
+
+
+@pytest.mark.skipif(not shipped_available(), reason="no shipped calibration yet")
+@pytest.mark.parametrize("others", [0.2, 0.5, 0.8])
+def test_shipped_calibration_is_monotone_in_every_knob(others):
+    data = cal.load()
+    grid = np.linspace(0, 1, 21)
+    for param, curve in data["curves"].items():
+        knob = curve["knob"]
+        values = []
+        for v in grid:
+            knobs = {k: others for k in KNOBS}
+            knobs[knob] = float(v)
+            values.append(cal.evaluate(data, knobs)[param])
+        d = np.diff(values)
+        assert np.all(d >= -1e-12) if cal.INCREASING[param] else np.all(d <= 1e-12), (param, others)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not shipped_available(), reason="no shipped calibration yet")
+def test_reduced_linearity_check_height():
+    from flamecli.measure import line_fit, measure
+
+    base = load_preset("default").with_changes(plugins={"mapper": "calibrated"})
+    ly = [measure(base.with_changes(knobs={"height": v}), seeds=1)["size"]["ly"] for v in (0.0, 0.5, 1.0)]
+    assert ly[0] < ly[1] < ly[2]
+    fit = line_fit([0.0, 0.5, 1.0], ly)
+    assert fit["max_deviation"] < 0.15, ly
