@@ -8,9 +8,10 @@ each settles at.  From those it fits, per physical parameter ``p_j`` owned by kn
 - a monotone curve ``f_j(knob_o(j))`` (isotonic, then PCHIP interpolation), and
 - a compensation factor ``c_kj(knob_k) = P_j(k, knob_k) / P_j(k, 0.5)`` for every other knob
   ``k`` (a quadratic fit; the generalisation of eq. 2.52, which compensates spread's effect
-  on height),
+  on height); for vorticity an additive shift ``P_j(k, knob_k) - P_j(k, 0.5)`` instead,
 
-and the calibrated mapper evaluates ``p_j = f_j(knob_o(j)) * prod_k c_kj(knob_k)``.  The
+and the calibrated mapper evaluates ``p_j = f_j(knob_o(j)) * prod_k c_kj(knob_k)`` (vorticity:
+``f_j + sum_k c_kj``).  The
 emitter radius is open-loop (``2R = width* - spread*``) and the emission rate follows
 ``n ~ R^2`` (eq. 2.48).  The file records the solver settings it was fitted for; a scene
 whose settings differ is reported (stderr and the run's report), never silently used.
@@ -28,6 +29,9 @@ from .scene import CORE_PARAMS
 
 OWNER = {"cooling_rate": "height", "buoyancy": "spread", "vorticity": "turbulence"}
 INCREASING = {"cooling_rate": False, "buoyancy": False, "vorticity": True}
+#: compensation that adds instead of multiplying: a flame's natural swirl adds to what
+#: confinement makes, so the vorticity a knob needs shifts rather than scales
+ADDITIVE = {"vorticity"}
 FORMAT_VERSION = 1
 
 #: settings a calibration depends on: every core parameter the mapper does not set, except
@@ -115,12 +119,16 @@ def fit(runs: list[dict[str, Any]], fingerprint_params: Mapping[str, Any], meta:
             xs = np.array([v for v, _ in pts])
             ys = np.array([p for _, p in pts])
             centre = float(np.interp(0.5, xs, ys))
-            if centre <= 0:
+            if param in ADDITIVE:
+                change = ys - centre
+            elif centre > 0:
+                change = ys / centre
+            else:
                 continue
-            ratio = ys / centre
-            coef = np.polyfit(xs - 0.5, ratio, min(2, len(xs) - 1))
-            # the quadratic is pinned to 1 at the centre, where the own curve was measured
-            coef[-1] = 1.0
+            coef = np.polyfit(xs - 0.5, change, min(2, len(xs) - 1))
+            # the quadratic is pinned (to 1, or 0 for additive) at the centre, where the own
+            # curve was measured
+            coef[-1] = 0.0 if param in ADDITIVE else 1.0
             compensation[param][k] = coef.tolist()
     return {"format": FORMAT_VERSION, "fingerprint": dict(fingerprint_params), "curves": curves,
             "compensation": compensation, "runs": runs, **meta}
@@ -135,7 +143,8 @@ def evaluate(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> dict[str, fl
         x, y = np.array(curve["x"]), np.array(curve["y"])
         value = float(PchipInterpolator(x, y)(np.clip(knobs[curve["knob"]], x[0], x[-1])))
         for k, coef in cal["compensation"].get(param, {}).items():
-            value *= max(0.05, float(np.polyval(coef, knobs[k] - 0.5)))
+            c = float(np.polyval(coef, knobs[k] - 0.5))
+            value = value + c if param in ADDITIVE else value * max(0.05, c)
         out[param] = max(value, 0.0)
     return out
 

@@ -22,8 +22,25 @@ from .cli_common import (
     scene_options,
 )
 from .params import BadInput
+from .recording import chain, pop_rerun_options, recorder_from_options, rerun_options
 
 SCHEMA_VERSION = 1
+
+
+class _recording:
+    """The run's rerun recorder (or None), closed as complete only when the block succeeds."""
+
+    def __init__(self, opts, sim=None):
+        self.opts, self.sim, self.rec = opts, sim, None
+
+    def __enter__(self):
+        self.rec = recorder_from_options(self.opts, self.sim)
+        return self.rec
+
+    def __exit__(self, exc_type, exc, tb):
+        if self.rec is not None:
+            self.rec.close(ok=exc_type is None)
+        return False
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -46,6 +63,7 @@ def main() -> None:
 # --------------------------------------------------------------------------- simulate
 @main.command()
 @scene_options
+@rerun_options
 @click.option("--steps", type=int, default=200, show_default=True, help="Time steps to simulate.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--save", type=click.Path(dir_okay=False), default=None, metavar="FILE.npz",
@@ -63,18 +81,22 @@ def simulate(steps: int, as_json: bool, save: str | None, quiet: bool, **kwargs)
     from .solver import Simulation
 
     opts = pop_scene_options(kwargs)
+    rerun_opts = pop_rerun_options(kwargs)
     if steps < 0:
         raise BadInput(f"--steps {steps}: must be zero or more")
     if save is not None and not save.endswith(".npz"):
         raise BadInput(f"--save {save!r}: the file name must end in .npz")
     scene = scene_from_options(opts)
     sim = Simulation(scene, threads=opts.get("threads"))
-    progress = Progress(steps, "simulating", quiet)
-    try:
-        sim.run(steps, callback=lambda s: progress.update())
-    finally:
-        progress.close()
+    with _recording(rerun_opts, sim) as rec:
+        progress = Progress(steps, "simulating", quiet)
+        try:
+            sim.run(steps, callback=chain(lambda s: progress.update(), rec))
+        finally:
+            progress.close()
     report = sim.report()
+    if rec is not None:
+        report["recording"] = {"file": rerun_opts.get("rerun"), "seconds": rec.seconds}
     result = {"schema_version": SCHEMA_VERSION, **report, "scene": sim.scene.to_preset(),
               "params": dict(sim.params)}
     if save is not None:
@@ -122,6 +144,7 @@ def _num(x) -> str:
 # --------------------------------------------------------------------------- render
 @main.command()
 @scene_options
+@rerun_options
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), metavar="DIR",
               help="Folder for frame_00000.png ..., manifest.json and the optional preview and flipbook.")
 @click.option("--steps", type=int, default=60, show_default=True, help="Steps simulated after the pre-roll.")
@@ -171,12 +194,18 @@ def render(out_dir, steps, every, preroll, size, renderer, ramp, camera, fps, pr
     if preroll < 0:
         raise BadInput(f"--preroll {preroll}: must be zero or more seconds")
     settings = {k: v for k, v in resolved.params.items()}
-    manifest = run_render(
-        lambda: Simulation(resolved, threads=opts.get("threads")),
-        steps=steps, every=every, preroll=int(math.ceil(preroll / dt - 1e-9)), out_dir=out_dir, size=size,
-        renderer=renderer or scene.plugins.get("renderer") or "auto", ramp=ramp or scene.ramp or "blackbody",
-        camera=camera, fps=fps, preview=preview, flipbook=flipbook, overwrite=overwrite, quiet=quiet,
-        settings=settings)
+    rec_ctx = _recording(pop_rerun_options(kwargs))
+    rec = rec_ctx.__enter__()
+    try:
+        manifest = _run_render_recorded(run_render, rec, resolved, opts, steps, every, preroll, dt, out_dir, size,
+                                        renderer, ramp, scene, camera, fps, preview, flipbook, overwrite, quiet,
+                                        settings)
+    except BaseException as exc:
+        rec_ctx.__exit__(type(exc), exc, None)
+        raise
+    rec_ctx.__exit__(None, None, None)
+    if rec is not None:
+        manifest["recording"] = {"seconds": rec.seconds}
     if as_json:
         print_json(manifest)
         return
@@ -189,9 +218,27 @@ def render(out_dir, steps, every, preroll, size, renderer, ramp, camera, fps, pr
                f"simulated seconds per second")
 
 
+def _run_render_recorded(run_render, rec, resolved, opts, steps, every, preroll, dt, out_dir, size, renderer, ramp,
+                         scene, camera, fps, preview, flipbook, overwrite, quiet, settings):
+    import math
+
+    from .solver import Simulation
+
+    return run_render(
+        lambda: Simulation(resolved, threads=opts.get("threads")),
+        steps=steps, every=every, preroll=int(math.ceil(preroll / dt - 1e-9)), out_dir=out_dir, size=size,
+        renderer=renderer or scene.plugins.get("renderer") or "auto", ramp=ramp or scene.ramp or "blackbody",
+        camera=camera, fps=fps, preview=preview, flipbook=flipbook, overwrite=overwrite, quiet=quiet,
+        settings=settings,
+        on_start=None if rec is None else rec.begin,
+        step_callback=rec,
+        on_frame=None if rec is None else (lambda img, sim: rec.log_frame(img, sim.step_index, sim_time=sim.time)))
+
+
 # --------------------------------------------------------------------------- measure
 @main.command()
 @scene_options
+@rerun_options
 @click.option("--window", default="auto", show_default=True, metavar="auto|thesis|START:END",
               help="Steps measured: 'auto' starts after 4 particle lifetimes and lasts 10; 'thesis' is "
                    "steps 71-100 exactly; START:END in simulated seconds.")
@@ -219,18 +266,33 @@ def measure(window, seeds, sweep, points, value_range, workers, as_json, quiet, 
     from .scene import KNOBS
 
     opts = pop_scene_options(kwargs)
+    rerun_opts = pop_rerun_options(kwargs)
     scene = scene_from_options(opts)
     win = m.parse_window(window)
     if seeds is None:
         seeds = 1 if win == "thesis" else m.DEFAULT_SEEDS
     if sweep is None:
-        result = m.measure(scene, window=win, seeds=seeds, threads=opts.get("threads"))
+        with _recording(rerun_opts) as rec:
+            # the recording follows the first seed's run
+            state = {"first": None}
+
+            def record(sim):
+                if state["first"] is None:
+                    state["first"] = sim
+                    rec.begin(sim)
+                if sim is state["first"]:
+                    rec.log_step(sim)
+
+            result = m.measure(scene, window=win, seeds=seeds, threads=opts.get("threads"),
+                               callback=record if rec is not None else None)
         result.pop("per_seed")
         if as_json:
             print_json(result)
         else:
             _print_measure(result)
         return
+    if rerun_opts.get("rerun") or rerun_opts.get("rerun_connect"):
+        raise BadInput("--rerun records one run; it cannot be combined with --sweep")
     if points < 2:
         raise BadInput(f"--points {points}: a sweep needs at least 2")
     values = _sweep_values(scene, sweep, points, value_range)
@@ -525,6 +587,15 @@ def bench_render_cmd(sizes, renderers, particles, repeats, as_json) -> None:
         print_json(result)
     else:
         click.echo(format_bench(result))
+
+
+def _register_inspect() -> None:
+    from .cli_inspect import register
+
+    register(main, bench)
+
+
+_register_inspect()
 
 
 def run() -> None:  # pragma: no cover - console entry

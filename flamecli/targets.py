@@ -5,12 +5,15 @@
 and the feedback controller aim at; they were chosen inside what this solver can reach
 with stable flames (see the README's "Visual parameters" section for the measurements):
 
-- width 0.06 .. 0.16 of the domain (0.6 m .. 1.6 m), with spread at its own target: volume
-  sets the emitter radius open-loop, 2R = width - spread, which may go below the thesis's
-  R_min = 0.5 m (a width below 2 R_min is otherwise unreachable);
+- width 0.06 .. 0.16 of the domain (0.6 m .. 1.6 m) with spread at its lowest: volume sets
+  the emitter radius open-loop, 2R = width*(volume) - spread*(0), which may go below the
+  thesis's R_min = 0.5 m (a width below 2 R_min is otherwise unreachable); spread then widens
+  the body on top of that, by design;
 - ly 0.12 .. 0.50;
 - spread 0.004 .. 0.030 (the thesis's table 3.6 spans 0.005 .. 0.073 with its own solver);
-- swirl 0.8 .. 2.0 m/s (vorticity confinement becomes explosive above eps_vort ~ 0.05 here).
+- swirl 1.0 .. 2.2 m/s: the low end sits above the natural swirl of every flame the other
+  knobs make (0.7 .. 1.2 m/s at eps_vort = 0), so the vorticity has room to compensate;
+  confinement becomes explosive above eps_vort ~ 0.05 here.
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "width": (0.06, 0.16),
     "ly": (0.12, 0.50),
     "spread": (0.004, 0.030),
-    "turbulence_metric": (0.8, 2.0),
+    "turbulence_metric": (1.0, 2.2),
 }
 
 
@@ -37,6 +40,6 @@ def targets(knobs: Mapping[str, float]) -> dict[str, float]:
 
 
 def emitter_radius(knobs: Mapping[str, float], domain_size: float) -> float:
-    """Open-loop radius: 2R = width - spread (both targets, normalised by the domain)."""
-    t = targets(knobs)
-    return 0.5 * (t["width"] - t["spread"]) * domain_size
+    """Open-loop radius from volume alone: 2R = width*(volume) - spread*(0), normalised by the
+    domain, so that width = 2R + spread grows with spread by design and volume alone sets R."""
+    return 0.5 * (target("volume", knobs["volume"]) - RANGES["spread"][0]) * domain_size

@@ -5,7 +5,7 @@ a Markdown report and a PNG plot of cost against error:
 
 ``thermal``
     Every thermal solver (``explicit``, ``cg`` at rtol 1e-2 ... 1e-10, ``amg``, and ``direct``,
-    a sparse LU factorisation and solve per step) on *frozen* particle snapshots of real
+    a sparse LU factorisation and solve per step, ``splu``) on *frozen* particle snapshots of real
     flames (the ``thesis`` preset after ~150 steps): the heat step only, so every solver sees
     the same particles and the same operator (eqs. 2.39-2.46, :func:`flamecli.heat.assemble`).
     Over a grid of conductivity ``k`` and time step ``dt``, each solver takes
@@ -149,20 +149,30 @@ def _row(**kw) -> dict[str, Any]:
     return row
 
 
-class _Direct:
-    """Backward Euler by sparse LU (``scipy.sparse.linalg.splu``), factorised every step as a
-    running simulation would have to (its matrix changes every step)."""
+def _factorise(problem):
+    """Sparse LU of ``I + L`` (SPD: symmetric mode, minimum degree on A + A^T, no pivoting)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
 
-    name = "direct"
+    A = (sp.identity(problem.L.shape[0], format="csc") + problem.L).tocsc()
+    return spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
-    def solve(self, problem):
-        import scipy.sparse as sp
-        import scipy.sparse.linalg as spla
 
-        from .plugins import HeatResult
-
-        A = (sp.identity(problem.L.shape[0], format="csc") + problem.L).tocsc()
-        return HeatResult(T=spla.splu(A).solve(np.asarray(problem.T_old, dtype=np.float64)), iterations=1)
+def _direct(problem, T0: np.ndarray, steps: int, repeats: int):
+    """The reference: backward Euler solved exactly, ``steps`` solves with one factorisation
+    (the particles are frozen).  Its cost per step is what a running simulation would pay,
+    a factorisation and a solve (the matrix changes every step there), the fastest of
+    ``repeats``."""
+    lu = _factorise(problem)
+    T = np.array(T0, dtype=np.float64)
+    for _ in range(steps):
+        T = lu.solve(T)
+    best = math.inf
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        _factorise(problem).solve(np.asarray(T0, dtype=np.float64))
+        best = min(best, time.perf_counter() - t0)
+    return T, best
 
 
 def _integrate(solver, problem, T0: np.ndarray, steps: int, repeats: int):
@@ -225,7 +235,6 @@ def thermal_rows(snapshots: Sequence[Snapshot], grid: Grid, *, seed: int = 0,
     choices: list[tuple[str, str, Any]] = [("explicit", "", reg.create("thermal", "explicit", {"allow_unstable": True}))]
     choices += [("cg", f"rtol={r:.0e}", reg.create("thermal", "cg", {"rtol": r, "maxiter": 100000})) for r in grid.cg_rtols]
     choices.append(("amg", f"rtol={AMG_RTOL:.0e}", reg.create("thermal", "amg", {"rtol": AMG_RTOL, "maxiter": 10000})))
-    direct = _Direct()
     rows = []
     for snap in snapshots:
         for init in grid.initials:
@@ -244,7 +253,7 @@ def thermal_rows(snapshots: Sequence[Snapshot], grid: Grid, *, seed: int = 0,
                     dlm_problem = _dt_lambda_max(problem)
                     base = dict(section="thermal", snapshot=snap.name, initial=init, k=k, dt=dt, steps=steps,
                                 dt_lambda_max=dlm_problem)
-                    T_ref, secs, _, _ = _integrate(direct, problem, T_init, steps, grid.repeats)
+                    T_ref, secs = _direct(problem, T_init, steps, min(grid.repeats, 2))
                     time_error = _max_abs(T_ref, exact)
                     rows.append(_row(**base, choice="direct", setting="splu", stable=True, seconds_per_step=secs,
                                      iterations_per_step=1.0, error=0.0, error_unit="K", error_vs_exact=time_error,
@@ -422,20 +431,28 @@ def _grid_dict(grid: Grid) -> dict[str, Any]:
     return d
 
 
-def best_within_time_error(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+#: A choice is "as accurate as backward Euler" when its error from the exact solution is at
+#: most this multiple of backward Euler's own (the direct solve's) time-discretisation error.
+AS_ACCURATE = 1.1
+
+
+def cheapest_as_accurate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """For each thermal (snapshot, initial, k, dt): the cheapest stable choice whose error from
-    the direct solve is within the time-discretisation error (more accuracy buys nothing)."""
+    the exact solution is within :data:`AS_ACCURATE` times backward Euler's own (a tighter
+    solve buys nothing: the time step's error dominates; explicit qualifies where its own
+    time error is as small)."""
     groups: dict[tuple, list[Mapping[str, Any]]] = {}
     for r in rows:
         if r["section"] == "thermal":
             groups.setdefault((r["snapshot"], r["initial"], r["k"], r["dt"]), []).append(r)
     out = []
     for (snap, init, k, dt), rs in groups.items():
-        ok = [r for r in rs if r["stable"] and r["error"] is not None and r["error"] <= max(r["time_error"] or 0.0, 1e-12)]
+        limit = AS_ACCURATE * max(rs[0]["time_error"] or 0.0, 1e-12)
+        ok = [r for r in rs if r["stable"] and r["error_vs_exact"] is not None and r["error_vs_exact"] <= limit]
         best = min(ok, key=lambda r: r["seconds_per_step"]) if ok else None
         explicit = next((r for r in rs if r["choice"] == "explicit"), None)
         out.append({"snapshot": snap, "initial": init, "k": k, "dt": dt,
-                    "time_error": rs[0]["time_error"],
+                    "time_error": rs[0]["time_error"], "dt_lambda_max": rs[0]["dt_lambda_max"],
                     "best": f"{best['choice']} {best['setting']}".strip() if best else None,
                     "best_seconds_per_step": best["seconds_per_step"] if best else None,
                     "explicit_stable": explicit["stable"] if explicit else None})
@@ -491,11 +508,14 @@ def to_markdown(result: Mapping[str, Any]) -> str:
                "same dt; `vs exact`: max |T - exp(-t L/dt) T0| (K); `time err`: the direct solve's own "
                "distance from exact (backward Euler's time-discretisation error). Explicit runs with "
                "dt*lambda_max > 2 are unstable and not reported.", "",
-               "### Cheapest choice within the time-discretisation error", ""]
-        md += _md_table(["snapshot", "initial", "k", "dt", "time err (K)", "cheapest", "ms/step", "explicit stable"],
-                        ([b["snapshot"], b["initial"], _g(b["k"]), _g(b["dt"]), _g(b["time_error"]), b["best"] or "—",
+               "### Cheapest choice as accurate as backward Euler", "",
+               f"Error from the exact solution within {AS_ACCURATE:g} times backward Euler's own time error.", ""]
+        md += _md_table(["snapshot", "initial", "k", "dt", "dt λmax", "time err (K)", "cheapest", "ms/step",
+                         "explicit stable"],
+                        ([b["snapshot"], b["initial"], _g(b["k"]), _g(b["dt"]), _g(b["dt_lambda_max"]),
+                          _g(b["time_error"]), b["best"] or "—",
                           _g(None if b["best_seconds_per_step"] is None else 1e3 * b["best_seconds_per_step"]),
-                          _g(b["explicit_stable"])] for b in best_within_time_error(rows)))
+                          _g(b["explicit_stable"])] for b in cheapest_as_accurate(rows)))
         md += ["", "### Every run", ""]
         md += _md_table(["snapshot", "initial", "k", "dt", "steps", "choice", "setting", "stable", "ms/step",
                          "iters/step", "error (K)", "vs exact (K)", "time err (K)", "dt λmax"],
@@ -574,7 +594,7 @@ class _Panel:
             return (1e-3, 1.0) if log else (0.0, 1.0)
         lo, hi = min(v), max(v)
         if log:
-            lo, hi = math.floor(math.log10(lo)), math.ceil(math.log10(hi))
+            lo, hi = math.floor(math.log10(lo) - 0.05), math.ceil(math.log10(hi) + 0.05)  # markers off the frame
             if hi - lo < 1:
                 hi = lo + 1
             return (lo, hi)
@@ -775,13 +795,14 @@ def plot(result: Mapping[str, Any]):
 
 
 def format_summary(result: Mapping[str, Any], files: Mapping[str, str] | None = None) -> str:
-    """What ``bench trade`` prints: the cheapest-within-time-error table, PBF and neighbours."""
+    """What ``bench trade`` prints: the cheapest choice as accurate as backward Euler for each
+    thermal problem, then PBF, neighbours and renderers."""
     rows = result["rows"]
     lines = []
-    best = best_within_time_error(rows)
+    best = cheapest_as_accurate(rows)
     if best:
         lines.append(f"{'snapshot':<8} {'initial':<7} {'k':>5} {'dt':>7} {'time err K':>10}  "
-                     f"{'cheapest within it':<20} {'ms/step':>8}  explicit")
+                     f"{'cheapest as accurate':<20} {'ms/step':>8}  explicit")
         for b in best:
             lines.append(f"{b['snapshot']:<8} {b['initial']:<7} {b['k']:>5g} {b['dt']:>7g} {_g(b['time_error']):>10}  "
                          f"{(b['best'] or '-'):<20} {_g(None if b['best_seconds_per_step'] is None else 1e3 * b['best_seconds_per_step']):>8}  "

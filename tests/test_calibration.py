@@ -27,7 +27,7 @@ def model(knobs):
     return {
         "cooling_rate": 9000.0 * (1 - 0.6 * knobs["height"]) * (1 + 0.3 * (knobs["spread"] - 0.5)),
         "buoyancy": 0.4 * (1 - 0.7 * knobs["spread"]) * (1 + 0.1 * (knobs["volume"] - 0.5)),
-        "vorticity": 0.03 * knobs["turbulence"] * (1 - 0.2 * (knobs["height"] - 0.5)) + 0.001,
+        "vorticity": 0.03 * knobs["turbulence"] - 0.004 * (knobs["height"] - 0.5) + 0.005,
     }
 
 

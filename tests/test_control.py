@@ -56,6 +56,10 @@ def test_open_loop_radius_follows_targets():
     lo_w, _ = tg.RANGES["width"]
     lo_s, _ = tg.RANGES["spread"]
     assert params["emitter_radius"] == pytest.approx(0.5 * (lo_w - lo_s) * 10.0)
+    # spread does not move the emitter: it widens the body instead
+    other = dict(params)
+    Controller({"volume": 0.0, "height": 0.5, "spread": 1.0, "turbulence": 0.0}).apply_open_loop(other)
+    assert other["emitter_radius"] == params["emitter_radius"]
     assert params["emission_rate"] / params["emitter_radius"] ** 2 == pytest.approx(rate_per_area)  # n ~ R^2
 
 

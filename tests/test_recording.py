@@ -2,6 +2,7 @@
 click options, and that nothing of rerun is imported while recording is off."""
 from __future__ import annotations
 
+import importlib.util
 import signal
 import socket
 import subprocess
@@ -27,6 +28,8 @@ from flamecli.recording import (
 )
 
 STEPS = 6
+#: rerun-sdk is the optional extra ``flamecli[rerun]``; without it only the off path is tested.
+needs_rerun = pytest.mark.skipif(importlib.util.find_spec("rerun") is None, reason="rerun-sdk not installed")
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +62,7 @@ def test_off_by_default_imports_no_rerun():
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
+@needs_rerun
 def test_records_every_step_and_renames_on_close(tmp_path, sim_factory):
     sim = sim_factory()
     final = tmp_path / "run.rrd"
@@ -89,6 +93,7 @@ def test_records_every_step_and_renames_on_close(tmp_path, sim_factory):
     assert names, "the stage series are named"
 
 
+@needs_rerun
 def test_failed_run_keeps_only_the_partial_file(tmp_path, sim_factory):
     sim = sim_factory()
     final = tmp_path / "fail.rrd"
@@ -116,6 +121,7 @@ rec.close()
 """
 
 
+@needs_rerun
 def test_killed_run_leaves_no_final_file(tmp_path):
     final = tmp_path / "killed.rrd"
     proc = subprocess.Popen([sys.executable, "-c", _KILLED_RUN, str(final)], stdout=subprocess.PIPE, text=True)
@@ -139,6 +145,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@needs_rerun
 def test_streams_to_a_viewer(sim_factory):
     import rerun as rr
 
@@ -198,3 +205,32 @@ def test_chain_and_colours():
     assert c.dtype == np.uint8 and c.shape == (4, 4)
     assert (c[0] == c[1]).all() and (c[2] == c[3]).all()  # clamped to the ramp's ends
     assert c[2, 1] > c[1, 1] and (c[:, 3] == 255).all()  # hotter is brighter
+
+
+@pytest.mark.parametrize("command", [
+    ["simulate", "--steps", "12"],
+    ["measure", "--window", "0.005:0.012", "--seeds", "2"],
+    ["render", "--steps", "4", "--every", "2", "--preroll", "0.01", "--size", "32x32", "--renderer", "raymarch",
+     "--quiet"],
+])
+def test_each_command_records_the_documented_entities(tmp_path, command):
+    from click.testing import CliRunner
+
+    from flamecli.cli import main
+
+    rrd = tmp_path / "run.rrd"
+    args = list(command) + ["--rerun", str(rrd)]
+    if command[0] == "render":
+        args += ["--out", str(tmp_path / "frames")]
+    res = CliRunner().invoke(main, args, catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    from rerun.chunk import RrdReader
+
+    rows = set(RrdReader(str(rrd)).store().schema().entity_paths())
+    assert rows_by_entity(rrd)["/world/particles"] >= 4  # per step, not only once
+    for entity in ("/world/particles", "/world/floor", "/world/emitter", "/scene", "/stats/particles", "/stats/size",
+                   "/stats/heat/iterations", "/stats/pbf/density_error", "/timing/stages"):
+        assert any(e == entity or e.startswith(entity + "/") for e in rows), (entity, sorted(rows))
+    if command[0] == "render":
+        assert any(e.startswith("/frames") for e in rows)
+    assert not list(tmp_path.glob("*.partial*"))

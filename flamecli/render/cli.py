@@ -135,13 +135,16 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, pr
                ramp: Any = "blackbody", camera: Any = None, fps: float = 30.0,
                preview: Any = None, flipbook: Any = None, overwrite: bool = False,
                quiet: bool = False, settings: Mapping[str, Any] | None = None,
-               ramp_base_dir: str | Path | None = None) -> dict:
+               ramp_base_dir: str | Path | None = None, on_start: Callable | None = None,
+               step_callback: Callable | None = None, on_frame: Callable | None = None) -> dict:
     """Simulate and render a sequence into ``out_dir``; returns the manifest (also written
     to ``out_dir/manifest.json``, last).
 
     ``settings`` holds prefixed parameter values (``render.opacity``, ``gl.slices``,
     ``raymarch.step``) on top of those in the simulation's resolved ``params``.
     ``ramp`` is a built-in name, a PNG strip path or a list of ``[t, r, g, b]`` stops.
+    Hooks (for recording the run): ``on_start(sim)`` once the simulation exists,
+    ``step_callback(sim)`` after every step, ``on_frame(rgba8, sim)`` after every frame.
     """
     t_start = time.perf_counter()
     steps = _positive_int("--steps", steps, 1)
@@ -167,6 +170,8 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, pr
     out = output.prepare_out_dir(out_dir, overwrite)
 
     sim = sim_factory()
+    if on_start is not None:
+        on_start(sim)
     values = {**dict(getattr(sim, "params", {}) or {}), **dict(settings or {})}
     rs = resolve_settings(values, sim.params, float(sim.h))
     transfer = Transfer(colour_ramp, rs.opacity)
@@ -178,7 +183,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, pr
     try:
         t0 = time.perf_counter()
         if preroll:
-            sim.run(preroll)
+            sim.run(preroll, callback=step_callback)
         stage["preroll"] = time.perf_counter() - t0
         time_after_preroll = float(sim.time)
         x0 = np.asarray(sim.state.x)
@@ -196,7 +201,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, pr
         try:
             for i in range(n_frames):
                 t0 = time.perf_counter()
-                sim.run(every)
+                sim.run(every, callback=step_callback)
                 t1 = time.perf_counter()
                 x, T = np.asarray(sim.state.x), np.asarray(sim.state.T)
                 volume = splat_particles(grid, x, T, **splat_args)
@@ -204,8 +209,11 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, pr
                 image = engine.render(volume, cam, transfer, (width, height))
                 t3 = time.perf_counter()
                 name = output.FRAME_PATTERN.format(i)
-                output.write_png(out / name, to_srgb8(image))
+                rgba8 = to_srgb8(image)
+                output.write_png(out / name, rgba8)
                 t4 = time.perf_counter()
+                if on_frame is not None:
+                    on_frame(rgba8, sim)
                 stage["simulate"] += t1 - t0
                 stage["splat"] += t2 - t1
                 stage["render"] += t3 - t2
