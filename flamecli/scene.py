@@ -98,7 +98,7 @@ KNOB_PARAMS: tuple[Param, ...] = tuple(
 )
 KNOB_SPACE = ParamSpace.of(KNOB_PARAMS)
 
-PLUGIN_DEFAULTS = {"mapper": "thesis", "thermal": "cg", "neighbours": "grid", "renderer": "auto"}
+PLUGIN_DEFAULTS = {"mapper": "calibrated", "thermal": "cg", "neighbours": "grid", "renderer": "auto"}
 
 
 @dataclass(frozen=True)

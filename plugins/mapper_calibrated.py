@@ -16,6 +16,7 @@ from flamecli import calibration, targets
 from flamecli.params import BadInput, Param
 
 _CACHE: dict[str, dict] = {}
+_WARNED: set[str] = set()  # each distinct warning is printed once per process
 
 
 class CalibratedMapper:
@@ -47,7 +48,9 @@ class CalibratedMapper:
                        "--calibration FILE, or use --mapper thesis")
             if self.strict:
                 raise BadInput(message)
-            print(f"flamecli: warning: {message}", file=sys.stderr)
+            if message not in _WARNED:
+                _WARNED.add(message)
+                print(f"flamecli: warning: {message}", file=sys.stderr)
             self.warnings.append(message)
         radius = targets.emitter_radius(knobs, fixed["domain_size"])
         out = calibration.evaluate(cal, knobs)

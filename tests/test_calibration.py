@@ -67,6 +67,9 @@ def test_stale_calibration_is_reported(tmp_path, capsys, registry):
     path = tmp_path / "cal.json"
     path.write_text(json.dumps(data))
     scene = Scene().with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": str(path)})
+    import flamecli_plugins.mapper_calibrated as mc
+
+    mc._WARNED.clear()
     scene.resolve(registry)  # matching settings: silent
     assert "warning" not in capsys.readouterr().err
     stale = scene.with_changes(overrides={"conductivity": 3.0})

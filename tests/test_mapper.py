@@ -31,10 +31,10 @@ def test_height_eqs_2_52_2_53_and_turbulence_2_54():
 
 
 def test_rates_are_per_second(registry):
-    res = Scene().resolve(registry)
+    res = Scene().with_changes(plugins={"mapper": "thesis"}).resolve(registry)
     m = ThesisMapper()
     assert res["emission_rate"] == pytest.approx(30 / 0.001)
     assert res["cooling_rate"] == pytest.approx(m.delta_t(0.5, m.beta(0.0)) / 0.001)
     # a different dt keeps the rates: the flame's look does not depend on dt
-    res2 = Scene().with_changes(overrides={"dt": 0.0005}).resolve(registry)
+    res2 = Scene().with_changes(overrides={"dt": 0.0005}, plugins={"mapper": "thesis"}).resolve(registry)
     assert res2["emission_rate"] == res["emission_rate"] and res2["cooling_rate"] == res["cooling_rate"]

@@ -430,10 +430,12 @@ def test_run_render_with_the_real_simulation(tmp_path):
     from flamecli.presets import load_preset, preset_from_dict
     from flamecli.solver import Simulation
 
-    m = run_render(lambda: Simulation(load_preset("default")), steps=4, every=2, preroll=30,
+    # a pre-roll of about 4 lifetimes (the command's default): the flame has settled, so it
+    # stays inside the grid and the camera fitted after it
+    m = run_render(lambda: Simulation(load_preset("default")), steps=4, every=2, preroll=230,
                    out_dir=tmp_path / "real", size=(48, 64), renderer="raymarch", quiet=True)
-    assert [f["step"] for f in m["frames"]] == [32, 34]
-    assert m["frames"][1]["time"] == pytest.approx(34 * 0.001)
+    assert [f["step"] for f in m["frames"]] == [232, 234]
+    assert m["frames"][1]["time"] == pytest.approx(234 * 0.001)
     scene = preset_from_dict(m["scene"])  # the manifest's scene loads back as a preset
     assert scene.plugins["renderer"] == "raymarch" and scene.name == "default"
     assert m["plugins"]["thermal"]["name"] and m["plugins"]["thermal"]["version"]

@@ -40,7 +40,11 @@ def test_ten_times_emission_scales_the_emitter():
     ten = stress.case_scene(dict(case, emission_factor=10)).resolve()
     assert ten["emission_rate"] == pytest.approx(10 * one["emission_rate"])
     assert ten["emitter_radius"] == pytest.approx(math.sqrt(10) * one["emitter_radius"])
-    assert one["emitter_radius"] == pytest.approx(0.75)  # the mapper's value at volume 1 (eq. 2.47)
+    # 1x is the mapper's own value at volume 1
+    from flamecli.presets import load_preset
+
+    mapper = load_preset(case["preset"]).with_changes(knobs=case["knobs"]).resolve()
+    assert one["emitter_radius"] == pytest.approx(mapper["emitter_radius"])
 
 
 def test_verdict_band():

@@ -116,9 +116,13 @@ class FakeSimulation:
         self.step_index += 1
         self._update()
 
-    def run(self, n_steps: int) -> None:
+    def run(self, n_steps: int, callback=None) -> None:
+        """Jump ``n_steps`` ahead (the cloud depends only on the step); ``callback(self)``
+        once at the end, as a stand-in for the per-step callback of Simulation.run."""
         self.step_index += int(n_steps) - 1
         self.step()
+        if callback is not None:
+            callback(self)
 
     def report(self) -> dict:
         return {"steps": self.step_index, "time": self.time, "particles": self._n,
