@@ -108,14 +108,15 @@ def _apply_box(pts, n, dp, lo, hi):
             pts[i, a] = min(max(pts[i, a] + dp[i, a], lo[a]), hi[a])
 
 
-def _dambreak(n_target: int, iterations: int, steps: int, repeats: int, threads: int | None):
+def _dambreak(n_target: int, iterations: int, steps: int, repeats: int, threads: int | None,
+              support_factor: float = 2.0):
     from .plugins import registry
     from .solver import _set_threads
 
     threads = _set_threads(threads)
     side = max(2, round(n_target ** (1 / 3)))
     spacing = 0.05
-    h = 2.0 * spacing
+    h = support_factor * spacing
     rest_density = 1000.0
     mass = rest_density * spacing ** 3
     ticks = (np.arange(side) + 0.5) * spacing

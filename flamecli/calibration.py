@@ -36,7 +36,7 @@ FORMAT_VERSION = 1
 
 #: settings a calibration depends on: every core parameter the mapper does not set, except
 #: time-step-like numerics that the rates already make irrelevant and drawing-only ones
-_NOT_FINGERPRINTED = {"dt", "particle_radius", "temperature_tolerance", "emitter_radius", "emission_rate",
+_NOT_FINGERPRINTED = {"dt", "particle_radius", "temperature_tolerance", "reorder_every", "emitter_radius", "emission_rate",
                       "buoyancy", "cooling_rate", "vorticity"}
 FINGERPRINT_KEYS = tuple(p.name for p in CORE_PARAMS if p.name not in _NOT_FINGERPRINTED)
 

@@ -78,6 +78,9 @@ CORE_PARAMS: tuple[Param, ...] = (
     Param("buoyancy_density", "rest", "density that divides the buoyancy force of eq. 2.12: "
           "'rest' (rho0, decision) or 'sph' (the particle's SPH density)", choices=("rest", "sph"),
           group=_s),
+    Param("reorder_every", 20, "every this many steps the particles are sorted by grid cell so "
+          "that neighbours sit close in memory (speed only; 0: never)", "steps", 0, 100000,
+          kind=int, group=_s),
     Param("temperature_tolerance", 0.5, "a heat step that leaves [T_amb, T0] by more than this "
           "stops the run as unstable", "K", 0.0, 1e4, group=_s),
 )

@@ -315,6 +315,19 @@ class Simulation:
         self.stats.deleted_walls += int(walls.sum())
         if cooled.any() or walls.any():
             s.compact(~(cooled | walls))
+        every = self.params["reorder_every"]
+        if every and (self.step_index + 1) % every == 0 and s.n > 1:
+            self._reorder()
+
+    def _reorder(self) -> None:
+        """Sort the particles by support-radius cell (y, then z, then x; stable, so the order
+        is deterministic): neighbours then sit close in memory, and every kernel reads them
+        with fewer cache misses.  Only the speed changes, not the method."""
+        x = self.state.x
+        cells = np.floor((x - x.min(axis=0)) / self.h).astype(np.int64)
+        dims = cells.max(axis=0) + 1
+        key = (cells[:, 1] * dims[2] + cells[:, 2]) * dims[0] + cells[:, 0]
+        self.state.permute(np.argsort(key, kind="stable"))
 
     # ------------------------------------------------------------------ read-outs
     def fluid_neighbour_counts(self) -> np.ndarray:

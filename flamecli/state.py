@@ -98,5 +98,10 @@ class ParticleState:
             self.n = len(idx)
         return removed
 
+    def permute(self, order: np.ndarray) -> None:
+        """Reorder the live particles: particle ``i`` becomes the old ``order[i]``."""
+        for arr in self._arrays.values():
+            arr[: self.n] = arr[order]
+
     def as_dict(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name).copy() for name in self._arrays}
