@@ -68,9 +68,11 @@ def main() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--save", type=click.Path(dir_okay=False), default=None, metavar="FILE.npz",
               help="Save the final particle state (positions, velocities, temperatures, densities).")
+@click.option("--save-preset", type=click.Path(dir_okay=False), default=None, metavar="FILE.toml",
+              help="Save the run's scene as a preset; `--preset FILE.toml` runs it again.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
-def simulate(steps: int, as_json: bool, save: str | None, quiet: bool, **kwargs) -> None:
+def simulate(steps: int, as_json: bool, save: str | None, save_preset: str | None, quiet: bool, **kwargs) -> None:
     """Simulate a flame for --steps time steps and report what happened.
 
     The report gives live particles, speed (wall_seconds exclude kernel compilation,
@@ -86,6 +88,8 @@ def simulate(steps: int, as_json: bool, save: str | None, quiet: bool, **kwargs)
         raise BadInput(f"--steps {steps}: must be zero or more")
     if save is not None and not save.endswith(".npz"):
         raise BadInput(f"--save {save!r}: the file name must end in .npz")
+    if save_preset is not None and not save_preset.endswith(".toml"):
+        raise BadInput(f"--save-preset {save_preset!r}: the file name must end in .toml")
     scene = scene_from_options(opts)
     sim = Simulation(scene, threads=opts.get("threads"))
     with _recording(rerun_opts, sim) as rec:
@@ -106,6 +110,12 @@ def simulate(steps: int, as_json: bool, save: str | None, quiet: bool, **kwargs)
             np.savez(tmp, x=sim.state.x, v=sim.state.v, T=sim.state.T, rho=sim.state.rho,
                      step=sim.step_index, time=sim.time, params=json.dumps(sim.params))
         result["saved"] = save
+    if save_preset is not None:
+        from .presets import to_toml
+
+        with atomic_path(save_preset) as tmp:
+            tmp.write_text(to_toml(sim.scene.to_preset()), encoding="utf-8")
+        result["saved_preset"] = save_preset
     if as_json:
         print_json(result)
     else:

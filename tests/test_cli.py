@@ -133,3 +133,14 @@ def test_render_refuses_non_empty_folder(tmp_path):
     res = invoke("render", "--steps", "2", "--renderer", "raymarch", "--size", "32x32", "--out", str(tmp_path))
     assert res.exit_code == 2 and "--overwrite" in res.stderr
     assert [p.name for p in tmp_path.iterdir()] == ["precious.txt"]
+
+
+def test_saved_preset_loads_back_to_the_same_run(tmp_path):
+    preset = tmp_path / "mine.toml"
+    first = invoke("simulate", "--steps", "25", "--height", "0.7", "--set", "cg.rtol=1e-7", "--seed", "3",
+                   "--save-preset", str(preset), "--json")
+    assert first.exit_code == 0, first.output
+    again = invoke("simulate", "--steps", "25", "--preset", str(preset), "--json")
+    a, b = json.loads(first.stdout), json.loads(again.stdout)
+    assert a["params"] == b["params"] and a["seed"] == b["seed"] == 3
+    assert a["size"] == b["size"] and a["particles"] == b["particles"]  # the same run, bit for bit
