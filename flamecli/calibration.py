@@ -25,6 +25,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .parallel import parallel_map
 from .scene import CORE_PARAMS
 
 OWNER = {"cooling_rate": "height", "buoyancy": "spread", "vorticity": "turbulence"}
@@ -187,27 +188,7 @@ def run_controlled(scene, points: int, workers: int, lifetimes: float = SETTLE_L
     jobs = [(scene, k, float(v), lifetimes) for k in KNOBS if k != "volume" for v in np.linspace(0, 1, points)]
     # volume is open-loop in R; its sweep still measures how the other parameters must move
     jobs += [(scene, "volume", float(v), lifetimes) for v in np.linspace(0, 1, points)]
-    return _parallel(controlled_run, jobs, workers, progress)
-
-
-def _parallel(fn, jobs, workers, progress=None):
-    if workers <= 1:
-        out = []
-        for j in jobs:
-            out.append(fn(j))
-            if progress:
-                progress()
-        return out
-    import concurrent.futures as cf
-    import multiprocessing as mp
-
-    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        out = []
-        for r in pool.map(fn, jobs):
-            out.append(r)
-            if progress:
-                progress()
-        return out
+    return parallel_map(controlled_run, jobs, workers, progress)
 
 
 def check_sweeps(scene, points: int, seeds: int, workers: int, window="auto", progress=None) -> dict[str, Any]:
@@ -218,7 +199,7 @@ def check_sweeps(scene, points: int, seeds: int, workers: int, window="auto", pr
 
     values = [float(v) for v in np.linspace(0, 1, points)]
     jobs = [(scene.with_changes(knobs={k: v}), window, seeds, 1) for k in KNOBS for v in values]
-    results = _parallel(m._measure_point, jobs, workers, progress)
+    results = parallel_map(m._measure_point, jobs, workers, progress)
     sweeps = {}
     for i, k in enumerate(KNOBS):
         rows = [{"value": v, **r["size"], "turbulence_metric": r["turbulence_metric"]}

@@ -110,6 +110,8 @@ def clean_json(value: Any) -> Any:
         return {str(k): clean_json(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [clean_json(v) for v in value]
+    if hasattr(value, "tolist") and getattr(value, "ndim", 0) > 0:  # numpy arrays
+        return clean_json(value.tolist())
     if hasattr(value, "item") and callable(value.item):  # numpy scalars
         return clean_json(value.item())
     return value

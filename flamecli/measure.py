@@ -211,22 +211,9 @@ def sweep(scene, name: str, values, *, window="auto", seeds: int = DEFAULT_SEEDS
     for s in scenes:
         s.resolve()  # bad values fail before any work starts
     jobs = [(s, window, seeds, 1 if workers > 1 else None) for s in scenes]
-    if workers > 1:
-        import concurrent.futures as cf
-        import multiprocessing as mp
+    from .parallel import parallel_map
 
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            results = []
-            for r in pool.map(_measure_point, jobs):
-                results.append(r)
-                if progress:
-                    progress()
-    else:
-        results = []
-        for job in jobs:
-            results.append(_measure_point(job))
-            if progress:
-                progress()
+    results = parallel_map(_measure_point, jobs, workers, progress)
     rows = [{"value": float(v), **r["size"], "turbulence_metric": r["turbulence_metric"],
              "stderr": r["stderr"], "steps_per_second": r["steps_per_second"]} for v, r in zip(values, results)]
     return {"name": name, "rows": rows, "window": results[0]["window"], "seeds": results[0]["seeds"],

@@ -27,6 +27,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ..cli_common import clean_json
 from ..params import BadInput
 
 MARKER = ".flamecli-render"
@@ -45,20 +46,6 @@ _OUR_FILES = re.compile(r"^(frame_\d{5,}\.png|manifest\.json|preview\.(gif|apng)
 #: temporary files of an interrupted write that could not clean up (killed process)
 _OUR_TEMPS = re.compile(r"^\.(frame_\d{5,}\.png|manifest\.json|preview\.(gif|apng)|flipbook\.(png|json)|"
                         r"\.flamecli-render)\.\d+\.part$")
-
-
-def _clean_json(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if np.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): _clean_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean_json(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _clean_json(value.tolist())
-    if hasattr(value, "item") and callable(value.item):  # numpy scalars
-        return _clean_json(value.item())
-    return value
 
 
 def prepare_out_dir(path: str | os.PathLike, overwrite: bool) -> Path:
@@ -121,7 +108,7 @@ def write_png(final: str | os.PathLike, rgba: np.ndarray) -> Path:
 
 
 def write_json(final: str | os.PathLike, obj: Any) -> Path:
-    text = json.dumps(_clean_json(obj), indent=2, allow_nan=False) + "\n"
+    text = json.dumps(clean_json(obj), indent=2, allow_nan=False) + "\n"
     return _atomic_write_bytes(Path(final), text.encode())
 
 
