@@ -34,6 +34,8 @@ INCREASING = {"cooling_rate": False, "buoyancy": False, "vorticity": True}
 #: confinement makes, so the vorticity a knob needs shifts rather than scales
 ADDITIVE = {"vorticity"}
 FORMAT_VERSION = 1
+SETTLE_LIFETIMES = 40.0  # controlled runs last this many particle lifetimes ...
+AVERAGE_FRACTION = 0.4  # ... and the parameters are averaged over the last 40% of them
 
 #: settings a calibration depends on: every core parameter the mapper does not set, except
 #: time-step-like numerics that the rates already make irrelevant and drawing-only ones
@@ -136,23 +138,78 @@ def fit(runs: list[dict[str, Any]], fingerprint_params: Mapping[str, Any], meta:
 
 
 def evaluate(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> dict[str, float]:
-    """Physical parameters for ``knobs`` (the calibrated mapper's core)."""
+    """Physical parameters for ``knobs`` (the calibrated mapper's core).
+
+    With a grid of controlled runs over every combination of the knobs at a few levels
+    (``cal["grid"]``), the interactions come from its multilinear interpolation ``G``:
+    ``p = f(own) * G(knobs) / G(knobs, others at 0.5)`` (vorticity: ``f + G - G_0.5``);
+    without one, from the separable compensation factors."""
     from scipy.interpolate import PchipInterpolator
 
     out = {}
+    grid = cal.get("grid")
     for param, curve in cal["curves"].items():
         x, y = np.array(curve["x"]), np.array(curve["y"])
         value = float(PchipInterpolator(x, y)(np.clip(knobs[curve["knob"]], x[0], x[-1])))
-        for k, coef in cal["compensation"].get(param, {}).items():
-            c = float(np.polyval(coef, knobs[k] - 0.5))
-            value = value + c if param in ADDITIVE else value * max(0.05, c)
+        if grid is not None:
+            centred = {k: (knobs[k] if k == curve["knob"] else 0.5) for k in knobs}
+            here, there = _grid_value(grid, param, knobs), _grid_value(grid, param, centred)
+            if param in ADDITIVE:
+                value += here - there
+            elif there > 0:
+                value *= max(0.05, here / there)
+        else:
+            for k, coef in cal["compensation"].get(param, {}).items():
+                c = float(np.polyval(coef, knobs[k] - 0.5))
+                value = value + c if param in ADDITIVE else value * max(0.05, c)
         out[param] = max(value, 0.0)
     return out
 
 
+def _grid_value(grid: Mapping[str, Any], param: str, knobs: Mapping[str, float]) -> float:
+    from scipy.interpolate import RegularGridInterpolator
+
+    from .scene import KNOBS
+
+    levels = np.array(grid["levels"], float)
+    table = np.array(grid["params"][param], float)
+    point = [float(np.clip(knobs[k], levels[0], levels[-1])) for k in KNOBS]
+    return float(RegularGridInterpolator([levels] * len(KNOBS), table)(point)[0])
+
+
+def grid_runs(scene, levels, workers: int, lifetimes: float = SETTLE_LIFETIMES, progress=None):
+    """Controlled runs at every combination of the knobs at ``levels``."""
+    import itertools
+
+    from .scene import KNOBS
+
+    combos = list(itertools.product(levels, repeat=len(KNOBS)))
+    jobs = [(scene, dict(zip(KNOBS, c)), lifetimes) for c in combos]
+    return parallel_map(_controlled_at, jobs, workers, progress)
+
+
+def _controlled_at(args):
+    scene, knobs, lifetimes = args
+    knob, value = "volume", knobs["volume"]
+    run = controlled_run((scene.with_changes(knobs=knobs), knob, value, lifetimes, knobs))
+    run["knobs"] = knobs
+    return run
+
+
+def grid_table(runs, levels) -> dict[str, Any]:
+    from .scene import KNOBS
+
+    index = {float(v): i for i, v in enumerate(levels)}
+    shape = (len(levels),) * len(KNOBS)
+    tables = {p: np.zeros(shape) for p in OWNER}
+    for r in runs:
+        at = tuple(index[float(r["knobs"][k])] for k in KNOBS)
+        for p in OWNER:
+            tables[p][at] = r["params"][p]
+    return {"levels": [float(v) for v in levels], "params": {p: t.tolist() for p, t in tables.items()}}
+
+
 # --------------------------------------------------------------------------- running
-SETTLE_LIFETIMES = 40.0  # controlled runs last this many particle lifetimes ...
-AVERAGE_FRACTION = 0.4  # ... and the parameters are averaged over the last 40% of them
 
 
 def controlled_run(args) -> dict[str, Any]:
@@ -160,9 +217,12 @@ def controlled_run(args) -> dict[str, Any]:
     from .measure import lifetime
     from .solver import Simulation
 
-    scene, knob, value, lifetimes = args
-    knobs = {k: 0.5 for k in scene.knobs}
-    knobs[knob] = value
+    scene, knob, value, lifetimes = args[:4]
+    if len(args) > 4:
+        knobs = dict(args[4])
+    else:
+        knobs = {k: 0.5 for k in scene.knobs}
+        knobs[knob] = value
     sim = Simulation(scene.with_changes(knobs=knobs, control=True), threads=1)
     elapsed = 0.0
     sums = {p: 0.0 for p in OWNER}

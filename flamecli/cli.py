@@ -378,6 +378,9 @@ def _print_sweep(r):
 @click.option("--points", type=int, default=6, show_default=True, help="Controlled runs per knob.")
 @click.option("--lifetimes", type=float, default=40.0, show_default=True,
               help="Length of each controlled run, in particle lifetimes.")
+@click.option("--grid-levels", type=int, default=3, show_default=True,
+              help="Also run controlled flames at every combination of the knobs at this many levels "
+                   "(3: 0, 0.5, 1; 81 runs) for the interactions; 0: separable compensation only.")
 @click.option("--check-points", type=int, default=6, show_default=True,
               help="Points per knob of the before/after linearity sweeps (0: skip them).")
 @click.option("--check-seeds", type=int, default=2, show_default=True, help="Seeds of the check sweeps.")
@@ -385,7 +388,8 @@ def _print_sweep(r):
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
-def calibrate(preset, out, points, lifetimes, check_points, check_seeds, workers, as_json, quiet) -> None:
+def calibrate(preset, out, points, lifetimes, grid_levels, check_points, check_seeds, workers, as_json,
+              quiet) -> None:
     """Fit the calibrated mapper to this solver, and show linearity before and after.
 
     For each knob, a sweep of flames held at the knobs' linear targets by the feedback
@@ -408,7 +412,9 @@ def calibrate(preset, out, points, lifetimes, check_points, check_seeds, workers
     workers = workers or os.cpu_count() or 1
     scene = load_preset(preset).with_changes(plugins={"mapper": "thesis"}, control=False)
     resolved = scene.resolve()
-    total = 4 * points + (2 * 4 * check_points if check_points else 0)
+    if grid_levels == 1 or grid_levels < 0:
+        raise BadInput(f"--grid-levels {grid_levels}: 0, or at least 2")
+    total = 4 * points + grid_levels ** 4 + (2 * 4 * check_points if check_points else 0)
     progress = Progress(total, "calibrating", quiet)
     try:
         runs = cal.run_controlled(scene, points, workers, lifetimes, progress.update)
@@ -418,6 +424,11 @@ def calibrate(preset, out, points, lifetimes, check_points, check_seeds, workers
         data = cal.fit(runs, cal.fingerprint(resolved.params),
                        {"emission_per_area": base_rate, "points": points, "lifetimes": lifetimes,
                         "flamecli_version": flamecli.__version__, "preset": scene.name})
+        if grid_levels:
+            import numpy as _np
+
+            levels = [float(v) for v in _np.linspace(0, 1, grid_levels)]
+            data["grid"] = cal.grid_table(cal.grid_runs(scene, levels, workers, lifetimes, progress.update), levels)
         result = {"calibration": {k: data[k] for k in ("curves", "compensation", "fingerprint")},
                   "saturated_runs": [r for r in runs if r["saturated"]]}
         if check_points:

@@ -117,3 +117,29 @@ def test_reduced_linearity_check_height():
     assert ly[0] < ly[1] < ly[2]
     fit = line_fit([0.0, 0.5, 1.0], ly)
     assert fit["max_deviation"] < 0.15, ly
+
+
+def test_grid_captures_interactions_a_separable_model_cannot():
+    import itertools
+
+    levels = [0.0, 0.5, 1.0]
+
+    def truth(k):  # cooling needs depend on height and spread together (not separable)
+        base = model(k)
+        base["cooling_rate"] *= 1 + 0.4 * k["height"] * k["spread"]
+        return base
+
+    runs = synthetic_runs()
+    for r in runs:
+        knobs = {q: 0.5 for q in KNOBS}
+        knobs[r["knob"]] = r["value"]
+        r["params"] = truth(knobs)
+    data = cal.fit(runs, {}, {"emission_per_area": 1.0})
+    grid_runs = [{"knobs": dict(zip(KNOBS, c)), "params": truth(dict(zip(KNOBS, c)))}
+                 for c in itertools.product(levels, repeat=4)]
+    data["grid"] = cal.grid_table(grid_runs, levels)
+    corner = {"volume": 0.0, "height": 1.0, "spread": 1.0, "turbulence": 0.0}
+    got = cal.evaluate(data, corner)["cooling_rate"]
+    assert got == pytest.approx(truth(corner)["cooling_rate"], rel=0.01)
+    separable = cal.evaluate({k: v for k, v in data.items() if k != "grid"}, corner)["cooling_rate"]
+    assert abs(separable / truth(corner)["cooling_rate"] - 1) > 0.05  # what the grid fixes
