@@ -547,7 +547,7 @@ def presets(as_json: bool) -> None:
 # --------------------------------------------------------------------------- bench
 @main.group()
 def bench() -> None:
-    """Benchmarks: speed of the solver (`flame bench speed`)."""
+    """Benchmarks: solver speed (`speed`), rendering speed (`render`), cost against error (`trade`)."""
 
 
 @bench.command("speed")
