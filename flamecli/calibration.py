@@ -11,7 +11,11 @@ each settles at.  From those it fits, per physical parameter ``p_j`` owned by kn
   on height); for vorticity an additive shift ``P_j(k, knob_k) - P_j(k, 0.5)`` instead,
 
 and the calibrated mapper evaluates ``p_j = f_j(knob_o(j)) * prod_k c_kj(knob_k)`` (vorticity:
-``f_j + sum_k c_kj``).  The
+``f_j + sum_k c_kj``).  With ``--grid-levels`` (3 by default) it also runs controlled flames
+at every combination of the knobs at those levels; their multilinear interpolation ``G``
+then replaces the separable factors: ``p_j = f_j(own) * G(knobs) / G(own, others at 0.5)``.
+The separable form cannot represent interactions such as a tall flame's own swirl at
+turbulence 0; the grid can (measured: README, "Measuring, calibrating, controlling").  The
 emitter radius is open-loop (``2R = width* - spread*``) and the emission rate follows
 ``n ~ R^2`` (eq. 2.48).  The file records the solver settings it was fitted for; a scene
 whose settings differ is reported (stderr and the run's report), never silently used.
