@@ -255,7 +255,9 @@ def _run_render_recorded(run_render, rec, resolved, opts, steps, every, preroll,
 @click.option("--seeds", type=int, default=None, metavar="N",
               help="Independent seeds --seed .. --seed+N-1 (default 5; 1 with --window thesis).")
 @click.option("--sweep", default=None, metavar="NAME",
-              help="Sweep a knob (volume, height, spread, turbulence) or any declared parameter.")
+              help="Sweep a knob (volume, height, spread, turbulence) or any declared parameter; 'all' "
+                   "sweeps every knob (the others at the scene's values) and reports linearity and "
+                   "cross-talk as fractions of each metric's own range.")
 @click.option("--points", type=int, default=11, show_default=True, help="Points of a sweep.")
 @click.option("--range", "value_range", default=None, metavar="LO:HI",
               help="Range of a parameter sweep (knobs: 0:1; parameters: 0.5x to 1.5x of the resolved value).")
@@ -305,6 +307,20 @@ def measure(window, seeds, sweep, points, value_range, workers, as_json, quiet, 
         raise BadInput("--rerun records one run; it cannot be combined with --sweep")
     if points < 2:
         raise BadInput(f"--points {points}: a sweep needs at least 2")
+    if sweep == "all":
+        from . import calibration as cal
+
+        progress = Progress(4 * points, "sweeping every knob", quiet)
+        try:
+            checks = cal.check_sweeps(scene, points, seeds, workers, window=win, progress=progress.update)
+        finally:
+            progress.close()
+        summary = cal.summary_rows(checks)
+        if as_json:
+            print_json({"summary": summary, "sweeps": checks})
+        else:
+            _print_summary(summary)
+        return
     values = _sweep_values(scene, sweep, points, value_range)
     progress = Progress(len(values), f"sweeping {sweep}", quiet)
     try:
@@ -341,6 +357,13 @@ def _sweep_values(scene, name, points, value_range):
     if name not in KNOBS and param.kind is int:
         values = np.unique(np.round(values).astype(int))
     return [v.item() for v in values]
+
+
+def _print_summary(rows) -> None:
+    click.echo(f"  {'knob':<11} {'metric':<18} {'R^2':>7} {'max dev':>8}  cross-talk (fraction of own range)")
+    for row in rows:
+        ct = ", ".join(f"{m} {v:+.3f}" if v is not None else f"{m} -" for m, v in row["cross_talk"].items())
+        click.echo(f"  {row['knob']:<11} {row['metric']:<18} {row['r2']:7.4f} {100 * row['max_deviation']:7.1f}%  {ct}")
 
 
 def _print_measure(r):
@@ -456,10 +479,7 @@ def calibrate(preset, out, points, lifetimes, grid_levels, check_points, check_s
         if label not in result:
             continue
         click.echo(f"{label} ({'thesis mapper' if label == 'before' else 'calibrated mapper'}):")
-        click.echo(f"  {'knob':<11} {'metric':<18} {'R^2':>7} {'max dev':>8}  cross-talk (fraction of own range)")
-        for row in result[label]:
-            ct = ", ".join(f"{m} {v:+.3f}" if v is not None else f"{m} -" for m, v in row["cross_talk"].items())
-            click.echo(f"  {row['knob']:<11} {row['metric']:<18} {row['r2']:7.4f} {100 * row['max_deviation']:7.1f}%  {ct}")
+        _print_summary(result[label])
     if result["saturated_runs"]:
         click.echo(f"saturated controlled runs: {len(result['saturated_runs'])}", err=True)
     if out:

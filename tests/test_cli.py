@@ -144,3 +144,12 @@ def test_saved_preset_loads_back_to_the_same_run(tmp_path):
     a, b = json.loads(first.stdout), json.loads(again.stdout)
     assert a["params"] == b["params"] and a["seed"] == b["seed"] == 3
     assert a["size"] == b["size"] and a["particles"] == b["particles"]  # the same run, bit for bit
+
+
+def test_measure_sweep_all_reports_every_knob():
+    res = invoke("measure", "--sweep", "all", "--points", "2", "--seeds", "1", "--window", "0.01:0.02", "--json",
+                 "--quiet")
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)["summary"]
+    assert [r["knob"] for r in summary] == ["volume", "height", "spread", "turbulence"]
+    assert all(set(r) >= {"r2", "max_deviation", "cross_talk"} for r in summary)
