@@ -203,17 +203,16 @@ def render(out_dir, steps, every, preroll, size, renderer, ramp, camera, fps, pr
         preroll = 4.0 * (tau if math.isfinite(tau) else 0.05)
     if preroll < 0:
         raise BadInput(f"--preroll {preroll}: must be zero or more seconds")
-    settings = {k: v for k, v in resolved.params.items()}
-    rec_ctx = _recording(pop_rerun_options(kwargs))
-    rec = rec_ctx.__enter__()
-    try:
-        manifest = _run_render_recorded(run_render, rec, resolved, opts, steps, every, preroll, dt, out_dir, size,
-                                        renderer, ramp, scene, camera, fps, preview, flipbook, overwrite, quiet,
-                                        settings)
-    except BaseException as exc:
-        rec_ctx.__exit__(type(exc), exc, None)
-        raise
-    rec_ctx.__exit__(None, None, None)
+    with _recording(pop_rerun_options(kwargs)) as rec:
+        manifest = run_render(
+            lambda: Simulation(resolved, threads=opts.get("threads")),
+            steps=steps, every=every, preroll=int(math.ceil(preroll / dt - 1e-9)), out_dir=out_dir, size=size,
+            renderer=renderer or scene.plugins.get("renderer") or "auto", ramp=ramp or scene.ramp or "blackbody",
+            camera=camera, fps=fps, preview=preview, flipbook=flipbook, overwrite=overwrite, quiet=quiet,
+            settings=dict(resolved.params),
+            on_start=None if rec is None else rec.begin,
+            step_callback=rec,
+            on_frame=None if rec is None else (lambda img, sim: rec.log_frame(img, sim.step_index, sim_time=sim.time)))
     if rec is not None:
         manifest["recording"] = {"seconds": rec.seconds}
     if as_json:
@@ -226,23 +225,6 @@ def render(out_dir, steps, every, preroll, size, renderer, ramp, camera, fps, pr
                f"encode {ms['encode']:.1f}")
     click.echo(f"playback: {manifest['fps']:g} fps shows {manifest['simulated_seconds_per_playback_second']:.4g} "
                f"simulated seconds per second")
-
-
-def _run_render_recorded(run_render, rec, resolved, opts, steps, every, preroll, dt, out_dir, size, renderer, ramp,
-                         scene, camera, fps, preview, flipbook, overwrite, quiet, settings):
-    import math
-
-    from .solver import Simulation
-
-    return run_render(
-        lambda: Simulation(resolved, threads=opts.get("threads")),
-        steps=steps, every=every, preroll=int(math.ceil(preroll / dt - 1e-9)), out_dir=out_dir, size=size,
-        renderer=renderer or scene.plugins.get("renderer") or "auto", ramp=ramp or scene.ramp or "blackbody",
-        camera=camera, fps=fps, preview=preview, flipbook=flipbook, overwrite=overwrite, quiet=quiet,
-        settings=settings,
-        on_start=None if rec is None else rec.begin,
-        step_callback=rec,
-        on_frame=None if rec is None else (lambda img, sim: rec.log_frame(img, sim.step_index, sim_time=sim.time)))
 
 
 # --------------------------------------------------------------------------- measure
