@@ -141,6 +141,12 @@ def _print_simulate_table(r: dict) -> None:
     width = max(len(k) for k, _ in rows)
     for key, value in rows:
         click.echo(f"{key:<{width}}  {value}")
+    if "control" in r:
+        for metric, loop in r["control"]["loops"].items():
+            measured = "-" if loop["measured"] is None else f"{loop['measured']:.4f}"
+            flag = "  SATURATED" if loop["saturated"] else ""
+            click.echo(f"{'control ' + metric:<{width}}  {measured} (target {loop['target']:.4f}, "
+                       f"via {loop['param']}){flag}")
     click.echo("stage seconds:")
     total = sum(r["stage_seconds"].values()) or 1.0
     for stage, secs in r["stage_seconds"].items():
