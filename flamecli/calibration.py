@@ -145,9 +145,10 @@ def evaluate(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> dict[str, fl
     """Physical parameters for ``knobs`` (the calibrated mapper's core).
 
     With a grid of controlled runs over every combination of the knobs at a few levels
-    (``cal["grid"]``), the interactions come from its multilinear interpolation ``G``:
-    ``p = f(own) * G(knobs) / G(knobs, others at 0.5)`` (vorticity: ``f + G - G_0.5``);
-    without one, from the separable compensation factors."""
+    (``cal["grid"]``), the interactions come from it: ``p = f(own) * G(knobs) / G(knobs,
+    others at 0.5)`` (vorticity: ``f + G - G_0.5``), ``G`` multilinear in the other knobs and
+    PCHIP along the own one (:func:`_apply_grid`); without one, from the separable
+    compensation factors."""
     from scipy.interpolate import PchipInterpolator
 
     out = {}
@@ -156,18 +157,31 @@ def evaluate(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> dict[str, fl
         x, y = np.array(curve["x"]), np.array(curve["y"])
         value = float(PchipInterpolator(x, y)(np.clip(knobs[curve["knob"]], x[0], x[-1])))
         if grid is not None:
-            centred = {k: (knobs[k] if k == curve["knob"] else 0.5) for k in knobs}
-            here, there = _grid_value(grid, param, knobs), _grid_value(grid, param, centred)
-            if param in ADDITIVE:
-                value += here - there
-            elif there > 0:
-                value *= max(0.05, here / there)
+            value = _apply_grid(grid, param, curve["knob"], knobs, value)
         else:
             for k, coef in cal["compensation"].get(param, {}).items():
                 c = float(np.polyval(coef, knobs[k] - 0.5))
                 value = value + c if param in ADDITIVE else value * max(0.05, c)
         out[param] = max(value, 0.0)
     return out
+
+
+def _apply_grid(grid: Mapping[str, Any], param: str, own: str, knobs: Mapping[str, float], value: float) -> float:
+    """The interaction correction at ``knobs``: at each grid level of the own knob, the grid's
+    value with the other knobs where they are against its value with them at 0.5
+    (multilinear in the other knobs), then interpolated smoothly (PCHIP) along the own knob,
+    so the own curve gets no kink at the grid's levels."""
+    from scipy.interpolate import PchipInterpolator
+
+    levels = np.array(grid["levels"], float)
+    corrections = []
+    for level in levels:
+        here = _grid_value(grid, param, {**knobs, own: level})
+        there = _grid_value(grid, param, {**{k: 0.5 for k in knobs}, own: level})
+        corrections.append(here - there if param in ADDITIVE else (here / there if there > 0 else 1.0))
+    at = float(np.clip(knobs[own], levels[0], levels[-1]))
+    c = float(PchipInterpolator(levels, corrections)(at)) if len(levels) > 2 else float(np.interp(at, levels, corrections))
+    return value + c if param in ADDITIVE else value * max(0.05, c)
 
 
 def _grid_value(grid: Mapping[str, Any], param: str, knobs: Mapping[str, float]) -> float:
