@@ -23,7 +23,6 @@ whose settings differ is reported (stderr and the run's report), never silently 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any, Mapping
 

@@ -263,7 +263,6 @@ def measure(window, seeds, sweep, points, value_range, workers, as_json, quiet, 
     straight-line R^2 of the knob's own metric and its cross-talk into the others.
     """
     from . import measure as m
-    from .scene import KNOBS
 
     opts = pop_scene_options(kwargs)
     rerun_opts = pop_rerun_options(kwargs)
@@ -625,10 +624,6 @@ def _register_inspect() -> None:
 
 
 _register_inspect()
-
-
-def run() -> None:  # pragma: no cover - console entry
-    main()
 
 
 if __name__ == "__main__":  # python -m flamecli.cli

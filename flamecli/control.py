@@ -34,7 +34,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from . import targets as tg
-from .measure import filtered_aabb, lifetime, min_neighbours, size_from_extent, swirl
+from .measure import lifetime, snapshot
 
 #: vorticity confinement above this blows the flame apart on this solver (METHOD.md 9.6; measured)
 EPS_VORT_MAX = 0.05
@@ -98,7 +98,7 @@ class Controller:
             self._next = sim.step_index + self._interval
         # exponential moving average over one lifetime, updated every step
         alpha = min(1.0, p["dt"] / tau) if math.isfinite(tau) else 1.0
-        metrics = self.measure(sim)
+        metrics = snapshot(sim)
         for loop in self.loops.values():
             m = metrics[loop.metric]
             loop.value = m if loop.value is None else (1 - alpha) * loop.value + alpha * m
@@ -118,13 +118,6 @@ class Controller:
         # the interval follows the lifetime as cooling changes
         self._interval = max(1, int(round(self.interval_lifetimes * lifetime(p) / p["dt"])))
         self._next = sim.step_index + self._interval
-
-    @staticmethod
-    def measure(sim) -> dict[str, float]:
-        counts = sim.fluid_neighbour_counts()
-        keep = counts >= min_neighbours(sim.params["n_max"])
-        size = size_from_extent(filtered_aabb(sim.state.x, counts, sim.params["n_max"]), sim.params)
-        return {**size, "turbulence_metric": swirl(sim.state.x, sim.state.v, keep)}
 
     def _correct(self, loop: LoopState, p: dict[str, Any], g: float) -> None:
         lo, hi = BOUNDS[loop.param]

@@ -117,6 +117,14 @@ def parse_window(text: str | None):
     return a, b
 
 
+def snapshot(sim) -> dict[str, float]:
+    """The flame now: the ``size`` object plus ``turbulence_metric``, over the non-strays."""
+    counts = sim.fluid_neighbour_counts()
+    keep = counts >= min_neighbours(sim.params["n_max"])
+    size = size_from_extent(filtered_aabb(sim.state.x, counts, sim.params["n_max"]), sim.params)
+    return {**size, "turbulence_metric": swirl(sim.state.x, sim.state.v, keep)}
+
+
 def measure_run(sim, first: int, last: int, callback=None) -> dict[str, Any]:
     """Run ``sim`` to step ``last``; per step from ``first`` on, the filtered AABB and swirl.
     Returns the per-seed reduction: medians of the sizes, mean of the swirl."""
@@ -131,12 +139,10 @@ def measure_run(sim, first: int, last: int, callback=None) -> dict[str, Any]:
         if callback is not None:
             callback(sim)
         if sim.step_index >= first:
-            counts = sim.fluid_neighbour_counts()
-            keep = counts >= min_neighbours(sim.params["n_max"])
-            size = size_from_extent(filtered_aabb(sim.state.x, counts, sim.params["n_max"]), sim.params)
+            now = snapshot(sim)
             for k in SIZE_KEYS:
-                per_step[k].append(size[k])
-            turb.append(swirl(sim.state.x, sim.state.v, keep))
+                per_step[k].append(now[k])
+            turb.append(now["turbulence_metric"])
     steps = sim.step_index
     return {
         "size": {k: float(np.median(v)) if v else 0.0 for k, v in per_step.items()},

@@ -6,7 +6,6 @@ its declaration, and repeated in the README's "Decisions" table.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
@@ -166,9 +165,6 @@ class Resolved:
     def plugin_settings(self, plugin: str) -> dict[str, Any]:
         prefix = plugin + "."
         return {k[len(prefix):]: v for k, v in self.params.items() if k.startswith(prefix)}
-
-    def as_json(self) -> str:
-        return json.dumps(dict(self.params), sort_keys=True)
 
 
 def full_space(reg: Registry) -> ParamSpace:

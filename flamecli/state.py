@@ -45,10 +45,6 @@ class ParticleState:
         if n_total > self._cap:
             self._allocate(max(n_total, 2 * self._cap))
 
-    def raw(self, name: str) -> np.ndarray:
-        """The full-capacity array (for kernels that write new particles in place)."""
-        return self._arrays[name]
-
     def __getattr__(self, name: str) -> np.ndarray:
         arrays = self.__dict__.get("_arrays")
         if arrays is not None and name in arrays:

@@ -57,7 +57,3 @@ class CalibratedMapper:
         out["emitter_radius"] = radius
         out["emission_rate"] = cal["emission_per_area"] * radius ** 2  # eq. 2.48: n ~ R^2
         return out
-
-    @staticmethod
-    def stale(fixed: Mapping[str, Any], file: str = "") -> list[str]:
-        return calibration.mismatches(calibration.load(file or None)["fingerprint"], fixed)
