@@ -23,6 +23,7 @@ whose settings differ is reported (stderr and the run's report), never silently 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -161,6 +162,10 @@ def evaluate(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> dict[str, fl
             for k, coef in cal["compensation"].get(param, {}).items():
                 c = float(np.polyval(coef, knobs[k] - 0.5))
                 value = value + c if param in ADDITIVE else value * max(0.05, c)
+        refine = cal.get("refine")
+        if refine is not None:
+            c = _table_value(refine["levels"], refine["corrections"][param], knobs)
+            value = value + c if param in ADDITIVE else value * float(np.exp(c))
         out[param] = max(value, 0.0)
     return out
 
@@ -184,14 +189,18 @@ def _apply_grid(grid: Mapping[str, Any], param: str, own: str, knobs: Mapping[st
 
 
 def _grid_value(grid: Mapping[str, Any], param: str, knobs: Mapping[str, float]) -> float:
+    return _table_value(grid["levels"], grid["params"][param], knobs)
+
+
+def _table_value(levels, table, knobs: Mapping[str, float]) -> float:
+    """Multilinear interpolation of a table over every combination of the knobs at ``levels``."""
     from scipy.interpolate import RegularGridInterpolator
 
     from .scene import KNOBS
 
-    levels = np.array(grid["levels"], float)
-    table = np.array(grid["params"][param], float)
+    levels = np.array(levels, float)
     point = [float(np.clip(knobs[k], levels[0], levels[-1])) for k in KNOBS]
-    return float(RegularGridInterpolator([levels] * len(KNOBS), table)(point)[0])
+    return float(RegularGridInterpolator([levels] * len(KNOBS), np.array(table, float))(point)[0])
 
 
 def grid_runs(scene, levels, workers: int, lifetimes: float = SETTLE_LIFETIMES, progress=None):
@@ -224,6 +233,117 @@ def grid_table(runs, levels) -> dict[str, Any]:
         for p in OWNER:
             tables[p][at] = r["params"][p]
     return {"levels": [float(v) for v in levels], "params": {p: t.tolist() for p, t in tables.items()}}
+
+
+# --------------------------------------------------------------------------- refinement
+#: largest correction of one pass: log of the factor for cooling and buoyancy, eps for vorticity
+MAX_STEP = {"cooling_rate": 0.5, "buoyancy": 0.5, "vorticity": 0.01}
+
+
+def sensitivities(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> dict[str, float]:
+    """How each knob's own metric responds to its parameter near ``knobs``, read off the
+    calibration's own curves (a secant over +-0.25 of the knob): ``d log ly / d log c``,
+    ``d spread / d log beta`` and ``d swirl / d eps``."""
+    from scipy.interpolate import PchipInterpolator
+
+    from . import targets as tg
+
+    out = {}
+    for param, curve in cal["curves"].items():
+        x, y = np.array(curve["x"]), np.array(curve["y"])
+        f = PchipInterpolator(x, y if param in ADDITIVE else np.log(np.maximum(y, 1e-12)))
+
+        def secant(a, b):
+            dp = float(f(b) - f(a))
+            ta, tb = tg.target(curve["knob"], a), tg.target(curve["knob"], b)
+            dm = math.log(tb / ta) if param == "cooling_rate" else tb - ta
+            return dm / dp if abs(dp) > 1e-12 else math.inf
+
+        local = secant(max(0.0, knobs[curve["knob"]] - 0.25), min(1.0, knobs[curve["knob"]] + 0.25))
+        whole = secant(0.0, 1.0)
+        # a flat stretch of a monotone (pooled) curve must not stop the correction: the
+        # local secant is held within a factor 3 of the whole curve's
+        out[param] = float(np.clip(local, -3 * abs(whole), 3 * abs(whole))) if math.isfinite(whole) else local
+    return out
+
+
+def newton_step(cal: Mapping[str, Any], knobs: Mapping[str, float], measured: Mapping[str, float]) -> dict[str, float]:
+    """The correction that moves the measured flame at ``knobs`` onto the knobs' targets, by
+    the sensitivities of :func:`sensitivities` (one Newton step on the open-loop mapping):
+    log of the factor for cooling and buoyancy, an added eps for vorticity.  Buoyancy also
+    lifts the flame (``ly ~ beta^0.7``, as in the controller); cooling takes that up."""
+    from . import targets as tg
+    from .control import LY_PER_BETA
+
+    want = tg.targets(knobs)
+    s = sensitivities(cal, knobs)
+    step = {"buoyancy": (want["spread"] - measured["spread"]) / s["buoyancy"],
+            "vorticity": (want["turbulence_metric"] - measured["turbulence_metric"]) / s["vorticity"]}
+    step["buoyancy"] = float(np.clip(step["buoyancy"], -MAX_STEP["buoyancy"], MAX_STEP["buoyancy"]))
+    ly_error = math.log(want["ly"] / measured["ly"]) - LY_PER_BETA * step["buoyancy"]
+    step["cooling_rate"] = ly_error / s["cooling_rate"]
+    return {p: float(np.clip(v, -MAX_STEP[p], MAX_STEP[p])) for p, v in step.items()}
+
+
+def _metrics(result: Mapping[str, Any]) -> dict[str, float]:
+    return {**result["size"], "turbulence_metric": result["turbulence_metric"]}
+
+
+def node_residuals(knob_sets, results) -> dict[str, dict[str, float]]:
+    """Measured minus target at each node, as a fraction of each metric's range: rms and max."""
+    from . import targets as tg
+
+    out = {}
+    for metric, (lo, hi) in tg.RANGES.items():
+        errors = np.array([_metrics(r)[metric] - tg.targets(k)[metric]
+                           for k, r in zip(knob_sets, results)]) / (hi - lo)
+        out[metric] = {"rms": float(np.sqrt(np.mean(errors ** 2))), "max": float(np.max(np.abs(errors)))}
+    return out
+
+
+def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progress=None) -> dict[str, Any]:
+    """One refinement pass: measure the open-loop flame (``flame measure``'s default window,
+    ``seeds`` seeds) at every node of the grid through ``cal`` itself, and add to the
+    calibration a correction table that moves each node onto the knobs' targets
+    (:func:`newton_step`), interpolated between nodes like the grid.  The controlled runs
+    that made the grid are only as accurate as their loops settle (1-2% of a range, and
+    single seeds); this pass is as accurate as the default measurement.
+
+    ``path_for(cal)`` writes ``cal`` where the measuring processes can load it and returns
+    the path.  Pass ``n`` applies ``1/n`` of its step (stochastic approximation): the first
+    removes the grid's error, later ones average the measurement noise down instead of
+    replacing one noise by another.  Returns the measured residuals at the nodes before this
+    pass's correction."""
+    import itertools
+
+    from . import measure as m
+    from . import targets as tg
+    from .scene import KNOBS
+
+    levels = cal["grid"]["levels"]
+    nodes = [dict(zip(KNOBS, c)) for c in itertools.product(levels, repeat=len(KNOBS))]
+    path = path_for(cal)
+    base = scene.with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": str(path)})
+    jobs = [(base.with_changes(knobs=k), "auto", seeds, 1) for k in nodes]
+    results = parallel_map(m._measure_point, jobs, workers, progress)
+    shape = (len(levels),) * len(KNOBS)
+    previous = cal.get("refine") or {"levels": list(levels), "passes": 0, "residuals": [],
+                                     "corrections": {p: np.zeros(shape).tolist() for p in OWNER}}
+    tables = {p: np.array(t, float) for p, t in previous["corrections"].items()}
+    index = {float(v): i for i, v in enumerate(levels)}
+    measured = []
+    gain = 1.0 / (previous["passes"] + 1)  # pass n moves 1/n of the way: later passes average the noise
+    for k, r in zip(nodes, results):
+        at = tuple(index[float(k[name])] for name in KNOBS)
+        step = newton_step(cal, k, _metrics(r))
+        for p in OWNER:
+            tables[p][at] += gain * step[p]
+        measured.append({"knobs": k, "measured": {key: _metrics(r)[key] for key in tg.RANGES}, "step": step})
+    residuals = node_residuals(nodes, results)
+    cal["refine"] = {"levels": list(levels), "passes": previous["passes"] + 1, "seeds": seeds,
+                     "residuals": previous["residuals"] + [residuals], "last_pass": measured,
+                     "corrections": {p: t.tolist() for p, t in tables.items()}}
+    return residuals
 
 
 # --------------------------------------------------------------------------- running

@@ -391,6 +391,13 @@ def _print_sweep(r):
 @click.option("--grid-levels", type=int, default=3, show_default=True,
               help="Also run controlled flames at every combination of the knobs at this many levels "
                    "(3: 0, 0.5, 1; 81 runs) for the interactions; 0: separable compensation only.")
+@click.option("--refine", "refine_passes", type=int, default=1, show_default=True,
+              help="Refinement passes: measure the open-loop flame at every grid node through the "
+                   "new calibration and correct it onto the targets (81 measurements a pass).")
+@click.option("--refine-seeds", type=int, default=4, show_default=True,
+              help="Seeds of each refinement measurement (the default window).")
+@click.option("--start-from", "start_from", type=click.Path(exists=True, dir_okay=False), default=None,
+              metavar="FILE", help="Skip the controlled runs: refine and check this calibration instead.")
 @click.option("--check-points", type=int, default=6, show_default=True,
               help="Points per knob of the before/after linearity sweeps (0: skip them).")
 @click.option("--check-seeds", type=int, default=2, show_default=True, help="Seeds of the check sweeps.")
@@ -398,18 +405,21 @@ def _print_sweep(r):
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
-def calibrate(preset, out, points, lifetimes, grid_levels, check_points, check_seeds, workers, as_json,
-              quiet) -> None:
+def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, start_from, check_points,
+              check_seeds, workers, as_json, quiet) -> None:
     """Fit the calibrated mapper to this solver, and show linearity before and after.
 
     For each knob, a sweep of flames held at the knobs' linear targets by the feedback
     controller (the other knobs at 0.5) records the physical parameters they need; monotone
-    curves per knob with compensation for the knobs' interactions are fitted to those.
-    Then each knob is swept with the thesis mapper (before) and the new calibration (after):
+    curves per knob with compensation for the knobs' interactions are fitted to those, and
+    a grid of controlled runs over the knobs' combinations carries their interactions.
+    Each refinement pass then measures the open-loop flame at every grid node and corrects
+    the calibration there onto the targets (one Newton step). Then each knob is swept with the thesis mapper (before) and the new calibration (after):
     straight-line R^2 of its own metric and cross-talk into the others, as a fraction of
     their own ranges. Use the result with --calibration FILE (or ship it as
     flamecli/data/calibration.json).
     """
+    import itertools
     import json as _json
     import os
     import tempfile
@@ -424,35 +434,58 @@ def calibrate(preset, out, points, lifetimes, grid_levels, check_points, check_s
     resolved = scene.resolve()
     if grid_levels == 1 or grid_levels < 0:
         raise BadInput(f"--grid-levels {grid_levels}: 0, or at least 2")
-    total = 4 * points + grid_levels ** 4 + (2 * 4 * check_points if check_points else 0)
+    if refine_passes < 0 or refine_seeds < 1:
+        raise BadInput(f"--refine {refine_passes} --refine-seeds {refine_seeds}: need passes >= 0 and seeds >= 1")
+    if start_from:
+        data = cal.load(start_from)
+        grid_levels = len(data["grid"]["levels"]) if "grid" in data else 0
+        stale = cal.mismatches(data["fingerprint"], resolved.params)
+        if stale:
+            raise BadInput(f"--start-from {start_from}: fitted for other solver settings ({'; '.join(stale)})")
+    if refine_passes and not grid_levels:
+        raise BadInput("--refine needs a grid (--grid-levels 2 or more): it corrects the grid's nodes")
+    runs_total = 0 if start_from else 4 * points + grid_levels ** 4
+    total = runs_total + refine_passes * grid_levels ** 4 + (2 * 4 * check_points if check_points else 0)
     progress = Progress(total, "calibrating", quiet)
+    result = {"saturated_runs": []}
     try:
-        runs = cal.run_controlled(scene, points, workers, lifetimes, progress.update)
-        base_rate = resolved["emission_rate"] / resolved["emitter_radius"] ** 2
-        import flamecli
+        if not start_from:
+            runs = cal.run_controlled(scene, points, workers, lifetimes, progress.update)
+            base_rate = resolved["emission_rate"] / resolved["emitter_radius"] ** 2
+            import flamecli
 
-        data = cal.fit(runs, cal.fingerprint(resolved.params),
-                       {"emission_per_area": base_rate, "points": points, "lifetimes": lifetimes,
-                        "flamecli_version": flamecli.__version__, "preset": scene.name})
-        if grid_levels:
-            import numpy as _np
+            data = cal.fit(runs, cal.fingerprint(resolved.params),
+                           {"emission_per_area": base_rate, "points": points, "lifetimes": lifetimes,
+                            "flamecli_version": flamecli.__version__, "preset": scene.name})
+            result["saturated_runs"] = [r for r in runs if r["saturated"]]
+            if grid_levels:
+                import numpy as _np
 
-            levels = [float(v) for v in _np.linspace(0, 1, grid_levels)]
-            data["grid"] = cal.grid_table(cal.grid_runs(scene, levels, workers, lifetimes, progress.update), levels)
-        result = {"calibration": {k: data[k] for k in ("curves", "compensation", "fingerprint")},
-                  "saturated_runs": [r for r in runs if r["saturated"]]}
-        if check_points:
-            before = cal.check_sweeps(scene, check_points, check_seeds, workers, progress=progress.update)
-            with tempfile.TemporaryDirectory() as tmp:
-                path = os.path.join(tmp, "calibration.json")
+                levels = [float(v) for v in _np.linspace(0, 1, grid_levels)]
+                data["grid"] = cal.grid_table(cal.grid_runs(scene, levels, workers, lifetimes, progress.update), levels)
+        with tempfile.TemporaryDirectory() as tmp:
+            counter = itertools.count(1)
+
+            def path_for(calibration_data):
+                path = os.path.join(tmp, f"calibration-{next(counter)}.json")  # a new name: no stale cache
                 with open(path, "w") as fh:
-                    _json.dump(data, fh)
-                after_scene = scene.with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": path})
+                    _json.dump(calibration_data, fh)
+                return path
+
+            for _ in range(refine_passes):
+                cal.refine(data, scene, refine_seeds, workers, path_for, progress.update)
+            if check_points:
+                before = cal.check_sweeps(scene, check_points, check_seeds, workers, progress=progress.update)
+                after_scene = scene.with_changes(plugins={"mapper": "calibrated"},
+                                                 overrides={"calibrated.file": path_for(data)})
                 after = cal.check_sweeps(after_scene, check_points, check_seeds, workers, progress=progress.update)
-            result["before"] = cal.summary_rows(before)
-            result["after"] = cal.summary_rows(after)
-            data["check"] = {"before": result["before"], "after": result["after"],
-                             "points": check_points, "seeds": check_seeds}
+                result["before"] = cal.summary_rows(before)
+                result["after"] = cal.summary_rows(after)
+                data["check"] = {"before": result["before"], "after": result["after"],
+                                 "points": check_points, "seeds": check_seeds}
+        result["calibration"] = {k: data[k] for k in ("curves", "compensation", "fingerprint")}
+        if "refine" in data:
+            result["refine_residuals"] = data["refine"]["residuals"]
     finally:
         progress.close()
     if out:
@@ -462,6 +495,9 @@ def calibrate(preset, out, points, lifetimes, grid_levels, check_points, check_s
     if as_json:
         print_json(result)
         return
+    for i, res in enumerate(result.get("refine_residuals", [])):
+        click.echo(f"grid nodes before refinement pass {i + 1} (measured - target, % of range): "
+                   + ", ".join(f"{m} rms {100 * r['rms']:.1f} max {100 * r['max']:.1f}" for m, r in res.items()))
     for label in ("before", "after"):
         if label not in result:
             continue

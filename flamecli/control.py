@@ -1,8 +1,11 @@
 """Feedback control of the flame's shape (the thesis's future work, chapter 4).
 
-While the flame runs, a :class:`Controller` measures it every ``interval`` (a fraction of a
-particle lifetime), smooths each metric with an exponential moving average over one
-lifetime, and corrects one physical parameter per metric by integral action:
+While the flame runs, a :class:`Controller` measures it every step, and every ``interval``
+(a fraction of a particle lifetime) reduces the last lifetime's values the way
+``flame measure`` does (the median for the sizes, the mean for the swirl) and corrects one
+physical parameter per metric by integral action.  (A mean of the sizes would not do: the
+box's spikes from strays skew it, and with the mean the spread loop settled 1.5-2.7% of the
+spread's range below the measured median.)
 
 ====================  ======================  ==========================================
 metric (target)       parameter               update per control interval
@@ -28,6 +31,7 @@ and never oscillates or diverges.  ``emitter_radius`` and ``emission_rate`` (n ~
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -55,9 +59,10 @@ class LoopState:
     metric: str
     param: str
     target: float
-    value: float | None = None  # smoothed measurement
+    value: float | None = None  # the last lifetime's median (sizes) or mean (swirl)
+    recent: deque = field(default_factory=deque)  # this lifetime's per-step measurements
     saturated: bool = False
-    history: list = field(default_factory=list)  # (step, smoothed metric, parameter)
+    history: list = field(default_factory=list)  # (step, reduced metric, parameter)
 
 
 class Controller:
@@ -96,14 +101,18 @@ class Controller:
         if self._interval is None:
             self._interval = max(1, int(round(self.interval_lifetimes * tau / p["dt"])))
             self._next = sim.step_index + self._interval
-        # exponential moving average over one lifetime, updated every step
-        alpha = min(1.0, p["dt"] / tau) if math.isfinite(tau) else 1.0
+        # the last lifetime's values, reduced as `flame measure` reduces them
+        keep = max(1, int(round(tau / p["dt"]))) if math.isfinite(tau) else 1
         metrics = snapshot(sim)
         for loop in self.loops.values():
-            m = metrics[loop.metric]
-            loop.value = m if loop.value is None else (1 - alpha) * loop.value + alpha * m
+            loop.recent.append(metrics[loop.metric])
+            while len(loop.recent) > keep:
+                loop.recent.popleft()
         if sim.step_index < self._next:
             return
+        for loop in self.loops.values():
+            reduce = np.mean if loop.metric == "turbulence_metric" else np.median
+            loop.value = float(reduce(loop.recent))
         # wait one lifetime before the first correction: the flame must exist first
         if sim.time < tau:
             self._next = sim.step_index + self._interval

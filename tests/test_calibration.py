@@ -143,3 +143,82 @@ def test_grid_captures_interactions_a_separable_model_cannot():
     assert got == pytest.approx(truth(corner)["cooling_rate"], rel=0.01)
     separable = cal.evaluate({k: v for k, v in data.items() if k != "grid"}, corner)["cooling_rate"]
     assert abs(separable / truth(corner)["cooling_rate"] - 1) > 0.05  # what the grid fixes
+
+
+def synthetic_grid_calibration():
+    import itertools
+
+    levels = [0.0, 0.5, 1.0]
+    data = cal.fit(synthetic_runs(), {}, {"emission_per_area": 1.0})
+    grid_runs = [{"knobs": dict(zip(KNOBS, c)), "params": model(dict(zip(KNOBS, c)))}
+                 for c in itertools.product(levels, repeat=4)]
+    data["grid"] = cal.grid_table(grid_runs, levels)
+    return data
+
+
+def test_refinement_table_corrects_exactly_at_its_node():
+    data = synthetic_grid_calibration()
+    node = {"volume": 0.0, "height": 1.0, "spread": 0.5, "turbulence": 0.0}
+    before = cal.evaluate(data, node)
+    shape = (3, 3, 3, 3)
+    tables = {p: np.zeros(shape) for p in cal.OWNER}
+    tables["cooling_rate"][0, 2, 1, 0] = np.log(1.1)  # x1.1 at that node
+    tables["vorticity"][0, 2, 1, 0] = 0.002  # +0.002 there
+    data["refine"] = {"levels": [0.0, 0.5, 1.0], "corrections": {p: t.tolist() for p, t in tables.items()}}
+    after = cal.evaluate(data, node)
+    assert after["cooling_rate"] == pytest.approx(1.1 * before["cooling_rate"])
+    assert after["vorticity"] == pytest.approx(before["vorticity"] + 0.002)
+    assert after["buoyancy"] == pytest.approx(before["buoyancy"])
+    far = {"volume": 1.0, "height": 0.0, "spread": 0.0, "turbulence": 1.0}
+    assert cal.evaluate(data, far) == pytest.approx(cal.evaluate({**data, "refine": None}, far))
+    halfway = {**node, "height": 0.75}  # multilinear between nodes
+    no_refine = cal.evaluate({**data, "refine": None}, halfway)
+    assert cal.evaluate(data, halfway)["vorticity"] == pytest.approx(no_refine["vorticity"] + 0.001)
+
+
+def test_refinement_passes_converge_on_a_plant_the_calibration_gets_wrong(tmp_path, monkeypatch):
+    """A synthetic plant whose true needs differ from the calibration by up to ~10%, and whose
+    sensitivities differ from the ones read off the curves by 20-30%: the Newton passes pull
+    every grid node onto its targets."""
+    import json
+    import math
+
+    import flamecli.measure as m
+    from flamecli import targets as tg
+
+    data = synthetic_grid_calibration()
+    start = json.loads(json.dumps(data))
+
+    def truth(k):  # what the flame really needs at knobs k
+        p = cal.evaluate(start, k)
+        p["cooling_rate"] *= math.exp(0.1 * (k["height"] - 0.5) * (k["volume"] - 0.3))
+        p["buoyancy"] *= math.exp(0.08 * math.sin(3 * (k["spread"] + k["turbulence"])))
+        p["vorticity"] += 0.002 * (k["height"] - 0.5)
+        return p
+
+    def plant(args):
+        scene = args[0]
+        k = dict(scene.knobs)
+        used = cal.evaluate(json.loads(open(scene.overrides["calibrated.file"]).read()), k)
+        need, want, s = truth(k), tg.targets(k), cal.sensitivities(start, k)
+        ly = want["ly"] * (used["cooling_rate"] / need["cooling_rate"]) ** (1.3 * s["cooling_rate"]) \
+            * (used["buoyancy"] / need["buoyancy"]) ** 0.7
+        spread = want["spread"] + 1.2 * s["buoyancy"] * math.log(used["buoyancy"] / need["buoyancy"])
+        swirl = want["turbulence_metric"] + 0.8 * s["vorticity"] * (used["vorticity"] - need["vorticity"])
+        return {"size": {"width": want["width"], "ly": ly, "spread": spread}, "turbulence_metric": swirl}
+
+    monkeypatch.setattr(m, "_measure_point", plant)
+    counter = iter(range(100))
+
+    def path_for(d):
+        path = tmp_path / f"c{next(counter)}.json"
+        path.write_text(json.dumps(d))
+        return path
+
+    scene = load_preset("default")
+    passes = [cal.refine(data, scene, 1, 1, path_for) for _ in range(4)]  # each: residuals before it
+    for metric in ("ly", "spread", "turbulence_metric"):
+        first, last = passes[0][metric]["rms"], passes[-1][metric]["rms"]
+        assert first > 0.01, metric  # the plant really is off at the start
+        assert last < 0.2 * first, (metric, [p[metric]["rms"] for p in passes])
+    assert data["refine"]["passes"] == 4 and len(data["refine"]["last_pass"]) == 81

@@ -153,3 +153,26 @@ def test_measure_sweep_all_reports_every_knob():
     summary = json.loads(res.stdout)["summary"]
     assert [r["knob"] for r in summary] == ["volume", "height", "spread", "turbulence"]
     assert all(set(r) >= {"r2", "max_deviation", "cross_talk"} for r in summary)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--refine", "1", "--grid-levels", "0"], "--refine needs a grid"),
+    (["--refine-seeds", "0"], "--refine 1 --refine-seeds 0"),
+    (["--grid-levels", "1"], "--grid-levels 1: 0, or at least 2"),
+])
+def test_calibrate_refuses_bad_options_before_any_work(args, needle):
+    res = CliRunner().invoke(main, ["calibrate", *args])
+    assert res.exit_code == 2, res.output
+    assert needle in res.stderr
+
+
+def test_calibrate_start_from_a_calibration_for_other_settings_is_bad_input(tmp_path):
+    from flamecli import calibration as cal
+
+    data = cal.load()
+    data["fingerprint"] = {**data["fingerprint"], "conductivity": 3.0}
+    path = tmp_path / "other.json"
+    path.write_text(json.dumps(data))
+    res = CliRunner().invoke(main, ["calibrate", "--start-from", str(path), "--check-points", "0"])
+    assert res.exit_code == 2, res.output
+    assert "conductivity: calibrated for 3.0" in res.stderr and "--start-from" in res.stderr

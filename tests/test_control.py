@@ -67,3 +67,36 @@ def test_control_scene_option_runs_the_controller():
     sim = Simulation(load_preset("default").with_changes(control=True)).run(80)
     assert "control" in sim.stages_run and "vorticity" in sim.stages_run
     assert set(sim.report()["control"]["loops"]) == {"ly", "spread", "turbulence_metric"}
+
+
+def test_controller_reduces_like_flame_measure(monkeypatch):
+    """The loops see the last lifetime's median of each size (the mean of the swirl), as
+    `flame measure` does: a stray's spike in the box must not drag the spread loop."""
+    from types import SimpleNamespace
+
+    import flamecli.control as control
+
+    params = {"dt": 0.001, "cooling_rate": 1000.0 * 10, "emit_temperature": 1500.0, "burnout_temperature": 500.0,
+              "buoyancy": 0.5, "vorticity": 0.01}
+    tau_steps = int(round(lifetime(params) / params["dt"]))  # 100 steps
+    rng = np.random.default_rng(1)
+    spreads = 0.01 + 0.0005 * rng.standard_normal(4 * tau_steps)
+    spreads[::7] += 0.01  # spikes: the mean is far above the median
+    swirls = 1.5 + 0.1 * rng.standard_normal(4 * tau_steps)
+    sim = SimpleNamespace(params=params, step_index=0, time=0.0)
+    values = iter(zip(spreads, swirls))
+    monkeypatch.setattr(control, "snapshot", lambda s: dict(zip(("spread", "turbulence_metric"), next(values))))
+    ctl = Controller({"volume": 0.5, "height": 0.5, "spread": 0.5, "turbulence": 0.5},
+                     loops=("spread", "turbulence_metric"))
+    seen = []
+    for i in range(4 * tau_steps):
+        sim.step_index, sim.time = i + 1, (i + 1) * params["dt"]
+        ctl(sim)
+        if ctl.loops["spread"].history and ctl.loops["spread"].history[-1][0] == sim.step_index:
+            seen.append(sim.step_index)
+    assert seen, "the controller never corrected"
+    last = seen[-1]
+    window = slice(last - tau_steps, last)
+    assert ctl.loops["spread"].history[-1][1] == pytest.approx(np.median(spreads[window]))
+    assert ctl.loops["turbulence_metric"].history[-1][1] == pytest.approx(np.mean(swirls[window]))
+    assert np.mean(spreads[window]) - np.median(spreads[window]) > 0.001  # the two really differ here
