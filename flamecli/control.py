@@ -47,6 +47,9 @@ EPS_VORT_MAX = 0.05
 LY_PER_COOLING = 2.0
 LY_PER_BETA = 0.7
 
+#: a loop has settled once its metric stays this close to the target (fraction of its range)
+SETTLE_BAND = 0.02
+
 BOUNDS = {
     "cooling_rate": (500.0, 60000.0),
     "buoyancy": (0.02, 2.0),
@@ -81,6 +84,7 @@ class Controller:
         self._next = None
         self._interval = None
         self._feedforward = 0.0
+        self._dt = None
         self.corrections = 0
         self.decay_corrections = decay_lifetimes / interval_lifetimes
 
@@ -98,6 +102,7 @@ class Controller:
         """Callback for ``Simulation.run``: measure and correct every ``interval``."""
         p = sim.params
         tau = lifetime(p)
+        self._dt = p["dt"]
         if self._interval is None:
             self._interval = max(1, int(round(self.interval_lifetimes * tau / p["dt"])))
             self._next = sim.step_index + self._interval
@@ -156,10 +161,27 @@ class Controller:
         return {
             "targets": dict(self.targets),
             "loops": {m: {"param": l.param, "target": l.target, "measured": l.value, "saturated": l.saturated,
-                          "error": None if l.value is None else l.value - l.target}
+                          "error": None if l.value is None else l.value - l.target,
+                          "settled_after_s": self.settled_after(m),
+                          "param_value": l.history[-1][2] if l.history else None}
                       for m, l in self.loops.items()},
             "saturated": [m for m, l in self.loops.items() if l.saturated],
+            "settle_band": SETTLE_BAND,
         }
+
+    def settled_after(self, metric: str) -> float | None:
+        """Simulated seconds after which the loop's lifetime median stayed within
+        ``SETTLE_BAND`` of its metric's range from the target (None: not settled)."""
+        loop = self.loops[metric]
+        lo, hi = tg.RANGES[metric]
+        band = SETTLE_BAND * (hi - lo)
+        settled = None
+        for step, value, _ in loop.history:
+            if abs(value - loop.target) > band:
+                settled = None
+            elif settled is None:
+                settled = step
+        return None if settled is None or self._dt is None else settled * self._dt
 
 
 def _pushing_out(loop: LoopState, value: float, lo: float, hi: float, step: float) -> bool:

@@ -150,6 +150,7 @@ def measure_run(sim, first: int, last: int, callback=None) -> dict[str, Any]:
         "steps_per_second": steps / max(sim.stats.wall_seconds - wall0, 1e-12),
         "seconds": time.perf_counter() - t0,
         "particles": int(sim.state.n),
+        **({"control": sim.controller.report()} if sim.controller is not None else {}),
     }
 
 
@@ -187,6 +188,7 @@ def measure(scene, *, window="auto", seeds: int = DEFAULT_SEEDS, threads: int | 
         "per_seed": runs,
         "steps_per_second": float(np.mean([r["steps_per_second"] for r in runs])),
         "params": dict(resolved.params),
+        **({"control": [r["control"] for r in runs]} if scene.control else {}),
     }
 
 

@@ -176,3 +176,14 @@ def test_calibrate_start_from_a_calibration_for_other_settings_is_bad_input(tmp_
     res = CliRunner().invoke(main, ["calibrate", "--start-from", str(path), "--check-points", "0"])
     assert res.exit_code == 2, res.output
     assert "conductivity: calibrated for 3.0" in res.stderr and "--start-from" in res.stderr
+
+
+def test_measure_with_control_reports_each_seeds_loops():
+    res = invoke("measure", "--control", "--height", "0.7", "--seeds", "2", "--window", "0.05:0.15", "--json")
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)
+    assert len(data["control"]) == 2  # one report per seed
+    for report in data["control"]:
+        assert set(report["loops"]) == {"ly", "spread", "turbulence_metric"}
+        for loop in report["loops"].values():
+            assert "settled_after_s" in loop and loop["param_value"] is not None

@@ -35,6 +35,11 @@ def test_settles_on_reachable_target_without_oscillating():
     tail = params[-len(params) // 4:]
     assert (tail.max() - tail.min()) / tail.mean() < 0.03
     assert sim.params["cooling_rate"] < 8448  # taller needs slower cooling
+    settled = ctl.report()["loops"]["ly"]["settled_after_s"]
+    assert settled is not None and 0 < settled < sim.time
+    band = 0.02 * (hi - lo)
+    after = [v for step, v, _ in loop.history if step * sim.params["dt"] >= settled]
+    assert all(abs(v - target) <= band for v in after)  # stayed in the band from then on
 
 
 def test_saturates_cleanly_on_unreachable_target():
