@@ -290,11 +290,14 @@ def _metrics(result: Mapping[str, Any]) -> dict[str, float]:
 
 
 def node_residuals(knob_sets, results) -> dict[str, dict[str, float]]:
-    """Measured minus target at each node, as a fraction of each metric's range: rms and max."""
+    """Measured minus target at each node, as a fraction of each metric's range: rms and max,
+    for the three metrics the refinement corrects (width is 2R + spread by design, so it is
+    not held to volume's target when spread is up)."""
     from . import targets as tg
 
     out = {}
-    for metric, (lo, hi) in tg.RANGES.items():
+    for metric in ("ly", "spread", "turbulence_metric"):
+        lo, hi = tg.RANGES[metric]
         errors = np.array([_metrics(r)[metric] - tg.targets(k)[metric]
                            for k, r in zip(knob_sets, results)]) / (hi - lo)
         out[metric] = {"rms": float(np.sqrt(np.mean(errors ** 2))), "max": float(np.max(np.abs(errors)))}
