@@ -394,7 +394,7 @@ def _print_sweep(r):
 @click.option("--refine", "refine_passes", type=int, default=1, show_default=True,
               help="Refinement passes: measure the open-loop flame at every grid node through the "
                    "new calibration and correct it onto the targets (81 measurements a pass).")
-@click.option("--refine-seeds", type=int, default=4, show_default=True,
+@click.option("--refine-seeds", type=int, default=5, show_default=True,
               help="Seeds of each refinement measurement (the default window).")
 @click.option("--start-from", "start_from", type=click.Path(exists=True, dir_okay=False), default=None,
               metavar="FILE", help="Skip the controlled runs: refine and check this calibration instead.")

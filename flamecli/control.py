@@ -47,7 +47,7 @@ EPS_VORT_MAX = 0.05
 LY_PER_COOLING = 2.0
 LY_PER_BETA = 0.7
 
-#: a loop has settled once its metric stays this close to the target (fraction of its range)
+#: a loop has settled once its parameter stays this close to its final value (relative)
 SETTLE_BAND = 0.02
 
 BOUNDS = {
@@ -170,18 +170,19 @@ class Controller:
         }
 
     def settled_after(self, metric: str) -> float | None:
-        """Simulated seconds after which the loop's lifetime median stayed within
-        ``SETTLE_BAND`` of its metric's range from the target (None: not settled)."""
+        """Simulated seconds after which the loop's parameter stayed within ``SETTLE_BAND``
+        (relative) of its final value: the loop has stopped moving, and the metric then
+        averages onto its target (its per-lifetime value keeps the flame's own flicker,
+        5% of the spread's range and 3% of the swirl's, so the metric itself is no clock)."""
         loop = self.loops[metric]
-        lo, hi = tg.RANGES[metric]
-        band = SETTLE_BAND * (hi - lo)
-        settled = None
-        for step, value, _ in loop.history:
-            if abs(value - loop.target) > band:
-                settled = None
-            elif settled is None:
-                settled = step
-        return None if settled is None or self._dt is None else settled * self._dt
+        if not loop.history or self._dt is None:
+            return None
+        final = loop.history[-1][2]
+        settled = loop.history[0][0]
+        for i, (step, _, value) in enumerate(loop.history):
+            if abs(value - final) > SETTLE_BAND * abs(final):
+                settled = loop.history[min(i + 1, len(loop.history) - 1)][0]
+        return settled * self._dt
 
 
 def _pushing_out(loop: LoopState, value: float, lo: float, hi: float, step: float) -> bool:

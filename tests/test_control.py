@@ -36,10 +36,11 @@ def test_settles_on_reachable_target_without_oscillating():
     assert (tail.max() - tail.min()) / tail.mean() < 0.03
     assert sim.params["cooling_rate"] < 8448  # taller needs slower cooling
     settled = ctl.report()["loops"]["ly"]["settled_after_s"]
-    assert settled is not None and 0 < settled < sim.time
-    band = 0.02 * (hi - lo)
-    after = [v for step, v, _ in loop.history if step * sim.params["dt"] >= settled]
-    assert all(abs(v - target) <= band for v in after)  # stayed in the band from then on
+    assert 0 < settled < 0.8 * sim.time  # settled well before the end ...
+    after = [c for step, _, c in loop.history if step * sim.params["dt"] >= settled]
+    assert all(abs(c / params[-1] - 1) <= 0.02 for c in after)  # ... and stayed within 2% from then on
+    before = [c for step, _, c in loop.history if step * sim.params["dt"] < settled]
+    assert abs(before[-1] / params[-1] - 1) > 0.02  # the moment it last left the band
 
 
 def test_saturates_cleanly_on_unreachable_target():
