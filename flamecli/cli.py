@@ -145,8 +145,10 @@ def _print_simulate_table(r: dict) -> None:
         for metric, loop in r["control"]["loops"].items():
             measured = "-" if loop["measured"] is None else f"{loop['measured']:.4f}"
             flag = "  SATURATED" if loop["saturated"] else ""
+            param = "-" if loop["param_value"] is None else f"{loop['param_value']:.4g}"
+            settled = "" if loop["settled_after_s"] is None else f", settled after {loop['settled_after_s']:.2f} s"
             click.echo(f"{'control ' + metric:<{width}}  {measured} (target {loop['target']:.4f}, "
-                       f"via {loop['param']}){flag}")
+                       f"via {loop['param']} = {param}{settled}){flag}")
     click.echo("stage seconds:")
     total = sum(r["stage_seconds"].values()) or 1.0
     for stage, secs in r["stage_seconds"].items():

@@ -173,16 +173,19 @@ class Controller:
         """Simulated seconds after which the loop's parameter stayed within ``SETTLE_BAND``
         (relative) of its final value: the loop has stopped moving, and the metric then
         averages onto its target (its per-lifetime value keeps the flame's own flicker,
-        5% of the spread's range and 3% of the swirl's, so the metric itself is no clock)."""
+        5% of the spread's range and 3% of the swirl's, so the metric itself is no clock).
+        None while it is still moving at the end of the run."""
         loop = self.loops[metric]
         if not loop.history or self._dt is None:
             return None
         final = loop.history[-1][2]
-        settled = loop.history[0][0]
-        for i, (step, _, value) in enumerate(loop.history):
+        settled = 0
+        for i, (_, _, value) in enumerate(loop.history):
             if abs(value - final) > SETTLE_BAND * abs(final):
-                settled = loop.history[min(i + 1, len(loop.history) - 1)][0]
-        return settled * self._dt
+                settled = i + 1
+        if settled >= len(loop.history) - 1:
+            return None  # still moving at the end of the run (or one correction only)
+        return loop.history[settled][0] * self._dt
 
 
 def _pushing_out(loop: LoopState, value: float, lo: float, hi: float, step: float) -> bool:

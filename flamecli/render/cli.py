@@ -191,7 +191,10 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, pr
             raise BadInput(f"no particles after a pre-roll of {preroll} steps: the render grid is "
                            f"fitted to the flame then; increase --preroll")
         grid = VolumeGrid.fit(x0, float(sim.h), rs.voxel_size, rs.margin)
-        cam = fit_camera(cam_spec, grid.content_lo, grid.content_hi, (width, height))
+        # the camera frames the whole render grid, not just the flame after the pre-roll: a
+        # tip that flickers higher later stays inside the picture (what leaves the grid is
+        # cut off, and warned about below)
+        cam = fit_camera(cam_spec, grid.lo, grid.hi, (width, height))
         splat_args = dict(support_radius=float(sim.h), particle_mass=float(sim.params["particle_mass"]),
                           rest_density=float(sim.params["rest_density"]), t_cool=rs.t_cool, t_hot=rs.t_hot)
 
