@@ -17,7 +17,10 @@ then replaces the separable factors: ``p_j = f_j(own) * G(knobs) / G(own, others
 The separable form cannot represent interactions such as a tall flame's own swirl at
 turbulence 0; the grid can (measured: README, "Measuring, calibrating, controlling").  The
 emitter radius is open-loop (``2R = width* - spread*``) and the emission rate follows
-``n ~ R^2`` (eq. 2.48).  The file records the solver settings it was fitted for; a scene
+``n ~ R^2`` (eq. 2.48).  A controlled run is only as accurate as its loops settle through
+the flame's flicker (the nodes were off by rms 2.4-2.8% of the spread's and swirl's
+ranges), so :func:`refine` then measures the open-loop flame at every node and adds a
+correction table that moves each node onto its targets.  The file records the solver settings it was fitted for; a scene
 whose settings differ is reported (stderr and the run's report), never silently used.
 """
 from __future__ import annotations

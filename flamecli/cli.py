@@ -416,9 +416,9 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
     curves per knob with compensation for the knobs' interactions are fitted to those, and
     a grid of controlled runs over the knobs' combinations carries their interactions.
     Each refinement pass then measures the open-loop flame at every grid node and corrects
-    the calibration there onto the targets (one Newton step). Then each knob is swept with the thesis mapper (before) and the new calibration (after):
-    straight-line R^2 of its own metric and cross-talk into the others, as a fraction of
-    their own ranges. Use the result with --calibration FILE (or ship it as
+    the calibration there onto the targets (one Newton step). Then each knob is swept with
+    the thesis mapper (before) and the new calibration (after): straight-line R^2 of its
+    own metric and cross-talk into the others, as a fraction of their own ranges. Use the result with --calibration FILE (or ship it as
     flamecli/data/calibration.json).
     """
     import itertools
