@@ -307,47 +307,62 @@ def node_residuals(knob_sets, results) -> dict[str, dict[str, float]]:
     return out
 
 
-def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progress=None) -> dict[str, Any]:
+def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progress=None, levels=None,
+           only_new: bool = False) -> dict[str, Any]:
     """One refinement pass: measure the open-loop flame (``flame measure``'s default window,
-    ``seeds`` seeds) at every node of the grid through ``cal`` itself, and add to the
+    ``seeds`` seeds) at every node of a grid through ``cal`` itself, and add to the
     calibration a correction table that moves each node onto the knobs' targets
-    (:func:`newton_step`), interpolated between nodes like the grid.  The controlled runs
+    (:func:`newton_step`), interpolated multilinearly between nodes.  The controlled runs
     that made the grid are only as accurate as their loops settle (1-2% of a range, and
     single seeds); this pass is as accurate as the default measurement.
 
-    ``path_for(cal)`` writes ``cal`` where the measuring processes can load it and returns
-    the path.  Pass ``n`` applies ``1/n`` of its step (stochastic approximation): the first
+    ``levels`` (default: the grid's) may be finer than the grid's, e.g. 0, 0.5, 0.75, 1:
+    the corrections so far are carried onto the new nodes by interpolation, and with
+    ``only_new`` only the nodes never measured are measured.  ``path_for(cal)`` writes
+    ``cal`` where the measuring processes can load it and returns the path.  The ``n``-th
+    measurement of a node applies ``1/n`` of its step (stochastic approximation): the first
     removes the grid's error, later ones average the measurement noise down instead of
-    replacing one noise by another.  Returns the measured residuals at the nodes before this
-    pass's correction."""
+    replacing one noise by another.  Returns the measured residuals at the nodes measured,
+    before this pass's correction."""
     import itertools
 
     from . import measure as m
     from . import targets as tg
     from .scene import KNOBS
 
-    levels = cal["grid"]["levels"]
-    nodes = [dict(zip(KNOBS, c)) for c in itertools.product(levels, repeat=len(KNOBS))]
+    previous = cal.get("refine")
+    levels = [float(v) for v in (levels if levels is not None else
+                                 (previous["levels"] if previous else cal["grid"]["levels"]))]
+    shape = (len(levels),) * len(KNOBS)
+    combos = list(itertools.product(range(len(levels)), repeat=len(KNOBS)))
+    nodes = [dict(zip(KNOBS, (levels[i] for i in c))) for c in combos]
+    tables = {p: np.zeros(shape) for p in OWNER}
+    counts = np.zeros(shape, int)
+    if previous:  # carry the corrections (and how often each node was measured) over
+        old_levels = [float(v) for v in previous["levels"]]
+        old_counts = np.array(previous.get("counts", np.full((len(old_levels),) * len(KNOBS), previous["passes"])))
+        for c, k in zip(combos, nodes):
+            for p in OWNER:
+                tables[p][c] = _table_value(old_levels, previous["corrections"][p], k)
+            if all(v in old_levels for v in k.values()):
+                counts[c] = old_counts[tuple(old_levels.index(v) for v in k.values())]
+    todo = [i for i, c in enumerate(combos) if not (only_new and counts[c] > 0)]
     path = path_for(cal)
     base = scene.with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": str(path)})
-    jobs = [(base.with_changes(knobs=k), "auto", seeds, 1) for k in nodes]
+    jobs = [(base.with_changes(knobs=nodes[i]), "auto", seeds, 1) for i in todo]
     results = parallel_map(m._measure_point, jobs, workers, progress)
-    shape = (len(levels),) * len(KNOBS)
-    previous = cal.get("refine") or {"levels": list(levels), "passes": 0, "residuals": [],
-                                     "corrections": {p: np.zeros(shape).tolist() for p in OWNER}}
-    tables = {p: np.array(t, float) for p, t in previous["corrections"].items()}
-    index = {float(v): i for i, v in enumerate(levels)}
     measured = []
-    gain = 1.0 / (previous["passes"] + 1)  # pass n moves 1/n of the way: later passes average the noise
-    for k, r in zip(nodes, results):
-        at = tuple(index[float(k[name])] for name in KNOBS)
+    for i, r in zip(todo, results):
+        c, k = combos[i], nodes[i]
         step = newton_step(cal, k, _metrics(r))
+        counts[c] += 1
         for p in OWNER:
-            tables[p][at] += gain * step[p]
+            tables[p][c] += step[p] / counts[c]  # the n-th measurement moves 1/n of the way
         measured.append({"knobs": k, "measured": {key: _metrics(r)[key] for key in tg.RANGES}, "step": step})
-    residuals = node_residuals(nodes, results)
-    cal["refine"] = {"levels": list(levels), "passes": previous["passes"] + 1, "seeds": seeds,
-                     "residuals": previous["residuals"] + [residuals], "last_pass": measured,
+    residuals = node_residuals([nodes[i] for i in todo], results)
+    cal["refine"] = {"levels": levels, "passes": (previous["passes"] if previous else 0) + 1, "seeds": seeds,
+                     "residuals": (previous["residuals"] if previous else []) + [residuals],
+                     "last_pass": measured, "counts": counts.tolist(),
                      "corrections": {p: t.tolist() for p, t in tables.items()}}
     return residuals
 

@@ -398,6 +398,11 @@ def _print_sweep(r):
                    "new calibration and correct it onto the targets (81 measurements a pass).")
 @click.option("--refine-seeds", type=int, default=5, show_default=True,
               help="Seeds of each refinement measurement (the default window).")
+@click.option("--refine-levels", default=None, metavar="LIST",
+              help="Knob levels of the refinement's nodes, e.g. 0,0.5,0.75,1 (default: the grid's); "
+                   "corrections so far are carried onto new nodes by interpolation.")
+@click.option("--refine-only-new", is_flag=True,
+              help="Measure only the refinement nodes never measured before (with --refine-levels).")
 @click.option("--start-from", "start_from", type=click.Path(exists=True, dir_okay=False), default=None,
               metavar="FILE", help="Skip the controlled runs: refine and check this calibration instead.")
 @click.option("--check-points", type=int, default=6, show_default=True,
@@ -407,8 +412,8 @@ def _print_sweep(r):
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
-def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, start_from, check_points,
-              check_seeds, workers, as_json, quiet) -> None:
+def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, refine_levels, refine_only_new,
+              start_from, check_points, check_seeds, workers, as_json, quiet) -> None:
     """Fit the calibrated mapper to this solver, and show linearity before and after.
 
     For each knob, a sweep of flames held at the knobs' linear targets by the feedback
@@ -446,8 +451,20 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
             raise BadInput(f"--start-from {start_from}: fitted for other solver settings ({'; '.join(stale)})")
     if refine_passes and not grid_levels:
         raise BadInput("--refine needs a grid (--grid-levels 2 or more): it corrects the grid's nodes")
+    if refine_levels is not None:
+        try:
+            refine_levels = sorted({float(v) for v in refine_levels.split(",")})
+        except ValueError:
+            raise BadInput(f"--refine-levels {refine_levels!r}: expected numbers separated by commas") from None
+        if len(refine_levels) < 2 or refine_levels[0] != 0.0 or refine_levels[-1] != 1.0:
+            raise BadInput(f"--refine-levels {refine_levels}: need at least 0 and 1, all within [0, 1]")
+    old_levels = (data.get("refine") or data["grid"])["levels"] if start_from and grid_levels else None
+    n_levels = len(refine_levels) if refine_levels else (len(old_levels) if old_levels else grid_levels)
+    nodes = n_levels ** 4
+    if refine_only_new and old_levels and refine_levels:
+        nodes -= len(set(refine_levels) & set(map(float, old_levels))) ** 4
     runs_total = 0 if start_from else 4 * points + grid_levels ** 4
-    total = runs_total + refine_passes * grid_levels ** 4 + (2 * 4 * check_points if check_points else 0)
+    total = runs_total + refine_passes * nodes + (2 * 4 * check_points if check_points else 0)
     progress = Progress(total, "calibrating", quiet)
     result = {"saturated_runs": []}
     try:
@@ -475,7 +492,8 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
                 return path
 
             for _ in range(refine_passes):
-                cal.refine(data, scene, refine_seeds, workers, path_for, progress.update)
+                cal.refine(data, scene, refine_seeds, workers, path_for, progress.update, levels=refine_levels,
+                           only_new=refine_only_new)
             if check_points:
                 before = cal.check_sweeps(scene, check_points, check_seeds, workers, progress=progress.update)
                 after_scene = scene.with_changes(plugins={"mapper": "calibrated"},

@@ -222,3 +222,45 @@ def test_refinement_passes_converge_on_a_plant_the_calibration_gets_wrong(tmp_pa
         assert first > 0.01, metric  # the plant really is off at the start
         assert last < 0.2 * first, (metric, [p[metric]["rms"] for p in passes])
     assert data["refine"]["passes"] == 4 and len(data["refine"]["last_pass"]) == 81
+
+
+def test_refinement_onto_finer_levels_carries_the_corrections_and_measures_only_new_nodes(tmp_path, monkeypatch):
+    import json
+
+    import flamecli.measure as m
+    from flamecli import targets as tg
+
+    data = synthetic_grid_calibration()
+    calls = []
+
+    def plant(args):  # a flame whose swirl is 0.05 m/s high everywhere
+        k = dict(args[0].knobs)
+        calls.append(k)
+        want = tg.targets(k)
+        return {"size": {"width": want["width"], "ly": want["ly"], "spread": want["spread"]},
+                "turbulence_metric": want["turbulence_metric"] + 0.05}
+
+    monkeypatch.setattr(m, "_measure_point", plant)
+    counter = iter(range(100))
+
+    def path_for(d):
+        path = tmp_path / f"c{next(counter)}.json"
+        path.write_text(json.dumps(d))
+        return path
+
+    scene = load_preset("default")
+    cal.refine(data, scene, 1, 1, path_for)
+    first = np.array(data["refine"]["corrections"]["vorticity"])
+    assert len(calls) == 81 and np.all(first < 0)  # less vorticity at every node
+    calls.clear()
+    cal.refine(data, scene, 1, 1, path_for, levels=[0.0, 0.5, 0.75, 1.0], only_new=True)
+    assert len(calls) == 4 ** 4 - 3 ** 4  # only the nodes with a knob at 0.75
+    assert all(0.75 in k.values() for k in calls)
+    after = np.array(data["refine"]["corrections"]["vorticity"])
+    old = np.ix_([0, 1, 3], [0, 1, 3], [0, 1, 3], [0, 1, 3])
+    np.testing.assert_allclose(after[old], first)  # the nodes measured before keep their corrections
+    assert np.all(np.array(data["refine"]["counts"]) == 1)
+    node = {"volume": 0.75, "height": 0.5, "spread": 0.0, "turbulence": 1.0}  # a new node: corrected twice
+    carried = cal._table_value([0.0, 0.5, 1.0], first.tolist(), node)
+    assert after[2, 1, 0, 3] == pytest.approx(carried + cal.newton_step(data, node, {
+        **tg.targets(node), "turbulence_metric": tg.targets(node)["turbulence_metric"] + 0.05})["vorticity"])
