@@ -195,15 +195,25 @@ def _grid_value(grid: Mapping[str, Any], param: str, knobs: Mapping[str, float])
     return _table_value(grid["levels"], grid["params"][param], knobs)
 
 
+def knob_levels(levels) -> dict[str, list[float]]:
+    """``levels`` as each knob's own list: one list for every knob, or ``{knob: list}``."""
+    from .scene import KNOBS
+
+    if isinstance(levels, Mapping):
+        return {k: [float(v) for v in levels[k]] for k in KNOBS}
+    return {k: [float(v) for v in levels] for k in KNOBS}
+
+
 def _table_value(levels, table, knobs: Mapping[str, float]) -> float:
-    """Multilinear interpolation of a table over every combination of the knobs at ``levels``."""
+    """Multilinear interpolation of a table over every combination of the knobs at ``levels``
+    (one list for every knob, or each knob's own)."""
     from scipy.interpolate import RegularGridInterpolator
 
     from .scene import KNOBS
 
-    levels = np.array(levels, float)
-    point = [float(np.clip(knobs[k], levels[0], levels[-1])) for k in KNOBS]
-    return float(RegularGridInterpolator([levels] * len(KNOBS), np.array(table, float))(point)[0])
+    axes = [np.array(v, float) for v in knob_levels(levels).values()]
+    point = [float(np.clip(knobs[k], a[0], a[-1])) for k, a in zip(KNOBS, axes)]
+    return float(RegularGridInterpolator(axes, np.array(table, float))(point)[0])
 
 
 def grid_runs(scene, levels, workers: int, lifetimes: float = SETTLE_LIFETIMES, progress=None):
@@ -331,21 +341,20 @@ def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progr
     from .scene import KNOBS
 
     previous = cal.get("refine")
-    levels = [float(v) for v in (levels if levels is not None else
-                                 (previous["levels"] if previous else cal["grid"]["levels"]))]
-    shape = (len(levels),) * len(KNOBS)
-    combos = list(itertools.product(range(len(levels)), repeat=len(KNOBS)))
-    nodes = [dict(zip(KNOBS, (levels[i] for i in c))) for c in combos]
+    levels = knob_levels(levels if levels is not None else (previous["levels"] if previous else cal["grid"]["levels"]))
+    shape = tuple(len(levels[k]) for k in KNOBS)
+    combos = list(itertools.product(*(range(n) for n in shape)))
+    nodes = [{k: levels[k][i] for k, i in zip(KNOBS, c)} for c in combos]
     tables = {p: np.zeros(shape) for p in OWNER}
     counts = np.zeros(shape, int)
     if previous:  # carry the corrections (and how often each node was measured) over
-        old_levels = [float(v) for v in previous["levels"]]
-        old_counts = np.array(previous.get("counts", np.full((len(old_levels),) * len(KNOBS), previous["passes"])))
+        old = knob_levels(previous["levels"])
+        old_counts = np.array(previous.get("counts", np.full(tuple(len(old[k]) for k in KNOBS), previous["passes"])))
         for c, k in zip(combos, nodes):
             for p in OWNER:
-                tables[p][c] = _table_value(old_levels, previous["corrections"][p], k)
-            if all(v in old_levels for v in k.values()):
-                counts[c] = old_counts[tuple(old_levels.index(v) for v in k.values())]
+                tables[p][c] = _table_value(previous["levels"], previous["corrections"][p], k)
+            if all(k[name] in old[name] for name in KNOBS):
+                counts[c] = old_counts[tuple(old[name].index(k[name]) for name in KNOBS)]
     todo = [i for i, c in enumerate(combos) if not (only_new and counts[c] > 0)]
     path = path_for(cal)
     base = scene.with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": str(path)})

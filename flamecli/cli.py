@@ -401,6 +401,9 @@ def _print_sweep(r):
 @click.option("--refine-levels", default=None, metavar="LIST",
               help="Knob levels of the refinement's nodes, e.g. 0,0.5,0.75,1 (default: the grid's); "
                    "corrections so far are carried onto new nodes by interpolation.")
+@click.option("--refine-knob-levels", "refine_knob_levels", multiple=True, metavar="KNOB=LIST",
+              help="One knob's own refinement levels, e.g. spread=0,0.25,0.5,0.75,1 (repeatable; "
+                   "the others keep --refine-levels or the levels so far).")
 @click.option("--refine-only-new", is_flag=True,
               help="Measure only the refinement nodes never measured before (with --refine-levels).")
 @click.option("--start-from", "start_from", type=click.Path(exists=True, dir_okay=False), default=None,
@@ -412,8 +415,9 @@ def _print_sweep(r):
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
-def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, refine_levels, refine_only_new,
-              start_from, check_points, check_seeds, workers, as_json, quiet) -> None:
+def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, refine_levels,
+              refine_knob_levels, refine_only_new, start_from, check_points, check_seeds, workers, as_json,
+              quiet) -> None:
     """Fit the calibrated mapper to this solver, and show linearity before and after.
 
     For each knob, a sweep of flames held at the knobs' linear targets by the feedback
@@ -430,6 +434,8 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
     import json as _json
     import os
     import tempfile
+
+    import numpy as np
 
     from . import calibration as cal
     from .presets import load_preset
@@ -451,18 +457,31 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
             raise BadInput(f"--start-from {start_from}: fitted for other solver settings ({'; '.join(stale)})")
     if refine_passes and not grid_levels:
         raise BadInput("--refine needs a grid (--grid-levels 2 or more): it corrects the grid's nodes")
-    if refine_levels is not None:
+    from .scene import KNOBS
+
+    def parse_levels(option, text):
         try:
-            refine_levels = sorted({float(v) for v in refine_levels.split(",")})
+            values = sorted({float(v) for v in text.split(",")})
         except ValueError:
-            raise BadInput(f"--refine-levels {refine_levels!r}: expected numbers separated by commas") from None
-        if len(refine_levels) < 2 or refine_levels[0] != 0.0 or refine_levels[-1] != 1.0:
-            raise BadInput(f"--refine-levels {refine_levels}: need at least 0 and 1, all within [0, 1]")
-    old_levels = (data.get("refine") or data["grid"])["levels"] if start_from and grid_levels else None
-    n_levels = len(refine_levels) if refine_levels else (len(old_levels) if old_levels else grid_levels)
-    nodes = n_levels ** 4
+            raise BadInput(f"{option} {text!r}: expected numbers separated by commas") from None
+        if len(values) < 2 or values[0] != 0.0 or values[-1] != 1.0:
+            raise BadInput(f"{option} {text!r}: need at least 0 and 1, all within [0, 1]")
+        return values
+
+    old_levels = cal.knob_levels((data.get("refine") or data["grid"])["levels"]) if start_from and grid_levels else None
+    default_levels = old_levels or cal.knob_levels([float(v) for v in np.linspace(0, 1, max(grid_levels, 2))])
+    if refine_levels is not None:
+        default_levels = cal.knob_levels(parse_levels("--refine-levels", refine_levels))
+    chosen = dict(default_levels)
+    for item in refine_knob_levels:
+        knob, _, text = item.partition("=")
+        if knob not in KNOBS:
+            raise BadInput(f"--refine-knob-levels {item!r}: expected KNOB=LIST, KNOB one of {', '.join(KNOBS)}")
+        chosen[knob] = parse_levels("--refine-knob-levels", text)
+    refine_levels = chosen if (refine_levels is not None or refine_knob_levels) else None
+    nodes = int(np.prod([len(v) for v in chosen.values()]))
     if refine_only_new and old_levels and refine_levels:
-        nodes -= len(set(refine_levels) & set(map(float, old_levels))) ** 4
+        nodes -= int(np.prod([len(set(chosen[k]) & set(old_levels[k])) for k in KNOBS]))
     runs_total = 0 if start_from else 4 * points + grid_levels ** 4
     total = runs_total + refine_passes * nodes + (2 * 4 * check_points if check_points else 0)
     progress = Progress(total, "calibrating", quiet)
@@ -478,9 +497,7 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
                             "flamecli_version": flamecli.__version__, "preset": scene.name})
             result["saturated_runs"] = [r for r in runs if r["saturated"]]
             if grid_levels:
-                import numpy as _np
-
-                levels = [float(v) for v in _np.linspace(0, 1, grid_levels)]
+                levels = [float(v) for v in np.linspace(0, 1, grid_levels)]
                 data["grid"] = cal.grid_table(cal.grid_runs(scene, levels, workers, lifetimes, progress.update), levels)
         with tempfile.TemporaryDirectory() as tmp:
             counter = itertools.count(1)

@@ -264,3 +264,40 @@ def test_refinement_onto_finer_levels_carries_the_corrections_and_measures_only_
     carried = cal._table_value([0.0, 0.5, 1.0], first.tolist(), node)
     assert after[2, 1, 0, 3] == pytest.approx(carried + cal.newton_step(data, node, {
         **tg.targets(node), "turbulence_metric": tg.targets(node)["turbulence_metric"] + 0.05})["vorticity"])
+
+
+def test_refinement_with_a_knobs_own_levels(tmp_path, monkeypatch):
+    import json
+
+    import flamecli.measure as m
+    from flamecli import targets as tg
+
+    data = synthetic_grid_calibration()
+    calls = []
+
+    def plant(args):  # spread 0.001 short of its target everywhere
+        k = dict(args[0].knobs)
+        calls.append(k)
+        want = tg.targets(k)
+        return {"size": {"width": want["width"], "ly": want["ly"], "spread": want["spread"] - 0.001},
+                "turbulence_metric": want["turbulence_metric"]}
+
+    monkeypatch.setattr(m, "_measure_point", plant)
+    counter = iter(range(100))
+
+    def path_for(d):
+        path = tmp_path / f"c{next(counter)}.json"
+        path.write_text(json.dumps(d))
+        return path
+
+    scene = load_preset("default")
+    cal.refine(data, scene, 1, 1, path_for)
+    calls.clear()
+    levels = {k: [0.0, 0.5, 1.0] for k in KNOBS}
+    levels["spread"] = [0.0, 0.25, 0.5, 0.75, 1.0]
+    cal.refine(data, scene, 1, 1, path_for, levels=levels, only_new=True)
+    assert len(calls) == 27 * 2 and all(k["spread"] in (0.25, 0.75) for k in calls)
+    table = np.array(data["refine"]["corrections"]["buoyancy"])
+    assert table.shape == (3, 3, 5, 3) and np.all(table < 0)  # less buoyancy: more spread, everywhere
+    node = {"volume": 0.5, "height": 1.0, "spread": 0.25, "turbulence": 0.0}
+    assert cal._table_value(data["refine"]["levels"], table.tolist(), node) == pytest.approx(table[1, 2, 1, 0])
