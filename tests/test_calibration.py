@@ -176,14 +176,46 @@ def test_refinement_table_corrects_exactly_at_its_node():
     assert cal.evaluate(data, halfway)["vorticity"] == pytest.approx(no_refine["vorticity"] + 0.001)
 
 
-def test_refinement_passes_converge_on_a_plant_the_calibration_gets_wrong(tmp_path, monkeypatch):
+@pytest.fixture
+def refine_on(tmp_path, monkeypatch):
+    """``refine_on(data, plant, **kw)``: one :func:`cal.refine` pass of ``data`` (default
+    preset, 1 seed, in-process) with ``plant(args)`` standing in for the measurement."""
+    import flamecli.measure as m
+
+    counter = iter(range(1000))
+
+    def path_for(d):
+        path = tmp_path / f"c{next(counter)}.json"
+        path.write_text(json.dumps(d))
+        return path
+
+    def run(data, plant, **kw):
+        monkeypatch.setattr(m, "_measure_point", plant)
+        return cal.refine(data, load_preset("default"), 1, 1, path_for, **kw)
+
+    return run
+
+
+def offset_plant(calls, spread=0.0, swirl=0.0):
+    """A flame on every target but spread and swirl, off by these; records the knobs asked for."""
+    from flamecli import targets as tg
+
+    def plant(args):
+        k = dict(args[0].knobs)
+        calls.append(k)
+        want = tg.targets(k)
+        return {"size": {"width": want["width"], "ly": want["ly"], "spread": want["spread"] + spread},
+                "turbulence_metric": want["turbulence_metric"] + swirl}
+
+    return plant
+
+
+def test_refinement_passes_converge_on_a_plant_the_calibration_gets_wrong(refine_on):
     """A synthetic plant whose true needs differ from the calibration by up to ~10%, and whose
     sensitivities differ from the ones read off the curves by 20-30%: the Newton passes pull
     every grid node onto its targets."""
-    import json
     import math
 
-    import flamecli.measure as m
     from flamecli import targets as tg
 
     data = synthetic_grid_calibration()
@@ -207,16 +239,7 @@ def test_refinement_passes_converge_on_a_plant_the_calibration_gets_wrong(tmp_pa
         swirl = want["turbulence_metric"] + 0.8 * s["vorticity"] * (used["vorticity"] - need["vorticity"])
         return {"size": {"width": want["width"], "ly": ly, "spread": spread}, "turbulence_metric": swirl}
 
-    monkeypatch.setattr(m, "_measure_point", plant)
-    counter = iter(range(100))
-
-    def path_for(d):
-        path = tmp_path / f"c{next(counter)}.json"
-        path.write_text(json.dumps(d))
-        return path
-
-    scene = load_preset("default")
-    passes = [cal.refine(data, scene, 1, 1, path_for) for _ in range(4)]  # each: residuals before it
+    passes = [refine_on(data, plant) for _ in range(4)]  # each: residuals before it
     for metric in ("ly", "spread", "turbulence_metric"):
         first, last = passes[0][metric]["rms"], passes[-1][metric]["rms"]
         assert first > 0.01, metric  # the plant really is off at the start
@@ -224,36 +247,17 @@ def test_refinement_passes_converge_on_a_plant_the_calibration_gets_wrong(tmp_pa
     assert data["refine"]["passes"] == 4 and len(data["refine"]["last_pass"]) == 81
 
 
-def test_refinement_onto_finer_levels_carries_the_corrections_and_measures_only_new_nodes(tmp_path, monkeypatch):
-    import json
-
-    import flamecli.measure as m
+def test_refinement_onto_finer_levels_carries_the_corrections_and_measures_only_new_nodes(refine_on):
     from flamecli import targets as tg
 
     data = synthetic_grid_calibration()
     calls = []
-
-    def plant(args):  # a flame whose swirl is 0.05 m/s high everywhere
-        k = dict(args[0].knobs)
-        calls.append(k)
-        want = tg.targets(k)
-        return {"size": {"width": want["width"], "ly": want["ly"], "spread": want["spread"]},
-                "turbulence_metric": want["turbulence_metric"] + 0.05}
-
-    monkeypatch.setattr(m, "_measure_point", plant)
-    counter = iter(range(100))
-
-    def path_for(d):
-        path = tmp_path / f"c{next(counter)}.json"
-        path.write_text(json.dumps(d))
-        return path
-
-    scene = load_preset("default")
-    cal.refine(data, scene, 1, 1, path_for)
+    plant = offset_plant(calls, swirl=0.05)  # a flame whose swirl is 0.05 m/s high everywhere
+    refine_on(data, plant)
     first = np.array(data["refine"]["corrections"]["vorticity"])
     assert len(calls) == 81 and np.all(first < 0)  # less vorticity at every node
     calls.clear()
-    cal.refine(data, scene, 1, 1, path_for, levels=[0.0, 0.5, 0.75, 1.0], only_new=True)
+    refine_on(data, plant, levels=[0.0, 0.5, 0.75, 1.0], only_new=True)
     assert len(calls) == 4 ** 4 - 3 ** 4  # only the nodes with a knob at 0.75
     assert all(0.75 in k.values() for k in calls)
     after = np.array(data["refine"]["corrections"]["vorticity"])
@@ -266,36 +270,15 @@ def test_refinement_onto_finer_levels_carries_the_corrections_and_measures_only_
         **tg.targets(node), "turbulence_metric": tg.targets(node)["turbulence_metric"] + 0.05})["vorticity"])
 
 
-def test_refinement_with_a_knobs_own_levels(tmp_path, monkeypatch):
-    import json
-
-    import flamecli.measure as m
-    from flamecli import targets as tg
-
+def test_refinement_with_a_knobs_own_levels(refine_on):
     data = synthetic_grid_calibration()
     calls = []
-
-    def plant(args):  # spread 0.001 short of its target everywhere
-        k = dict(args[0].knobs)
-        calls.append(k)
-        want = tg.targets(k)
-        return {"size": {"width": want["width"], "ly": want["ly"], "spread": want["spread"] - 0.001},
-                "turbulence_metric": want["turbulence_metric"]}
-
-    monkeypatch.setattr(m, "_measure_point", plant)
-    counter = iter(range(100))
-
-    def path_for(d):
-        path = tmp_path / f"c{next(counter)}.json"
-        path.write_text(json.dumps(d))
-        return path
-
-    scene = load_preset("default")
-    cal.refine(data, scene, 1, 1, path_for)
+    plant = offset_plant(calls, spread=-0.001)  # spread 0.001 short of its target everywhere
+    refine_on(data, plant)
     calls.clear()
     levels = {k: [0.0, 0.5, 1.0] for k in KNOBS}
     levels["spread"] = [0.0, 0.25, 0.5, 0.75, 1.0]
-    cal.refine(data, scene, 1, 1, path_for, levels=levels, only_new=True)
+    refine_on(data, plant, levels=levels, only_new=True)
     assert len(calls) == 27 * 2 and all(k["spread"] in (0.25, 0.75) for k in calls)
     table = np.array(data["refine"]["corrections"]["buoyancy"])
     assert table.shape == (3, 3, 5, 3) and np.all(table < 0)  # less buoyancy: more spread, everywhere
