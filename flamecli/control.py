@@ -4,8 +4,8 @@ While the flame runs, a :class:`Controller` measures it every step, and every ``
 (a fraction of a particle lifetime) reduces the last lifetime's values the way
 ``flame measure`` does (the median for the sizes, the mean for the swirl) and corrects one
 physical parameter per metric by integral action.  (A mean of the sizes would not do: the
-box's spikes from strays skew it, and with the mean the spread loop settled 1.5-2.7% of the
-spread's range below the measured median.)
+box's spikes from strays skew it, and with the mean the spread loop settled 1.6-2.3% of the
+spread's range below the measured median; `python docs/control_study.py`.)
 
 ====================  ======================  ==========================================
 metric (target)       parameter               update per control interval
@@ -173,7 +173,7 @@ class Controller:
         """Simulated seconds after which the loop's parameter stayed within ``SETTLE_BAND``
         (relative) of its final value: the loop has stopped moving, and the metric then
         averages onto its target (its per-lifetime value keeps the flame's own flicker,
-        5% of the spread's range and 3% of the swirl's, so the metric itself is no clock).
+        4-6% of the spread's range and 3% of the swirl's, so the metric itself is no clock).
         None while it is still moving at the end of the run."""
         loop = self.loops[metric]
         if not loop.history or self._dt is None:

@@ -1,0 +1,59 @@
+"""Reproduces the README's figures on the controller (section "Measuring, calibrating,
+controlling"): how a mean of the box's sizes differs from the median, how slowly the spread
+flickers, and the step response of `--control` from far off and from the calibrated mapper.
+
+    python docs/control_study.py        # about 2 minutes on 2 cores
+"""
+import numpy as np
+
+from flamecli import targets as tg
+from flamecli.measure import lifetime, snapshot
+from flamecli.parallel import parallel_map
+from flamecli.presets import load_preset
+from flamecli.solver import Simulation
+
+A = {"volume": 0.5, "height": 0.8, "spread": 0.5, "turbulence": 0.5}
+B = {"volume": 0.8, "height": 0.5, "spread": 0.2, "turbulence": 1.0}
+C = {"volume": 0.2, "height": 0.2, "spread": 0.8, "turbulence": 0.2}
+
+
+def open_loop(knobs, lifetimes=60):
+    """Per-step snapshots of the open-loop flame from 4 lifetimes on."""
+    sim = Simulation(load_preset("default").with_changes(knobs=knobs), threads=1)
+    per = int(round(lifetime(sim.params) / sim.params["dt"]))
+    rows = []
+    while sim.step_index < lifetimes * per:
+        sim.step()
+        if sim.step_index > 4 * per:
+            rows.append(snapshot(sim))
+    return per, rows
+
+
+def step_response(args):
+    knobs, mapper = args
+    sim = Simulation(load_preset("default").with_changes(knobs=knobs, control=True, plugins={"mapper": mapper}),
+                     threads=1)
+    while sim.time < 6.0:
+        sim.step()
+    out = {}
+    for m, loop in sim.controller.loops.items():
+        lo, hi = tg.RANGES[m]
+        h = np.array([(s * sim.params["dt"], (v - loop.target) / (hi - lo)) for s, v, _ in loop.history])
+        out[m] = [h[(h[:, 0] >= a) & (h[:, 0] < a + 0.5), 1].mean() for a in np.arange(0, 6, 0.5)]
+    return out
+
+
+if __name__ == "__main__":
+    ranges = {m: hi - lo for m, (lo, hi) in tg.RANGES.items()}
+    for knobs in (A, B):
+        per, rows = open_loop(knobs)
+        spread = np.array([r["spread"] for r in rows])
+        print(f"{knobs}: spread mean - median = {100 * (spread.mean() - np.median(spread)) / ranges['spread']:+.1f}% "
+              f"of its range")
+        blocks = [np.median(spread[i:i + 5 * per]) for i in range(0, len(spread) - 5 * per + 1, 5 * per)]
+        print(f"  5-lifetime medians of the spread scatter by {100 * np.std(blocks) / ranges['spread']:.1f}% of its range")
+    jobs = [(k, m) for k in (A, C) for m in ("thesis", "calibrated")]
+    for (knobs, mapper), res in zip(jobs, parallel_map(step_response, jobs, 2)):
+        print(f"step response {knobs} from the {mapper} mapper: mean error per 0.5 s, % of range")
+        for m, blocks in res.items():
+            print(f"  {m:<18} " + " ".join(f"{100 * b:+.1f}" for b in blocks))
