@@ -280,22 +280,81 @@ def sensitivities(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> dict[st
     return out
 
 
-def newton_step(cal: Mapping[str, Any], knobs: Mapping[str, float], measured: Mapping[str, float]) -> dict[str, float]:
-    """The correction that moves the measured flame at ``knobs`` onto the knobs' targets, by
-    the sensitivities of :func:`sensitivities` (one Newton step on the open-loop mapping):
-    log of the factor for cooling and buoyancy, an added eps for vorticity.  Buoyancy also
-    lifts the flame (``ly ~ beta^0.7``, as in the controller); cooling takes that up."""
-    from . import targets as tg
+#: the Newton step's unknowns (log of the factor for cooling and buoyancy, an added eps for
+#: vorticity) and what they move (log ly, spread, swirl), in the Jacobian's column and row order
+STEP_PARAMS = ("cooling_rate", "buoyancy", "vorticity")
+STEP_METRICS = ("ly", "spread", "turbulence_metric")
+#: where :func:`measure_jacobian` measures: along the knob cube's diagonal (spread 0.25 at the
+#: low end, where the spread axis is most non-linear), and its central differences' half steps
+JACOBIAN_POINTS = ({"volume": 0.2, "height": 0.2, "spread": 0.25, "turbulence": 0.2},
+                   {"volume": 0.5, "height": 0.5, "spread": 0.5, "turbulence": 0.5},
+                   {"volume": 0.8, "height": 0.8, "spread": 0.8, "turbulence": 0.8})
+JACOBIAN_DELTA = {"cooling_rate": 0.05, "buoyancy": 0.2, "vorticity": 0.003}
+
+
+def _step_metrics(metrics: Mapping[str, float]) -> np.ndarray:
+    return np.array([math.log(metrics["ly"]), metrics["spread"], metrics["turbulence_metric"]])
+
+
+def measure_jacobian(cal: Mapping[str, Any], scene, seeds: int, workers: int, path_for, progress=None) -> dict[str, Any]:
+    """The open-loop flame's Jacobian ``d(log ly, spread, swirl) / d(log c, log beta, eps)``
+    at :data:`JACOBIAN_POINTS`, by central differences around ``cal``'s parameters with the
+    same seeds on both sides (common random numbers: the flicker mostly cancels).  The
+    curves' secants are total derivatives along controlled sweeps, where the other
+    parameters moved too; measured this way, cooling moves the spread as much as buoyancy
+    does, and vorticity widens it (README, "Measuring, calibrating, controlling")."""
+    from . import measure as m
+
+    path = path_for(cal)
+    base = scene.with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": str(path)})
+    jobs = []
+    for knobs in JACOBIAN_POINTS:
+        at = base.with_changes(knobs=knobs)
+        params = at.resolve().params
+        for p in STEP_PARAMS:
+            d = JACOBIAN_DELTA[p]
+            for sign in (-1, 1):
+                value = params[p] + sign * d if p in ADDITIVE else params[p] * math.exp(sign * d)
+                jobs.append((at.with_changes(overrides={p: value}), "auto", seeds, 1))
+    results = [_step_metrics(_metrics(r)) for r in parallel_map(m._measure_point, jobs, workers, progress)]
+    matrices = []
+    for i in range(len(JACOBIAN_POINTS)):
+        rows = results[6 * i:6 * i + 6]
+        columns = [(rows[2 * j + 1] - rows[2 * j]) / (2 * JACOBIAN_DELTA[p]) for j, p in enumerate(STEP_PARAMS)]
+        matrices.append(np.array(columns).T.tolist())
+    return {"points": list(JACOBIAN_POINTS), "delta": JACOBIAN_DELTA, "seeds": seeds, "matrices": matrices}
+
+
+def jacobian(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> np.ndarray:
+    """The Newton step's Jacobian at ``knobs`` (rows :data:`STEP_METRICS`, columns
+    :data:`STEP_PARAMS`).  Measured (``cal["jacobian"]``, :func:`measure_jacobian`):
+    interpolated linearly in the knobs' mean between the points, held beyond them.  Without
+    one, from the curves' secants (:func:`sensitivities`) on the diagonal and buoyancy
+    lifting the flame (``ly ~ beta^0.7``, as in the controller)."""
+    measured = cal.get("jacobian")
+    if measured is not None:
+        at = [float(np.mean(list(p.values()))) for p in measured["points"]]
+        t = float(np.mean([knobs[k] for k in measured["points"][0]]))
+        mats = np.array(measured["matrices"], float)
+        return np.array([[np.interp(t, at, mats[:, i, j]) for j in range(3)] for i in range(3)])
     from .control import LY_PER_BETA
 
-    want = tg.targets(knobs)
     s = sensitivities(cal, knobs)
-    step = {"buoyancy": (want["spread"] - measured["spread"]) / s["buoyancy"],
-            "vorticity": (want["turbulence_metric"] - measured["turbulence_metric"]) / s["vorticity"]}
-    step["buoyancy"] = float(np.clip(step["buoyancy"], -MAX_STEP["buoyancy"], MAX_STEP["buoyancy"]))
-    ly_error = math.log(want["ly"] / measured["ly"]) - LY_PER_BETA * step["buoyancy"]
-    step["cooling_rate"] = ly_error / s["cooling_rate"]
-    return {p: float(np.clip(v, -MAX_STEP[p], MAX_STEP[p])) for p, v in step.items()}
+    out = np.diag([s[p] for p in STEP_PARAMS])
+    out[0, 1] = LY_PER_BETA
+    return out
+
+
+def newton_step(cal: Mapping[str, Any], knobs: Mapping[str, float], measured: Mapping[str, float]) -> dict[str, float]:
+    """The correction that moves the measured flame at ``knobs`` onto the knobs' targets: one
+    Newton step on the open-loop mapping with the Jacobian of :func:`jacobian` (log of the
+    factor for cooling and buoyancy, an added eps for vorticity), each held within
+    :data:`MAX_STEP`."""
+    from . import targets as tg
+
+    error = _step_metrics(tg.targets(knobs)) - _step_metrics(measured)
+    step = np.linalg.solve(jacobian(cal, knobs), error)
+    return {p: float(np.clip(v, -MAX_STEP[p], MAX_STEP[p])) for p, v in zip(STEP_PARAMS, step)}
 
 
 def _metrics(result: Mapping[str, Any]) -> dict[str, float]:
@@ -318,7 +377,7 @@ def node_residuals(knob_sets, results) -> dict[str, dict[str, float]]:
 
 
 def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progress=None, levels=None,
-           only_new: bool = False) -> dict[str, Any]:
+           only_new: bool = False, fresh: bool = False) -> dict[str, Any]:
     """One refinement pass: measure the open-loop flame (``flame measure``'s default window,
     ``seeds`` seeds) at every node of a grid through ``cal`` itself, and add to the
     calibration a correction table that moves each node onto the knobs' targets
@@ -332,7 +391,8 @@ def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progr
     ``cal`` where the measuring processes can load it and returns the path.  The ``n``-th
     measurement of a node applies ``1/n`` of its step (stochastic approximation): the first
     removes the grid's error, later ones average the measurement noise down instead of
-    replacing one noise by another.  Returns the measured residuals at the nodes measured,
+    replacing one noise by another.  ``fresh`` counts every node as never measured (full
+    steps), for when the steps so far were biased (a better Jacobian).  Returns the measured residuals at the nodes measured,
     before this pass's correction."""
     import itertools
 
@@ -353,7 +413,7 @@ def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progr
         for c, k in zip(combos, nodes):
             for p in OWNER:
                 tables[p][c] = _table_value(previous["levels"], previous["corrections"][p], k)
-            if all(k[name] in old[name] for name in KNOBS):
+            if not fresh and all(k[name] in old[name] for name in KNOBS):
                 counts[c] = old_counts[tuple(old[name].index(k[name]) for name in KNOBS)]
     todo = [i for i, c in enumerate(combos) if not (only_new and counts[c] > 0)]
     path = path_for(cal)
@@ -372,6 +432,7 @@ def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progr
     cal["refine"] = {"levels": levels, "passes": (previous["passes"] if previous else 0) + 1, "seeds": seeds,
                      "residuals": (previous["residuals"] if previous else []) + [residuals],
                      "last_pass": measured, "counts": counts.tolist(),
+                     "jacobian": "measured" if "jacobian" in cal else "curve secants",
                      "corrections": {p: t.tolist() for p, t in tables.items()}}
     return residuals
 

@@ -406,6 +406,12 @@ def _print_sweep(r):
                    "the others keep --refine-levels or the levels so far).")
 @click.option("--refine-only-new", is_flag=True,
               help="Measure only the refinement nodes never measured before (with --refine-levels).")
+@click.option("--refine-fresh", is_flag=True,
+              help="Count every node as never measured: full Newton steps instead of 1/n of one "
+                   "(after the step's Jacobian changed, so the steps so far were biased).")
+@click.option("--jacobian-seeds", type=int, default=4, show_default=True,
+              help="Seeds of the Jacobian measurement before the first refinement pass (18 "
+                   "measurements; 0: the curves' secants instead). A --start-from file's is kept.")
 @click.option("--start-from", "start_from", type=click.Path(exists=True, dir_okay=False), default=None,
               metavar="FILE", help="Skip the controlled runs: refine and check this calibration instead.")
 @click.option("--check-points", type=int, default=6, show_default=True,
@@ -416,7 +422,7 @@ def _print_sweep(r):
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
 def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, refine_levels,
-              refine_knob_levels, refine_only_new, start_from, check_points, check_seeds, workers, as_json,
+              refine_knob_levels, refine_only_new, refine_fresh, jacobian_seeds, start_from, check_points, check_seeds, workers, as_json,
               quiet) -> None:
     """Fit the calibrated mapper to this solver, and show linearity before and after.
 
@@ -449,6 +455,10 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
         raise BadInput(f"--grid-levels {grid_levels}: 0, or at least 2")
     if refine_passes < 0 or refine_seeds < 1:
         raise BadInput(f"--refine {refine_passes} --refine-seeds {refine_seeds}: need passes >= 0 and seeds >= 1")
+    if jacobian_seeds < 0:
+        raise BadInput(f"--jacobian-seeds {jacobian_seeds}: need 0 or more")
+    if refine_fresh and refine_only_new:
+        raise BadInput("--refine-fresh measures every node; it cannot go with --refine-only-new")
     if start_from:
         data = cal.load(start_from)
         grid_levels = len(data["grid"]["levels"]) if "grid" in data else 0
@@ -483,7 +493,9 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
     if refine_only_new and old_levels and refine_levels:
         nodes -= int(np.prod([len(set(chosen[k]) & set(old_levels[k])) for k in KNOBS]))
     runs_total = 0 if start_from else 4 * points + grid_levels ** 4
-    total = runs_total + refine_passes * nodes + (2 * 4 * check_points if check_points else 0)
+    measure_jac = bool(refine_passes and jacobian_seeds and not (start_from and "jacobian" in data))
+    total = (runs_total + refine_passes * nodes + (2 * 4 * check_points if check_points else 0)
+             + (6 * len(cal.JACOBIAN_POINTS) if measure_jac else 0))
     progress = Progress(total, "calibrating", quiet)
     result = {"saturated_runs": []}
     try:
@@ -508,9 +520,11 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
                     _json.dump(calibration_data, fh)
                 return path
 
-            for _ in range(refine_passes):
+            if measure_jac:
+                data["jacobian"] = cal.measure_jacobian(data, scene, jacobian_seeds, workers, path_for, progress.update)
+            for i in range(refine_passes):
                 cal.refine(data, scene, refine_seeds, workers, path_for, progress.update, levels=refine_levels,
-                           only_new=refine_only_new)
+                           only_new=refine_only_new, fresh=refine_fresh and i == 0)
             if check_points:
                 before = cal.check_sweeps(scene, check_points, check_seeds, workers, progress=progress.update)
                 after_scene = scene.with_changes(plugins={"mapper": "calibrated"},

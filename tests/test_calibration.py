@@ -247,6 +247,90 @@ def test_refinement_passes_converge_on_a_plant_the_calibration_gets_wrong(refine
     assert data["refine"]["passes"] == 4 and len(data["refine"]["last_pass"]) == 81
 
 
+def coupled_plant(start, jacobian_at):
+    """A linear flame: (log ly, spread, swirl) = targets + J(knobs) (x_used - x_needed), x =
+    (log c, log beta, eps), J coupling every parameter to every metric, and the needs off the
+    calibration ``start`` by a few per cent.  Honours parameter overrides (the Jacobian
+    measurement's central differences)."""
+    import math
+
+    from flamecli import targets as tg
+
+    def x(p):
+        return np.array([math.log(p["cooling_rate"]), math.log(p["buoyancy"]), p["vorticity"]])
+
+    def plant(args):
+        scene = args[0]
+        k = dict(scene.knobs)
+        used = cal.evaluate(json.loads(open(scene.overrides["calibrated.file"]).read()), k)
+        used.update({p: v for p, v in scene.overrides.items() if p in cal.STEP_PARAMS})
+        need = cal.evaluate(start, k)
+        need["cooling_rate"] *= math.exp(0.05 * (k["height"] - 0.5))
+        need["buoyancy"] *= math.exp(0.1 * (k["spread"] - 0.3))
+        need["vorticity"] += 0.001 * (k["turbulence"] - 0.5)
+        want = tg.targets(k)
+        m = cal._step_metrics(want) + jacobian_at(k) @ (x(used) - x(need))
+        return {"size": {"width": want["width"], "ly": math.exp(m[0]), "spread": m[1]}, "turbulence_metric": m[2]}
+
+    return plant
+
+
+def test_measured_jacobian_is_recovered_and_one_pass_with_it_lands_on_every_node(refine_on, tmp_path, monkeypatch):
+    """On a plant whose every parameter moves every metric (as measured: cooling moves the
+    spread as much as buoyancy does), the central differences recover its Jacobian at each
+    point, interpolation between the points is linear in the knobs' mean, and one Newton
+    pass with it puts every node on its targets, where the curves' secants leave it off."""
+    import flamecli.measure as m
+
+    data = synthetic_grid_calibration()
+    start = json.loads(json.dumps(data))
+    low = np.array([[-2.0, 0.8, 0.4], [-0.02, -0.015, 0.6], [-0.3, 0.2, 50.0]])
+    high = np.array([[-1.5, 0.9, 0.0], [-0.04, -0.02, 1.4], [-0.3, 0.3, 80.0]])
+    means = [float(np.mean(list(p.values()))) for p in cal.JACOBIAN_POINTS]
+
+    def jacobian_at(k):
+        t = np.clip((np.mean(list(k.values())) - means[0]) / (means[-1] - means[0]), 0, 1)
+        return low + t * (high - low)
+
+    plant = coupled_plant(start, jacobian_at)
+    monkeypatch.setattr(m, "_measure_point", plant)
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(data))
+    measured = cal.measure_jacobian(data, load_preset("default"), 1, 1, lambda d: path)
+    for point, matrix in zip(cal.JACOBIAN_POINTS, measured["matrices"]):
+        np.testing.assert_allclose(matrix, jacobian_at(point), rtol=1e-6, atol=1e-9)
+    halfway = {k: (a + b) / 2 for (k, a), b in zip(cal.JACOBIAN_POINTS[0].items(), cal.JACOBIAN_POINTS[1].values())}
+    with_jacobian = {**data, "jacobian": measured}
+    np.testing.assert_allclose(cal.jacobian(with_jacobian, halfway), jacobian_at(halfway), rtol=1e-6)
+
+    secants = json.loads(json.dumps(data))
+    refine_on(secants, plant)
+    off = refine_on(secants, plant)  # residuals after one pass on the curves' secants
+    refine_on(with_jacobian, plant)
+    on = refine_on(with_jacobian, plant)  # ... and on the measured Jacobian
+    for metric in cal.STEP_METRICS:
+        assert off[metric]["rms"] > 0.005, metric  # the secants miss the coupling
+        assert on[metric]["max"] < 1e-3 * off[metric]["rms"], (metric, on, off)
+    assert with_jacobian["refine"]["jacobian"] == "measured" and secants["refine"]["jacobian"] == "curve secants"
+
+
+def test_fresh_refinement_takes_full_steps(refine_on):
+    """A second pass moves 1/2 of its step (noise averaging); ``fresh`` counts the nodes as
+    never measured, so it moves the whole step."""
+    calls = []
+    plant = offset_plant(calls, swirl=0.05)  # the refinement never reaches this plant
+    runs = {}
+    for fresh in (False, True):
+        data = synthetic_grid_calibration()
+        refine_on(data, plant)
+        first = np.array(data["refine"]["corrections"]["vorticity"])
+        refine_on(data, plant, fresh=fresh)
+        runs[fresh] = np.array(data["refine"]["corrections"]["vorticity"]) - first
+        assert np.all(np.array(data["refine"]["counts"]) == (1 if fresh else 2))
+    np.testing.assert_allclose(runs[True], 2 * runs[False])
+    assert np.all(runs[True] < 0)
+
+
 def test_refinement_onto_finer_levels_carries_the_corrections_and_measures_only_new_nodes(refine_on):
     from flamecli import targets as tg
 

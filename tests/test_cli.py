@@ -159,6 +159,8 @@ def test_measure_sweep_all_reports_every_knob():
     (["--refine", "1", "--grid-levels", "0"], "--refine needs a grid"),
     (["--refine-seeds", "0"], "--refine 1 --refine-seeds 0"),
     (["--grid-levels", "1"], "--grid-levels 1: 0, or at least 2"),
+    (["--jacobian-seeds", "-1"], "--jacobian-seeds -1: need 0 or more"),
+    (["--refine-fresh", "--refine-only-new"], "cannot go with --refine-only-new"),
 ])
 def test_calibrate_refuses_bad_options_before_any_work(args, needle):
     res = CliRunner().invoke(main, ["calibrate", *args])
