@@ -1,56 +1,26 @@
-"""Measures how each knob's own metric and the two others respond to each corrected
-parameter (the Jacobian the refinement's Newton step needs, `calibration.newton_step`):
-d(log ly, spread, swirl) / d(log cooling, log buoyancy, eps), by central differences
-around the calibrated mapper's parameters at a few knob sets, with the same seeds on
-both sides (common random numbers) so that the flicker mostly cancels.
+"""Reproduces the README's Jacobian (section "Measuring, calibrating, controlling"): how the
+open-loop flame's log ly, spread and swirl respond to log cooling, log buoyancy and eps at
+`calibration.JACOBIAN_POINTS`, by central differences around a calibration's parameters
+(`calibration.measure_jacobian`, which `flame calibrate` runs before refining), against
+the diagonal the curves' secants give (`calibration.sensitivities`).
 
-    python docs/jacobian_study.py [CALIBRATION.json]   # about 10 minutes on 2 cores
+    python docs/jacobian_study.py [CALIBRATION.json] [SEEDS]   # about 7 minutes on 2 cores
 """
-import json
-import math
 import sys
 
 import numpy as np
 
-from flamecli.measure import _measure_point
-from flamecli.parallel import parallel_map
+from flamecli import calibration as cal
 from flamecli.presets import load_preset
 
-POINTS = [{"volume": 0.2, "height": 0.2, "spread": 0.25, "turbulence": 0.2},
-          {"volume": 0.5, "height": 0.5, "spread": 0.5, "turbulence": 0.5},
-          {"volume": 0.8, "height": 0.8, "spread": 0.8, "turbulence": 0.8}]
-#: central-difference half steps: log factor for cooling and buoyancy, added eps for vorticity
-DELTA = {"cooling_rate": 0.05, "buoyancy": 0.2, "vorticity": 0.003}
-SEEDS = 4
-
-
-def metrics(r):
-    return np.array([math.log(r["size"]["ly"]), r["size"]["spread"], r["turbulence_metric"]])
-
-
 if __name__ == "__main__":
-    scene = load_preset("default")
-    if len(sys.argv) > 1:
-        scene = scene.with_changes(overrides={"calibrated.file": sys.argv[1]})
-    jobs, labels = [], []
-    for knobs in POINTS:
-        base = scene.with_changes(knobs=knobs)
-        params = base.resolve().params
-        for p, d in DELTA.items():
-            for sign in (-1, 1):
-                value = params[p] + sign * d if p == "vorticity" else params[p] * math.exp(sign * d)
-                jobs.append((base.with_changes(overrides={p: value}), "auto", SEEDS, 1))
-                labels.append((tuple(knobs.values()), p, sign))
-    results = parallel_map(_measure_point, jobs, 2)
-    out = []
-    for i in range(0, len(jobs), 6):
-        knobs = labels[i][0]
-        rows = {}
-        for j, p in enumerate(DELTA):
-            lo, hi = metrics(results[i + 2 * j]), metrics(results[i + 2 * j + 1])
-            rows[p] = ((hi - lo) / (2 * DELTA[p])).tolist()
-        out.append({"knobs": knobs, "jacobian": rows})
-        print(f"knobs {knobs}: d(log ly, spread, swirl) per unit of")
-        for p, r in rows.items():
-            print(f"  {p:<13} " + "  ".join(f"{v:+.4f}" for v in r))
-    print(json.dumps(out))
+    path = sys.argv[1] if len(sys.argv) > 1 else str(cal.default_path())
+    seeds = int(sys.argv[2]) if len(sys.argv) > 2 else 4
+    data = cal.load(path)
+    measured = cal.measure_jacobian(data, load_preset("default"), seeds, 2, lambda _: path)
+    for knobs, matrix in zip(measured["points"], measured["matrices"]):
+        secants = cal.jacobian({k: v for k, v in data.items() if k != "jacobian"}, knobs)
+        print(f"knobs {tuple(knobs.values())}: rows d(log ly, spread, swirl), columns per unit of "
+              f"(log cooling, log buoyancy, eps); the secants' in brackets")
+        for metric, row, srow in zip(cal.STEP_METRICS, np.array(matrix), secants):
+            print(f"  {metric:<18} " + "  ".join(f"{v:+9.4f} ({s:+8.4f})" for v, s in zip(row, srow)))
