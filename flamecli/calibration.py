@@ -20,7 +20,8 @@ emitter radius is open-loop (``2R = width* - spread*``) and the emission rate fo
 ``n ~ R^2`` (eq. 2.48).  A controlled run is only as accurate as its loops settle through
 the flame's flicker (the nodes were off by rms 2.4-2.8% of the spread's and swirl's
 ranges), so :func:`refine` then measures the open-loop flame at every node and adds a
-correction table that moves each node onto its targets.  The file records the solver settings it was fitted for; a scene
+correction table that moves each node onto its targets (a Newton step on the Jacobian
+that :func:`measure_jacobian` measures).  The file records the solver settings it was fitted for; a scene
 whose settings differ is reported (stderr and the run's report), never silently used.
 """
 from __future__ import annotations
@@ -296,7 +297,8 @@ def _step_metrics(metrics: Mapping[str, float]) -> np.ndarray:
     return np.array([math.log(metrics["ly"]), metrics["spread"], metrics["turbulence_metric"]])
 
 
-def measure_jacobian(cal: Mapping[str, Any], scene, seeds: int, workers: int, path_for, progress=None) -> dict[str, Any]:
+def measure_jacobian(cal: Mapping[str, Any], scene, seeds: int, workers: int, path_for,
+                     progress=None) -> dict[str, Any]:
     """The open-loop flame's Jacobian ``d(log ly, spread, swirl) / d(log c, log beta, eps)``
     at :data:`JACOBIAN_POINTS`, by central differences around ``cal``'s parameters with the
     same seeds on both sides (common random numbers: the flicker mostly cancels).  The
@@ -392,8 +394,8 @@ def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progr
     measurement of a node applies ``1/n`` of its step (stochastic approximation): the first
     removes the grid's error, later ones average the measurement noise down instead of
     replacing one noise by another.  ``fresh`` counts every node as never measured (full
-    steps), for when the steps so far were biased (a better Jacobian).  Returns the measured residuals at the nodes measured,
-    before this pass's correction."""
+    steps), for when the steps so far were biased (a better Jacobian).  Returns the
+    measured residuals at the nodes measured, before this pass's correction."""
     import itertools
 
     from . import measure as m

@@ -422,8 +422,8 @@ def _print_sweep(r):
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
 def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, refine_levels,
-              refine_knob_levels, refine_only_new, refine_fresh, jacobian_seeds, start_from, check_points, check_seeds, workers, as_json,
-              quiet) -> None:
+              refine_knob_levels, refine_only_new, refine_fresh, jacobian_seeds, start_from, check_points,
+              check_seeds, workers, as_json, quiet) -> None:
     """Fit the calibrated mapper to this solver, and show linearity before and after.
 
     For each knob, a sweep of flames held at the knobs' linear targets by the feedback
@@ -431,7 +431,7 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
     curves per knob with compensation for the knobs' interactions are fitted to those, and
     a grid of controlled runs over the knobs' combinations carries their interactions.
     Each refinement pass then measures the open-loop flame at every grid node and corrects
-    the calibration there onto the targets (one Newton step). Then each knob is swept with
+    the calibration there onto the targets (one Newton step, on a Jacobian measured first). Then each knob is swept with
     the thesis mapper (before) and the new calibration (after): straight-line R^2 of its
     own metric and cross-talk into the others, as a fraction of their own ranges. Use the result with --calibration FILE (or ship it as
     flamecli/data/calibration.json).
