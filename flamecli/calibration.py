@@ -379,7 +379,7 @@ def node_residuals(knob_sets, results) -> dict[str, dict[str, float]]:
 
 
 def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progress=None, levels=None,
-           only_new: bool = False, fresh: bool = False) -> dict[str, Any]:
+           only_new: bool = False, fresh: bool = False, only=None) -> dict[str, Any]:
     """One refinement pass: measure the open-loop flame (``flame measure``'s default window,
     ``seeds`` seeds) at every node of a grid through ``cal`` itself, and add to the
     calibration a correction table that moves each node onto the knobs' targets
@@ -394,7 +394,8 @@ def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progr
     measurement of a node applies ``1/n`` of its step (stochastic approximation): the first
     removes the grid's error, later ones average the measurement noise down instead of
     replacing one noise by another.  ``fresh`` counts every node as never measured (full
-    steps), for when the steps so far were biased (a better Jacobian).  Returns the
+    steps), for when the steps so far were biased (a better Jacobian).  ``only``
+    (``{knob: levels}``) measures only the nodes with those knobs at those levels.  Returns the
     measured residuals at the nodes measured, before this pass's correction."""
     import itertools
 
@@ -417,7 +418,8 @@ def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progr
                 tables[p][c] = _table_value(previous["levels"], previous["corrections"][p], k)
             if not fresh and all(k[name] in old[name] for name in KNOBS):
                 counts[c] = old_counts[tuple(old[name].index(k[name]) for name in KNOBS)]
-    todo = [i for i, c in enumerate(combos) if not (only_new and counts[c] > 0)]
+    todo = [i for i, c in enumerate(combos) if not (only_new and counts[c] > 0)
+            and all(nodes[i][k] in v for k, v in (only or {}).items())]
     path = path_for(cal)
     base = scene.with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": str(path)})
     jobs = [(base.with_changes(knobs=nodes[i]), "auto", seeds, 1) for i in todo]

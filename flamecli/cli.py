@@ -406,6 +406,9 @@ def _print_sweep(r):
                    "the others keep --refine-levels or the levels so far).")
 @click.option("--refine-only-new", is_flag=True,
               help="Measure only the refinement nodes never measured before (with --refine-levels).")
+@click.option("--refine-only", "refine_only", multiple=True, metavar="KNOB=LIST",
+              help="Measure only the nodes with this knob at these levels, e.g. height=0,0.25 "
+                   "(repeatable: all must hold).")
 @click.option("--refine-fresh", is_flag=True,
               help="Count every node as never measured: full Newton steps instead of 1/n of one "
                    "(after the step's Jacobian changed, so the steps so far were biased).")
@@ -422,7 +425,7 @@ def _print_sweep(r):
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
 def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, refine_levels,
-              refine_knob_levels, refine_only_new, refine_fresh, jacobian_seeds, start_from, check_points,
+              refine_knob_levels, refine_only_new, refine_only, refine_fresh, jacobian_seeds, start_from, check_points,
               check_seeds, workers, as_json, quiet) -> None:
     """Fit the calibrated mapper to this solver, and show linearity before and after.
 
@@ -489,9 +492,20 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
             raise BadInput(f"--refine-knob-levels {item!r}: expected KNOB=LIST, KNOB one of {', '.join(KNOBS)}")
         chosen[knob] = parse_levels("--refine-knob-levels", text)
     refine_levels = chosen if (refine_levels is not None or refine_knob_levels) else None
-    nodes = int(np.prod([len(v) for v in chosen.values()]))
+    only = {}
+    for item in refine_only:
+        knob, _, text = item.partition("=")
+        try:
+            only[knob] = [float(v) for v in text.split(",")]
+        except ValueError:
+            only[knob] = None
+        if knob not in KNOBS or not only[knob] or not set(only[knob]) <= set(chosen[knob]):
+            raise BadInput(f"--refine-only {item!r}: expected KNOB=LIST, KNOB one of {', '.join(KNOBS)}, "
+                           f"the levels among the refinement's: {chosen.get(knob)}")
+    counted = {k: only.get(k, chosen[k]) for k in KNOBS}
+    nodes = int(np.prod([len(v) for v in counted.values()]))
     if refine_only_new and old_levels and refine_levels:
-        nodes -= int(np.prod([len(set(chosen[k]) & set(old_levels[k])) for k in KNOBS]))
+        nodes -= int(np.prod([len(set(counted[k]) & set(old_levels[k])) for k in KNOBS]))
     runs_total = 0 if start_from else 4 * points + grid_levels ** 4
     measure_jac = bool(refine_passes and jacobian_seeds and not (start_from and "jacobian" in data))
     total = (runs_total + refine_passes * nodes + (2 * 4 * check_points if check_points else 0)
@@ -524,7 +538,7 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
                 data["jacobian"] = cal.measure_jacobian(data, scene, jacobian_seeds, workers, path_for, progress.update)
             for i in range(refine_passes):
                 cal.refine(data, scene, refine_seeds, workers, path_for, progress.update, levels=refine_levels,
-                           only_new=refine_only_new, fresh=refine_fresh and i == 0)
+                           only_new=refine_only_new, fresh=refine_fresh and i == 0, only=only)
             if check_points:
                 before = cal.check_sweeps(scene, check_points, check_seeds, workers, progress=progress.update)
                 after_scene = scene.with_changes(plugins={"mapper": "calibrated"},

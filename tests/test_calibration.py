@@ -314,6 +314,22 @@ def test_measured_jacobian_is_recovered_and_one_pass_with_it_lands_on_every_node
     assert with_jacobian["refine"]["jacobian"] == "measured" and secants["refine"]["jacobian"] == "curve secants"
 
 
+def test_refinement_of_a_subset_of_nodes_leaves_the_others(refine_on):
+    data = synthetic_grid_calibration()
+    calls = []
+    plant = offset_plant(calls, swirl=0.05)
+    refine_on(data, plant)
+    first = np.array(data["refine"]["corrections"]["vorticity"])
+    calls.clear()
+    refine_on(data, plant, only={"height": [0.0], "spread": [0.5, 1.0]})
+    assert len(calls) == 3 * 1 * 2 * 3 and all(k["height"] == 0.0 and k["spread"] > 0 for k in calls)
+    after = np.array(data["refine"]["corrections"]["vorticity"])
+    counts = np.array(data["refine"]["counts"])
+    assert np.all(after[:, 0, 1:] < first[:, 0, 1:]) and np.all(counts[:, 0, 1:] == 2)
+    np.testing.assert_array_equal(after[:, 1:], first[:, 1:])
+    np.testing.assert_array_equal(after[:, 0, 0], first[:, 0, 0])
+
+
 def test_fresh_refinement_takes_full_steps(refine_on):
     """A second pass moves 1/2 of its step (noise averaging); ``fresh`` counts the nodes as
     never measured, so it moves the whole step."""

@@ -161,6 +161,8 @@ def test_measure_sweep_all_reports_every_knob():
     (["--grid-levels", "1"], "--grid-levels 1: 0, or at least 2"),
     (["--jacobian-seeds", "-1"], "--jacobian-seeds -1: need 0 or more"),
     (["--refine-fresh", "--refine-only-new"], "cannot go with --refine-only-new"),
+    (["--refine-only", "height=0.3"], "--refine-only 'height=0.3'"),
+    (["--refine-only", "colour=0"], "KNOB one of volume"),
 ])
 def test_calibrate_refuses_bad_options_before_any_work(args, needle):
     res = CliRunner().invoke(main, ["calibrate", *args])
