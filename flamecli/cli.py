@@ -486,22 +486,26 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
     if refine_levels is not None:
         default_levels = cal.knob_levels(parse_levels("--refine-levels", refine_levels))
     chosen = dict(default_levels)
-    for item in refine_knob_levels:
+    def knob_item(option, item):
         knob, _, text = item.partition("=")
         if knob not in KNOBS:
-            raise BadInput(f"--refine-knob-levels {item!r}: expected KNOB=LIST, KNOB one of {', '.join(KNOBS)}")
+            raise BadInput(f"{option} {item!r}: expected KNOB=LIST, KNOB one of {', '.join(KNOBS)}")
+        return knob, text
+
+    for item in refine_knob_levels:
+        knob, text = knob_item("--refine-knob-levels", item)
         chosen[knob] = parse_levels("--refine-knob-levels", text)
     refine_levels = chosen if (refine_levels is not None or refine_knob_levels) else None
     only = {}
     for item in refine_only:
-        knob, _, text = item.partition("=")
+        knob, text = knob_item("--refine-only", item)
         try:
-            only[knob] = [float(v) for v in text.split(",")]
+            only[knob] = {float(v) for v in text.split(",")}
         except ValueError:
-            only[knob] = None
-        if knob not in KNOBS or not only[knob] or not set(only[knob]) <= set(chosen[knob]):
-            raise BadInput(f"--refine-only {item!r}: expected KNOB=LIST, KNOB one of {', '.join(KNOBS)}, "
-                           f"the levels among the refinement's: {chosen.get(knob)}")
+            only[knob] = set()
+        if not only[knob] or not only[knob] <= set(chosen[knob]):
+            raise BadInput(f"--refine-only {item!r}: expected KNOB=LIST, the levels among the refinement's: "
+                           f"{chosen[knob]}")
     counted = {k: only.get(k, chosen[k]) for k in KNOBS}
     nodes = int(np.prod([len(v) for v in counted.values()]))
     if refine_only_new and old_levels and refine_levels:
