@@ -119,7 +119,8 @@ def test_render_command_writes_frames_and_manifest(tmp_path):
     assert res.exit_code == 0, res.output
     manifest = json.loads(res.stdout)
     names = sorted(p.name for p in out.iterdir())
-    assert names == sorted(["frame_00000.png", "frame_00001.png", "manifest.json", ".flamecli-render"])
+    assert names == sorted(["frame_00000.png", "frame_00001.png", "manifest.json", "particles.npz",
+                            ".flamecli-render"])
     assert [f["step"] for f in manifest["frames"]] == [32, 34]
     from PIL import Image
 

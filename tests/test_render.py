@@ -308,7 +308,7 @@ def test_run_render_writes_frames_manifest_preview_and_flipbook(tmp_path, capsys
     m = _render(out, preview="gif", flipbook="3x2")
     names = sorted(p.name for p in out.iterdir())
     frames = [f"frame_{i:05d}.png" for i in range(8)]
-    assert names == sorted(frames + [".flamecli-render", "manifest.json", "preview.gif",
+    assert names == sorted(frames + [".flamecli-render", "manifest.json", "particles.npz", "preview.gif",
                                      "flipbook.png", "flipbook.json"])
     with Image.open(out / frames[0]) as im:
         assert im.mode == "RGBA" and im.size == (64, 48)
@@ -317,13 +317,14 @@ def test_run_render_writes_frames_manifest_preview_and_flipbook(tmp_path, capsys
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest == json.loads(json.dumps(m))
     assert [f["step"] for f in manifest["frames"]] == [5 + 3 * (i + 1) for i in range(8)]
-    assert manifest["frames"][0]["time"] == pytest.approx(0.008)
+    assert manifest["frames"][0]["time"] == pytest.approx(0.003), "seconds after the pre-roll"
+    assert manifest["frames"][0]["sim_time"] == pytest.approx(0.008)
     assert manifest["simulated_seconds_per_frame"] == pytest.approx(0.003)
     assert manifest["simulated_seconds_per_playback_second"] == pytest.approx(0.003 * 24)
     assert manifest["fps"] == 24.0 and manifest["seed"] == 0
     assert manifest["plugins"]["renderer"]["name"] == "raymarch" and manifest["plugins"]["renderer"]["version"]
     assert manifest["flamecli_version"] and manifest["scene"]["name"] == "synthetic"
-    for stage in ("preroll", "simulate", "splat", "render", "encode", "preview", "flipbook", "total"):
+    for stage in ("preroll", "simulate", "splat", "render", "encode", "look", "preview", "flipbook", "total"):
         assert manifest["stage_seconds"][stage] >= 0
     with Image.open(out / "preview.gif") as im:
         assert im.n_frames == 8 and im.size == (64, 48)
@@ -398,6 +399,34 @@ def test_interrupted_write_leaves_no_partial_file(tmp_path, monkeypatch):
     assert sorted(p.name for p in out.iterdir()) == [".flamecli-render"], "no frame, no manifest, no temp file"
 
 
+def test_duration_and_fps_give_frames_at_k_over_fps(tmp_path):
+    # FakeSimulation steps 1 ms; 30 fps does not divide into whole steps: the nearest step
+    m = _render(tmp_path / "timed", steps=None, every=None, duration=1.0, fps=30.0, preroll=7)
+    times = [f["time"] for f in m["frames"]]
+    assert len(times) == 30 and times[0] == 0.0
+    assert np.allclose(np.diff(times), 1 / 30, atol=0.001 + 1e-12), "1/30 s apart within dt"
+    assert np.allclose(times, np.arange(30) / 30, atol=0.0005 + 1e-12), "the nearest step"
+    assert m["frames"][0]["step"] == 7 and m["sequence"]["duration"] == pytest.approx(1.0)
+    assert m["simulated_seconds_per_playback_second"] == pytest.approx(1.0, rel=0.01), "real speed"
+    for bad in ({"duration": 0}, {"duration": 601}, {"fps": 0}, {"fps": 241}, {"duration": float("nan")}):
+        with pytest.raises(BadInput, match="out of range"):
+            _render(tmp_path / "bad", steps=None, every=None, **bad)
+
+
+def test_auto_size_follows_the_flame_and_the_camera_frames_the_whole_sequence(tmp_path):
+    from flamecli.render.cli import auto_size
+
+    assert auto_size([-1, 0, -1], [1, 4, 1], Camera(elevation=0.0)) == (256, 512), "tall: 1:2"
+    assert auto_size([-2, 0, -1], [2, 1, 1], Camera(elevation=0.0)) == (512, 128), "wide: 4:1"
+    m = _render(tmp_path / "auto", size="auto")
+    w, h = m["render"]["size"]
+    assert h == 512 and w < h and w % 8 == 0, "the flame cloud is taller than wide"
+    grid = m["render"]["grid"]
+    # every frame's particles lie inside the fitted grid (fitted over the whole sequence)
+    assert all(f["clipped_particles"] == 0 for f in m["frames"])
+    assert grid["content_hi_m"][1] > 2.15, "the box holds the tallest frame"
+
+
 # --------------------------------------------------------------------------- selection
 def test_auto_selection_says_which(monkeypatch, capsys):
     monkeypatch.setattr(select, "probe_gl", lambda *a, **k: select.GLProbe(False, reason="test: none"))
@@ -435,7 +464,8 @@ def test_run_render_with_the_real_simulation(tmp_path):
     m = run_render(lambda: Simulation(load_preset("default")), steps=4, every=2, preroll=230,
                    out_dir=tmp_path / "real", size=(48, 64), renderer="raymarch", quiet=True)
     assert [f["step"] for f in m["frames"]] == [232, 234]
-    assert m["frames"][1]["time"] == pytest.approx(234 * 0.001)
+    assert m["frames"][1]["sim_time"] == pytest.approx(234 * 0.001)
+    assert m["frames"][1]["time"] == pytest.approx(4 * 0.001)
     scene = preset_from_dict(m["scene"])  # the manifest's scene loads back as a preset
     assert scene.plugins["renderer"] == "raymarch" and scene.name == "default"
     assert m["plugins"]["thermal"]["name"] and m["plugins"]["thermal"]["version"]

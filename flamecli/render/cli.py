@@ -6,9 +6,12 @@ options here.  Everything a user can get wrong raises :class:`~flamecli.params.B
 with the option, the value and what was expected.
 
 A sequence: ``preroll`` steps (not rendered; the flame establishes itself), then
-``steps`` more, rendering after every ``every`` steps, so frame ``i`` (from 0) shows the
-state after ``preroll + (i + 1) * every`` steps and there are ``steps // every`` frames.
-The voxel grid and the camera are fitted once, after the pre-roll.
+``--duration`` simulated seconds at ``--fps`` frames per second: frame ``k`` is the state
+``k / fps`` seconds after the pre-roll (the nearest step; ``frames[].time`` in the manifest
+is the actual time after the pre-roll, ``frames[].sim_time`` the simulation's clock), so
+playing the frames at ``--fps`` shows the flame at its simulated speed.  ``--steps`` and
+``--every`` are the expert override (frame ``i`` after ``(i + 1) * every`` steps).  The
+voxel grid and the camera are fitted once, to the flame's extent over the whole sequence.
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ import numpy as np
 from .. import __version__
 from ..params import BadInput
 from . import output
-from .camera import Camera, fit_camera
+from .camera import Camera, box_corners, fit_camera
 from .colour import Transfer, parse_ramp, to_srgb8
 from .select import select_renderer
 from .settings import resolve_settings
@@ -130,46 +133,108 @@ def _positive_int(name: str, value: Any, minimum: int) -> int:
 
 
 # --------------------------------------------------------------------------- the run
-def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, preroll: int = 100,
-               out_dir: str | Path, size: Any = (512, 512), renderer: str = "auto",
-               ramp: Any = "blackbody", camera: Any = None, fps: float = 30.0,
-               preview: Any = None, flipbook: Any = None, overwrite: bool = False,
+#: Defaults of the time-based schedule (``--duration``, ``--fps``) and their allowed ranges.
+DEFAULT_DURATION_S = 4.0
+DEFAULT_FPS = 30.0
+DURATION_RANGE_S = (0.0, 600.0)  # (exclusive, inclusive]
+FPS_RANGE = (0.0, 240.0)  # (exclusive, inclusive]
+#: ``--size auto``: the longer side in pixels; the other follows the flame's aspect.
+AUTO_LONG_SIDE = 512
+#: A render keeps every frame's particles (float32 positions and temperatures) so that the
+#: grid and the camera frame the whole sequence; refuse a render that would need more.
+SNAPSHOT_BYTES_LIMIT = 4 * 2 ** 30
+
+
+def _number_in(name: str, value: Any, low: float, high: float, unit: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise BadInput(f"{name} {value!r} is not a number (allowed ({low:g}, {high:g}] {unit})") from None
+    if not (math.isfinite(number) and low < number <= high):
+        raise BadInput(f"{name} {value!r} is out of range: allowed ({low:g}, {high:g}] {unit}")
+    return number
+
+
+def frame_schedule(dt: float, *, duration: Any = None, fps: Any = DEFAULT_FPS, steps: Any = None,
+                   every: Any = None) -> list[int]:
+    """The step (counted after the pre-roll) each frame shows.
+
+    Time-based (the default): ``round(duration * fps)`` frames, frame ``k`` at ``k / fps``
+    simulated seconds after the pre-roll, rounded to the nearest step (frame 0 is the state
+    right after the pre-roll).  Expert override: ``steps`` and/or ``every`` given, frame
+    ``i`` shows the state ``(i + 1) * every`` steps after the pre-roll, ``steps // every``
+    frames."""
+    fps = _number_in("--fps", fps, *FPS_RANGE, "frames per second")
+    if steps is not None or every is not None:
+        every = _positive_int("--every", 1 if every is None else every, 1)
+        steps = _positive_int("--steps", every if steps is None else steps, 1)
+        if steps // every < 1:
+            raise BadInput(f"--steps {steps} with --every {every} renders no frame: --steps must be at least --every")
+        return [(i + 1) * every for i in range(steps // every)]
+    duration = _number_in("--duration", DEFAULT_DURATION_S if duration is None else duration,
+                          *DURATION_RANGE_S, "seconds")
+    n = max(1, int(round(duration * fps)))
+    return [int(round(k / (fps * dt))) for k in range(n)]
+
+
+def auto_size(lo, hi, camera: Camera, long_side: int = AUTO_LONG_SIDE) -> tuple[int, int]:
+    """A frame size whose aspect follows the box ``[lo, hi]`` as the camera sees it: the
+    longer side ``long_side`` pixels, the other rounded to a multiple of 8."""
+    _, right, up = camera.basis()
+    corners = box_corners(lo, hi)
+    w = float(np.ptp(corners @ right))
+    h = float(np.ptp(corners @ up))
+    if not (w > 0 and h > 0):
+        return long_side, long_side
+    lo_px, hi_px = SIZE_LIMITS
+    if h >= w:
+        return max(lo_px, min(hi_px, 8 * max(1, round(long_side * w / h / 8)))), long_side
+    return long_side, max(lo_px, min(hi_px, 8 * max(1, round(long_side * h / w / 8))))
+
+
+def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, every: int | None = None,
+               duration: float | None = None, preroll: int = 100, out_dir: str | Path,
+               size: Any = "auto", renderer: str = "auto", ramp: Any = "blackbody", camera: Any = None,
+               fps: float = DEFAULT_FPS, preview: Any = None, flipbook: Any = None, overwrite: bool = False,
                quiet: bool = False, settings: Mapping[str, Any] | None = None,
                ramp_base_dir: str | Path | None = None, on_start: Callable | None = None,
                step_callback: Callable | None = None, on_frame: Callable | None = None) -> dict:
     """Simulate and render a sequence into ``out_dir``; returns the manifest (also written
     to ``out_dir/manifest.json``, last).
 
+    The frames are ``--duration`` seconds at ``--fps`` (see :func:`frame_schedule`; ``steps``
+    and ``every`` override).  The whole sequence is simulated first, keeping each frame's
+    particles, so that the voxel grid and the camera frame the flame's extent over the whole
+    sequence (a tip that flickers higher later is never cut off); then every frame is
+    rendered with that one grid, camera and exposure.  ``size`` ``auto`` follows the flame's
+    aspect (longer side :data:`AUTO_LONG_SIDE`).
+
     ``settings`` holds prefixed parameter values (``render.opacity``, ``gl.slices``,
     ``raymarch.step``) on top of those in the simulation's resolved ``params``.
     ``ramp`` is a built-in name, a PNG strip path or a list of ``[t, r, g, b]`` stops.
     Hooks (for recording the run): ``on_start(sim)`` once the simulation exists,
-    ``step_callback(sim)`` after every step, ``on_frame(rgba8, sim)`` after every frame.
+    ``step_callback(sim)`` after every step, ``on_frame(rgba8, frame)`` after every frame
+    (``frame`` is the manifest's entry: file, step, time, particles).
     """
+    from ..look import PARTICLES_FILE, look_of_frames, metrics_from_masks, particle_masks, save_particles
+
     t_start = time.perf_counter()
-    steps = _positive_int("--steps", steps, 1)
-    every = _positive_int("--every", every, 1)
     preroll = _positive_int("--preroll", preroll, 0)
-    n_frames = steps // every
-    if n_frames < 1:
-        raise BadInput(f"--steps {steps} with --every {every} renders no frame: --steps must be at least --every")
-    width, height = parse_size(size)
+    auto = size is None or str(size).lower() == "auto"
+    width, height = (0, 0) if auto else parse_size(size)
     cam_spec = parse_camera(camera)
     sheet = parse_flipbook(flipbook)
     preview_kind = parse_preview(preview)
-    try:
-        fps = float(fps)
-    except (TypeError, ValueError):
-        raise BadInput(f"--fps {fps!r} is not a number") from None
-    if not (math.isfinite(fps) and 0 < fps <= 1000):
-        raise BadInput(f"--fps {fps!r} is out of range: allowed (0, 1000] frames per second")
-    if sheet is not None:
-        output.flipbook_frames(n_frames, *sheet)  # too few frames fails now, not after the run
+    fps = _number_in("--fps", fps, *FPS_RANGE, "frames per second")
     colour_ramp = parse_ramp(ramp, base_dir=ramp_base_dir)
     say = output.stderr_say(quiet)
-    out = output.prepare_out_dir(out_dir, overwrite)
 
     sim = sim_factory()
+    schedule = frame_schedule(float(sim.dt), duration=duration, fps=fps, steps=steps, every=every)
+    n_frames = len(schedule)
+    if sheet is not None:
+        output.flipbook_frames(n_frames, *sheet)  # too few frames fails now, not after the run
+    out = output.prepare_out_dir(out_dir, overwrite)
     if on_start is not None:
         on_start(sim)
     values = {**dict(getattr(sim, "params", {}) or {}), **dict(settings or {})}
@@ -180,55 +245,76 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, pr
              "preview": 0.0, "flipbook": 0.0}
     frames: list[dict] = []
     clip_warned = False
+    from ..cli_common import Progress
+
     try:
         t0 = time.perf_counter()
         if preroll:
             sim.run(preroll, callback=step_callback)
         stage["preroll"] = time.perf_counter() - t0
         time_after_preroll = float(sim.time)
-        x0 = np.asarray(sim.state.x)
-        if len(x0) == 0:
-            raise BadInput(f"no particles after a pre-roll of {preroll} steps: the render grid is "
-                           f"fitted to the flame then; increase --preroll")
-        grid = VolumeGrid.fit(x0, float(sim.h), rs.voxel_size, rs.margin)
-        # the camera frames the whole render grid, not just the flame after the pre-roll: a
-        # tip that flickers higher later stays inside the picture (what leaves the grid is
-        # cut off, and warned about below)
-        cam = fit_camera(cam_spec, grid.lo, grid.hi, (width, height))
+        start_step = int(sim.step_index)
+        if sim.state.n == 0:
+            raise BadInput(f"no particles after a pre-roll of {preroll} steps: increase --preroll")
+        estimate = 16 * int(sim.state.n) * n_frames
+        if estimate > SNAPSHOT_BYTES_LIMIT:
+            raise BadInput(f"{n_frames} frames of about {sim.state.n:,} particles need about "
+                           f"{estimate / 2 ** 30:.1f} GiB to keep while the sequence is framed "
+                           f"(limit {SNAPSHOT_BYTES_LIMIT / 2 ** 30:.0f} GiB): shorten --duration or lower --fps")
+        # pass 1: simulate the whole sequence, keeping each frame's particles
+        snaps_x: list[np.ndarray] = []
+        snaps_T: list[np.ndarray] = []
+        progress = Progress(n_frames, "simulating", quiet=quiet)
+        try:
+            for offset in schedule:
+                t0 = time.perf_counter()
+                sim.run(start_step + offset - int(sim.step_index), callback=step_callback)
+                stage["simulate"] += time.perf_counter() - t0
+                snaps_x.append(np.asarray(sim.state.x, dtype=np.float32).copy())
+                snaps_T.append(np.asarray(sim.state.T, dtype=np.float32).copy())
+                frames.append({"file": output.FRAME_PATTERN.format(len(frames)), "step": int(sim.step_index),
+                               "time": float(sim.time) - time_after_preroll, "sim_time": float(sim.time),
+                               "particles": int(sim.state.n)})
+                progress.update(1)
+        finally:
+            progress.close()
+        nonempty = [x for x in snaps_x if len(x)]
+        if not nonempty:
+            raise BadInput("the flame has no particles in any frame: nothing to render")
+        grid = VolumeGrid.fit(np.concatenate(nonempty), float(sim.h), rs.voxel_size, rs.margin)
+        if auto:
+            width, height = auto_size(grid.content_lo, grid.content_hi, cam_spec)
+        # the camera frames the flame's extent over the whole sequence (fitted once)
+        cam = fit_camera(cam_spec, grid.content_lo, grid.content_hi, (width, height))
         splat_args = dict(support_radius=float(sim.h), particle_mass=float(sim.params["particle_mass"]),
                           rest_density=float(sim.params["rest_density"]), t_cool=rs.t_cool, t_hot=rs.t_hot)
 
-        from ..cli_common import Progress
-
+        # pass 2: render every frame with the one grid, camera and transfer
         progress = Progress(n_frames, "rendering", quiet=quiet)
+        images: list[np.ndarray] = []
         try:
-            for i in range(n_frames):
-                t0 = time.perf_counter()
-                sim.run(every, callback=step_callback)
+            for i, frame in enumerate(frames):
                 t1 = time.perf_counter()
-                x, T = np.asarray(sim.state.x), np.asarray(sim.state.T)
+                x, T = snaps_x[i].astype(np.float64), snaps_T[i].astype(np.float64)
                 volume = splat_particles(grid, x, T, **splat_args)
+                frame["clipped_particles"] = volume.clipped
                 t2 = time.perf_counter()
                 image = engine.render(volume, cam, transfer, (width, height))
                 t3 = time.perf_counter()
-                name = output.FRAME_PATTERN.format(i)
                 rgba8 = to_srgb8(image)
-                output.write_png(out / name, rgba8)
+                output.write_png(out / frame["file"], rgba8)
+                images.append(rgba8)
                 t4 = time.perf_counter()
                 if on_frame is not None:
-                    on_frame(rgba8, sim)
-                stage["simulate"] += t1 - t0
+                    on_frame(rgba8, frame)
                 stage["splat"] += t2 - t1
                 stage["render"] += t3 - t2
                 stage["encode"] += t4 - t3
-                frames.append({"file": name, "step": int(sim.step_index), "time": float(sim.time),
-                               "particles": int(len(x)), "clipped_particles": volume.clipped})
                 if not clip_warned and len(x) and volume.clipped > CLIP_WARN_FRACTION * len(x):
                     clip_warned = True
                     output.stderr_warn(
-                        f"flame render: frame {i} (step {sim.step_index}): {volume.clipped} of {len(x)} "
-                        f"particles are outside the render grid fitted after the pre-roll and are cut "
-                        f"off; raise render.margin or --preroll")
+                        f"flame render: frame {i} (step {frame['step']}): {volume.clipped} of {len(x)} "
+                        f"particles are outside the render grid and are cut off; raise render.margin")
                 progress.update(1)
         finally:
             progress.close()
@@ -238,7 +324,20 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, pr
         if close is not None:
             close()
 
-    seconds_per_frame = (frames[-1]["time"] - time_after_preroll) / n_frames
+    span = frames[-1]["time"] - frames[0]["time"]
+    seconds_per_frame = span / (n_frames - 1) if n_frames > 1 else (frames[0]["time"] or float(sim.dt))
+    times = [f["time"] for f in frames]
+    radius = float(sim.params.get("emitter_radius", 0.0)) or None
+    t0 = time.perf_counter()
+    look = look_of_frames(images, times, radius)
+    t_vis = rs.visible_temperature
+    view = cam.view((width, height))
+    look_particles = metrics_from_masks(
+        particle_masks([x[t > t_vis] for x, t in zip(snaps_x, snaps_T)], view, float(sim.h)), times, radius)
+    look_particles["visible_temperature"] = t_vis
+    save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, float(sim.h))
+    stage["look"] = time.perf_counter() - t0
+    del images, snaps_x, snaps_T
     preview_name = None
     if preview_kind:
         t0 = time.perf_counter()
@@ -255,11 +354,13 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, pr
 
     scene = sim.scene.to_preset()
     scene.setdefault("plugins", {})["renderer"] = engine_info["name"]  # as resolved, not "auto"
+    simulated = frames[-1]["time"] + seconds_per_frame
     manifest = {
         "format": MANIFEST_FORMAT,
         "flamecli_version": __version__,
         "scene": scene,
         "seed": _seed(sim),
+        "params": dict(sim.params),
         "plugins": _plugin_versions(sim, engine_info),
         "renderer": {**engine_info, "info": runtime_info},
         "render": {
@@ -270,17 +371,23 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int, every: int = 1, pr
             "grid": grid.as_dict(),
             "colour": "8-bit sRGB RGBA, straight (un-premultiplied) alpha, transparent background",
         },
-        "sequence": {"preroll_steps": preroll, "steps": steps, "every": every,
-                     "frame_count": n_frames, "time_after_preroll": time_after_preroll},
+        "sequence": {"preroll_steps": preroll, "time_after_preroll": time_after_preroll,
+                     "dt": float(sim.dt), "frame_count": n_frames,
+                     "duration": None if steps is not None or every is not None else n_frames / fps,
+                     "steps": int(sim.step_index) - start_step,
+                     "every": None if n_frames < 2 else (schedule[1] - schedule[0])},
         "fps": fps,
         "simulated_seconds_per_frame": seconds_per_frame,
         "simulated_seconds_per_playback_second": seconds_per_frame * fps,
         "frames": frames,
+        "particles_file": PARTICLES_FILE,
+        "look": {**look, "particles": look_particles},
         "preview": preview_name,
         "flipbook": None if sheet_meta is None else {"image": output.FLIPBOOK_IMAGE,
                                                      "sidecar": output.FLIPBOOK_JSON,
                                                      "cols": sheet[0], "rows": sheet[1]},
         "stage_seconds": stage,
+        "realtime_factor": stage["total"] / simulated if simulated > 0 else None,
         "ms_per_frame": {k: 1e3 * stage[k] / n_frames for k in ("simulate", "splat", "render", "encode")},
         "simulation": _report(sim),
     }

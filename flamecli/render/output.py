@@ -6,6 +6,7 @@ deleted there):
 
 * ``frame_00000.png`` ...: 8-bit sRGB RGBA, straight alpha, transparent background;
 * ``manifest.json``: written last, so a folder with a manifest holds a finished render;
+* ``particles.npz``: each frame's particles (positions, temperatures), for ``flame look --particles``;
 * ``preview.gif`` (composited over black: GIF has no partial transparency) or
   ``preview.apng`` (an animated PNG that keeps the alpha channel);
 * ``flipbook.png`` and ``flipbook.json``: frames tiled left to right, top to bottom;
@@ -42,9 +43,9 @@ PREVIEW_MAX_SIDE = 512
 #: files are about 10-20% larger on these smooth images.
 PNG_COMPRESS_LEVEL = 1
 
-_OUR_FILES = re.compile(r"^(frame_\d{5,}\.png|manifest\.json|preview\.(gif|apng)|flipbook\.(png|json))$")
+_OUR_FILES = re.compile(r"^(frame_\d{5,}\.png|manifest\.json|particles\.npz|preview\.(gif|apng)|flipbook\.(png|json))$")
 #: temporary files of an interrupted write that could not clean up (killed process)
-_OUR_TEMPS = re.compile(r"^\.(frame_\d{5,}\.png|manifest\.json|preview\.(gif|apng)|flipbook\.(png|json)|"
+_OUR_TEMPS = re.compile(r"^\.(frame_\d{5,}\.png|manifest\.json|particles\.npz|preview\.(gif|apng)|flipbook\.(png|json)|"
                         r"\.flamecli-render)\.\d+\.part$")
 
 

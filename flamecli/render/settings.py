@@ -27,6 +27,9 @@ RENDER_PARAMS: tuple[Param, ...] = (
           group="render"),
     Param("t_cool", 0.0, "temperature at the ramp's cool end; 0: the burnout temperature T_min",
           "K", 0.0, 1e5, group="render"),
+    Param("visible_temperature", 0.0, "particles hotter than this are what the picture shows "
+          "(the particle silhouette of `flame look` draws them); 0: derived from the transfer "
+          "function", "K", 0.0, 1e5, group="render"),
     Param("t_hot", 0.0, "temperature at the ramp's hot end; 0: the emission temperature T0",
           "K", 0.0, 1e5, group="render"),
 )
@@ -44,6 +47,7 @@ class RenderSettings:
     opacity: float
     t_cool: float
     t_hot: float
+    visible_temperature: float
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -62,5 +66,6 @@ def resolve_settings(values: Mapping[str, Any], sim_params: Mapping[str, Any],
     if not t_hot > t_cool:
         raise BadInput(f"render temperature range is empty: render.t_hot = {t_hot:g} K must be above "
                        f"render.t_cool = {t_cool:g} K")
+    t_vis = merged["render.visible_temperature"] or t_cool
     return RenderSettings(float(voxel), float(merged["render.margin"]), float(merged["render.opacity"]),
-                          float(t_cool), float(t_hot))
+                          float(t_cool), float(t_hot), float(t_vis))

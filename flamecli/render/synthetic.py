@@ -81,6 +81,10 @@ class _State:
         self.x, self.T = x, T
         self.rho = np.full(len(T), 0.6)
 
+    @property
+    def n(self) -> int:
+        return len(self.T)
+
 
 class _Scene:
     def __init__(self, seed: int):
@@ -105,6 +109,10 @@ class FakeSimulation:
         self._update()
 
     @property
+    def dt(self) -> float:
+        return self.params["dt"]
+
+    @property
     def time(self) -> float:
         return self.step_index * self.params["dt"]
 
@@ -119,6 +127,8 @@ class FakeSimulation:
     def run(self, n_steps: int, callback=None) -> None:
         """Jump ``n_steps`` ahead (the cloud depends only on the step); ``callback(self)``
         once at the end, as a stand-in for the per-step callback of Simulation.run."""
+        if n_steps <= 0:
+            return
         self.step_index += int(n_steps) - 1
         self.step()
         if callback is not None:
