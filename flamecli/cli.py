@@ -165,11 +165,19 @@ def _num(x) -> str:
 @rerun_options
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), metavar="DIR",
               help="Folder for frame_00000.png ..., manifest.json and the optional preview and flipbook.")
-@click.option("--steps", type=int, default=60, show_default=True, help="Steps simulated after the pre-roll.")
-@click.option("--every", type=int, default=1, show_default=True, help="Render a frame every K steps.")
+@click.option("--duration", type=float, default=None, metavar="SECONDS",
+              help="Simulated seconds to render, in (0, 600]  [default: 4].")
+@click.option("--fps", type=float, default=30.0, show_default=True,
+              help="Frames per simulated second, in (0, 240]: frame k is the flame k/fps seconds after "
+                   "the pre-roll, so playing the frames at this rate shows it at its real speed.")
+@click.option("--steps", type=int, default=None, metavar="N",
+              help="Expert override: simulate N steps after the pre-roll (instead of --duration).")
+@click.option("--every", type=int, default=None, metavar="K",
+              help="Expert override: render a frame every K steps (instead of 1/fps seconds).")
 @click.option("--preroll", type=float, default=None, metavar="SECONDS",
               help="Simulated seconds before the first frame (default: 4 particle lifetimes, a settled flame).")
-@click.option("--size", default="512x512", show_default=True, metavar="WxH", help="Frame size in pixels.")
+@click.option("--size", default="auto", show_default=True, metavar="WxH|auto",
+              help="Frame size in pixels; auto: the longer side 512, the other following the flame's aspect.")
 @click.option("--renderer", default=None, metavar="NAME",
               help="gl (OpenGL texture slices, OSMesa/EGL), raymarch (CPU) or auto (gl where a context "
                    "can be created, else raymarch). Default: the preset's, else auto.")
@@ -179,7 +187,6 @@ def _num(x) -> str:
               help="distance=METRES|auto, elevation=DEGREES (above the horizon), azimuth=DEGREES (about "
                    "the vertical axis), fov=DEGREES (vertical field of view); e.g. "
                    "--camera elevation=15,azimuth=30,fov=35. Default: the flame upright and whole.")
-@click.option("--fps", type=float, default=30.0, show_default=True, help="Playback rate of preview and flipbook.")
 @click.option("--preview", default=None, metavar="gif|apng", help="Also write an animated preview.")
 @click.option("--flipbook", default=None, metavar="COLSxROWS",
               help="Also write a sprite sheet (flipbook.png + flipbook.json) of the last COLS*ROWS frames.")
@@ -187,14 +194,16 @@ def _num(x) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Print the manifest as one JSON object on stdout.")
 @click.option("--quiet", is_flag=True, help="No progress bar and no renderer notice.")
 @handle_errors
-def render(out_dir, steps, every, preroll, size, renderer, ramp, camera, fps, preview, flipbook, overwrite,
-           as_json, quiet, **kwargs) -> None:
+def render(out_dir, duration, fps, steps, every, preroll, size, renderer, ramp, camera, preview, flipbook,
+           overwrite, as_json, quiet, **kwargs) -> None:
     """Simulate a flame and render it to PNG frames (RGBA, sRGB, straight alpha, transparent).
 
-    The voxel grid and the camera are fitted once, after the pre-roll, and kept for the
-    whole sequence. Every file is written under a temporary name and renamed; manifest.json
-    (the resolved scene, loadable as a preset, plugins and versions, timings, each frame's
-    step and simulated time) is written last.
+    By default 4 simulated seconds at 30 frames per second (--duration, --fps), after a
+    pre-roll that lets the flame settle. The whole sequence is simulated first, so the
+    voxel grid and the camera frame the flame's extent over all of it. Every file is
+    written under a temporary name and renamed; manifest.json (the resolved scene, loadable
+    as a preset, plugins and versions, timings, each frame's step and time, and the look
+    metrics of `flame look`) is written last.
     """
     import math
 
@@ -214,13 +223,14 @@ def render(out_dir, steps, every, preroll, size, renderer, ramp, camera, fps, pr
     with _recording(pop_rerun_options(kwargs)) as rec:
         manifest = run_render(
             lambda: Simulation(resolved, threads=opts.get("threads")),
-            steps=steps, every=every, preroll=int(math.ceil(preroll / dt - 1e-9)), out_dir=out_dir, size=size,
+            duration=duration, steps=steps, every=every, preroll=int(math.ceil(preroll / dt - 1e-9)),
+            out_dir=out_dir, size=size,
             renderer=renderer or scene.plugins.get("renderer") or "auto", ramp=ramp or scene.ramp or "blackbody",
             camera=camera, fps=fps, preview=preview, flipbook=flipbook, overwrite=overwrite, quiet=quiet,
             settings=dict(resolved.params),
             on_start=None if rec is None else rec.begin,
             step_callback=rec,
-            on_frame=None if rec is None else (lambda img, sim: rec.log_frame(img, sim.step_index, sim_time=sim.time)))
+            on_frame=None if rec is None else (lambda img, frame: rec.log_frame(img, frame["step"], sim_time=frame["sim_time"])))
     if rec is not None:
         manifest["recording"] = {"seconds": rec.seconds}
     if as_json:
@@ -659,7 +669,8 @@ def presets(as_json: bool) -> None:
 # --------------------------------------------------------------------------- bench
 @main.group()
 def bench() -> None:
-    """Benchmarks: solver speed (`speed`), rendering speed (`render`), cost against error (`trade`)."""
+    """Benchmarks: solver speed (`speed`), rendering speed (`render`), cost against error (`trade`),
+    the look of every preset (`look`)."""
 
 
 @bench.command("speed")
@@ -723,9 +734,10 @@ def bench_render_cmd(sizes, renderers, particles, repeats, as_json) -> None:
 
 
 def _register_inspect() -> None:
-    from .cli_inspect import register
+    from . import cli_inspect, cli_look
 
-    register(main, bench)
+    cli_inspect.register(main, bench)
+    cli_look.register(main, bench)
 
 
 _register_inspect()
