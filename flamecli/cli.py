@@ -21,6 +21,7 @@ from .cli_common import (
     scene_from_options,
     scene_options,
 )
+from .distributed import cluster_option, for_command, scratch_dir
 from .params import BadInput
 from .recording import chain, pop_rerun_options, recorder_from_options, rerun_options
 
@@ -262,10 +263,11 @@ def render(out_dir, duration, fps, steps, every, preroll, size, renderer, ramp, 
 @click.option("--range", "value_range", default=None, metavar="LO:HI",
               help="Range of a parameter sweep (knobs: 0:1; parameters: 0.5x to 1.5x of the resolved value).")
 @click.option("--workers", type=int, default=1, show_default=True, help="Processes for a sweep.")
+@cluster_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
-def measure(window, seeds, sweep, points, value_range, workers, as_json, quiet, **kwargs) -> None:
+def measure(window, seeds, sweep, points, value_range, workers, cluster, as_json, quiet, **kwargs) -> None:
     """Measure a flame's size and turbulence (thesis 2.5.1), or sweep one knob or parameter.
 
     Size is the bounding box of the particles with at least 10% of N_max neighbours,
@@ -309,11 +311,13 @@ def measure(window, seeds, sweep, points, value_range, workers, as_json, quiet, 
     if sweep == "all":
         from . import calibration as cal
 
+        ex = for_command(cluster, workers, scenes=[scene], quiet=quiet)  # local processes or a Dask cluster
         progress = Progress(4 * points, "sweeping every knob", quiet)
         try:
-            checks = cal.check_sweeps(scene, points, seeds, workers, window=win, progress=progress.update)
+            checks = cal.check_sweeps(scene, points, seeds, ex, window=win, progress=progress.update)
         finally:
             progress.close()
+            ex.close()
         summary = cal.summary_rows(checks)
         if as_json:
             print_json({"summary": summary, "sweeps": checks})
@@ -321,11 +325,13 @@ def measure(window, seeds, sweep, points, value_range, workers, as_json, quiet, 
             _print_summary(summary)
         return
     values = _sweep_values(scene, sweep, points, value_range)
+    ex = for_command(cluster, workers, scenes=[scene], quiet=quiet)
     progress = Progress(len(values), f"sweeping {sweep}", quiet)
     try:
-        result = m.sweep(scene, sweep, values, window=win, seeds=seeds, workers=workers, progress=progress.update)
+        result = m.sweep(scene, sweep, values, window=win, seeds=seeds, workers=ex, progress=progress.update)
     finally:
         progress.close()
+        ex.close()
     if as_json:
         print_json(result)
     else:
@@ -431,12 +437,13 @@ def _print_sweep(r):
               help="Points per knob of the before/after linearity sweeps (0: skip them).")
 @click.option("--check-seeds", type=int, default=2, show_default=True, help="Seeds of the check sweeps.")
 @click.option("--workers", type=int, default=None, help="Processes (default: all cores).")
+@cluster_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
 def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, refine_levels,
               refine_knob_levels, refine_only_new, refine_only, refine_fresh, jacobian_seeds, start_from, check_points,
-              check_seeds, workers, as_json, quiet) -> None:
+              check_seeds, workers, cluster, as_json, quiet) -> None:
     """Fit the calibrated mapper to this solver, and show linearity before and after.
 
     For each knob, a sweep of flames held at the knobs' linear targets by the feedback
@@ -524,6 +531,7 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
     measure_jac = bool(refine_passes and jacobian_seeds and not (start_from and "jacobian" in data))
     total = (runs_total + refine_passes * nodes + (2 * 4 * check_points if check_points else 0)
              + (6 * len(cal.JACOBIAN_POINTS) if measure_jac else 0))
+    workers = for_command(cluster, workers, scenes=[scene], quiet=quiet)  # local processes or a Dask cluster
     progress = Progress(total, "calibrating", quiet)
     result = {"saturated_runs": []}
     try:
@@ -539,7 +547,7 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
             if grid_levels:
                 levels = [float(v) for v in np.linspace(0, 1, grid_levels)]
                 data["grid"] = cal.grid_table(cal.grid_runs(scene, levels, workers, lifetimes, progress.update), levels)
-        with tempfile.TemporaryDirectory() as tmp:
+        with tempfile.TemporaryDirectory(dir=scratch_dir(workers)) as tmp:  # the workers read these
             counter = itertools.count(1)
 
             def path_for(calibration_data):
@@ -567,6 +575,7 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
             result["refine_residuals"] = data["refine"]["residuals"]
     finally:
         progress.close()
+        workers.close()
     if out:
         with atomic_path(out) as tmp:
             tmp.write_text(_json.dumps(data, indent=1))

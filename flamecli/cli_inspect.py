@@ -14,6 +14,7 @@ import sys
 import click
 
 from .cli_common import EXIT_FAILED, Progress, handle_errors, print_json, warn
+from .distributed import cluster_option, for_command
 from .params import BadInput
 
 
@@ -24,6 +25,7 @@ from .params import BadInput
                    "emission 1x (24 cases, well under a minute on 2 cores).")
 @click.option("--workers", type=int, default=None, metavar="N",
               help="Processes running cases in parallel (default: the cores; 1: in this process).")
+@cluster_option
 @click.option("--thermal", "thermals", multiple=True, metavar="NAME",
               help="Thermal solver(s) to stress (repeatable; default: explicit, cg, amg).")
 @click.option("--time", "sim_time", type=float, default=None, metavar="SECONDS",
@@ -33,8 +35,8 @@ from .params import BadInput
 @click.option("--json", "as_json", is_flag=True, help='Print one JSON object {"cases": [...], "summary": {...}}.')
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
-def stress(quick: bool, workers: int | None, thermals: tuple[str, ...], sim_time: float | None, preset: str,
-           as_json: bool, quiet: bool) -> None:
+def stress(quick: bool, workers: int | None, cluster: str | None, thermals: tuple[str, ...],
+           sim_time: float | None, preset: str, as_json: bool, quiet: bool) -> None:
     """Stability at the extremes: every thermal solver over every corner of the four knobs,
     k in {0.01, 0.5, 3, 30}, dt in {0.0005, 0.001, 0.004, 0.01} and emission 1x and 10x
     (10x the rate from an emitter sqrt(10) times wider), each case for the same simulated time.
@@ -62,11 +64,13 @@ def stress(quick: bool, workers: int | None, thermals: tuple[str, ...], sim_time
 
     load_preset(preset)  # a bad preset fails here, once, not in every worker
     cases = grid(quick, thermals=names, sim_time=sim_time, preset=preset)
+    ex = for_command(cluster, workers, warm=[("grid", name) for name in names], quiet=quiet)
     progress = Progress(len(cases), "stress", quiet)
     try:
-        result = run_stress(cases, workers=workers, on_done=lambda case: progress.update())
+        result = run_stress(cases, workers=ex, on_done=lambda case: progress.update())
     finally:
         progress.close()
+        ex.close()
     if as_json:
         print_json(result)
     else:
@@ -86,11 +90,12 @@ def stress(quick: bool, workers: int | None, thermals: tuple[str, ...], sim_time
               type=click.Choice(["thermal", "pbf", "neighbours", "render"]),
               help="Section(s) to measure (repeatable; default: all).")
 @click.option("--threads", type=int, default=None, metavar="N", help="Worker threads (default: all cores).")
+@cluster_option
 @click.option("--json", "as_json", is_flag=True, help='Print one JSON object {"rows": [...], "files": {...}, ...}.')
 @click.option("--quiet", is_flag=True, help="No progress messages.")
 @handle_errors
-def trade(quick: bool, out_dir: str, sections: tuple[str, ...], threads: int | None, as_json: bool,
-          quiet: bool) -> None:
+def trade(quick: bool, out_dir: str, sections: tuple[str, ...], threads: int | None, cluster: str | None,
+          as_json: bool, quiet: bool) -> None:
     """Cost against error of every choice, written as DIR/trade.csv, DIR/trade.md and a plot
     DIR/trade.png.
 
@@ -115,7 +120,12 @@ def trade(quick: bool, out_dir: str, sections: tuple[str, ...], threads: int | N
         raise BadInput(f"--out {out_dir!r} exists and is not a folder")
     chosen = sections or SECTIONS
     say = (lambda message: None) if quiet else (lambda message: warn(f"flame: trade: {message}"))
-    result = run_trade(quick_grid() if quick else full_grid(), sections=chosen, threads=threads, progress=say)
+    # on a cluster: one job per thermal (snapshot, initial field), PBF and neighbours one each;
+    # rows compared with each other are timed in one job (run one worker per machine)
+    with for_command(cluster, 1, warm=[(n, t) for n in ("grid", "kdtree", "brute") for t in ("explicit", "cg", "amg")],
+                     quiet=quiet) as ex:
+        result = run_trade(quick_grid() if quick else full_grid(), sections=chosen, threads=threads, progress=say,
+                           executor=ex)
     try:
         files = write_outputs(result, out)
     except OSError as exc:

@@ -218,8 +218,9 @@ def sweep(scene, name: str, values, *, window="auto", seeds: int = DEFAULT_SEEDS
             scenes.append(scene.with_changes(overrides={name: v}))
     for s in scenes:
         s.resolve()  # bad values fail before any work starts
-    jobs = [(s, window, seeds, 1 if workers > 1 else None) for s in scenes]
-    from .parallel import parallel_map
+    from .parallel import job_threads, parallel_map
+
+    jobs = [(s, window, seeds, job_threads(workers)) for s in scenes]  # workers: int or executor
 
     results = parallel_map(_measure_point, jobs, workers, progress)
     rows = [{"value": float(v), **r["size"], "turbulence_metric": r["turbulence_metric"],

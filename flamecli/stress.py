@@ -270,16 +270,27 @@ def _init_worker() -> None:
 def run_stress(cases: list[dict[str, Any]], *, workers: int | None = None,
                on_done: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run ``cases`` over ``workers`` processes (default: the cores; 1 runs them here, in
-    order) and return ``{"cases": [...], "summary": {...}}`` in the grid's order."""
+    order), or on the Dask cluster of a :mod:`flamecli.distributed` executor passed as
+    ``workers``, and return ``{"cases": [...], "summary": {...}}`` in the grid's order."""
     from .params import BadInput
 
-    workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    executor = None if workers is None or isinstance(workers, int) else workers
+    if executor is not None and not executor.remote:
+        executor, workers = None, executor.workers
+    workers = (os.cpu_count() or 1) if workers is None else (executor.workers if executor else int(workers))
     if workers < 1:
         raise BadInput(f"--workers {workers}: must be at least 1")
     start = time.perf_counter()
     results: list[dict[str, Any] | None] = [None] * len(cases)
     order = sorted(range(len(cases)), key=lambda i: -_cost(cases[i]))
-    if workers == 1 or len(cases) <= 1:
+    if executor is not None:  # each worker's NUMBA_NUM_THREADS is its share: threads=None
+        import functools
+
+        for j, result in executor.as_completed(functools.partial(run_case, threads=None), [cases[i] for i in order]):
+            results[order[j]] = result
+            if on_done:
+                on_done(result)
+    elif workers == 1 or len(cases) <= 1:
         for i in order:
             results[i] = run_case(cases[i], None)
             if on_done:

@@ -394,8 +394,11 @@ def render_rows(grid: Grid | None = None) -> list[dict[str, Any]]:
 
 # --------------------------------------------------------------------------- the whole run
 def run_trade(grid: Grid, *, sections: Iterable[str] = SECTIONS, threads: int | None = None, seed: int = 0,
-              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Measure the chosen sections of ``grid``; returns ``{"rows", "grid", "wall_seconds"}``."""
+              progress: Callable[[str], None] | None = None, executor=None) -> dict[str, Any]:
+    """Measure the chosen sections of ``grid``; returns ``{"rows", "grid", "wall_seconds"}``.
+    ``executor``: a :mod:`flamecli.distributed` executor; on a Dask cluster the thermal
+    section goes out as one job per (snapshot, initial field), PBF and neighbours as one job
+    each (:func:`section_job`), so rows compared with each other are measured on one machine."""
     from .params import BadInput
 
     sections = tuple(sections)
@@ -404,6 +407,10 @@ def run_trade(grid: Grid, *, sections: Iterable[str] = SECTIONS, threads: int | 
         raise BadInput(f"unknown section(s) {bad}; sections are {', '.join(SECTIONS)}")
     say = progress or (lambda message: None)
     start = time.perf_counter()
+    if executor is not None and executor.remote:
+        rows = _fanned_out(grid, sections, seed, executor, say)
+        return {"rows": rows, "grid": _grid_dict(grid), "sections": list(sections),
+                "wall_seconds": time.perf_counter() - start, "cluster": executor.describe()}
     rows: list[dict[str, Any]] = []
     if "thermal" in sections:
         snaps = []
@@ -421,6 +428,44 @@ def run_trade(grid: Grid, *, sections: Iterable[str] = SECTIONS, threads: int | 
         rows += render_rows(grid)
     return {"rows": rows, "grid": _grid_dict(grid), "sections": list(sections),
             "wall_seconds": time.perf_counter() - start}
+
+
+def section_job(args) -> list[dict[str, Any]]:
+    """One job of a fanned-out run: ``(section, grid, seed, threads, part)``; ``part`` is
+    ``(snapshot index, initial field)`` for ``thermal``.  The rows are exactly the local
+    run's for that part (every part is deterministic in ``seed``)."""
+    from dataclasses import replace
+
+    section, grid, seed, threads, part = args
+    if section == "thermal":
+        index, initial = part
+        name, knobs = grid.snapshots[index]
+        snap = take_snapshot(name, knobs, steps=grid.snapshot_steps, seed=seed, threads=threads)
+        return thermal_rows([snap], replace(grid, initials=(initial,)), seed=seed)
+    if section == "pbf":
+        return pbf_rows(grid, threads=threads, seed=seed)
+    return neighbour_rows(grid, threads=threads, seed=seed)
+
+
+def _fanned_out(grid: Grid, sections: Sequence[str], seed: int, executor, say) -> list[dict[str, Any]]:
+    """The sections' rows in the local run's order, their jobs on ``executor``; the render
+    section runs here (it needs this machine's OpenGL)."""
+    jobs = []
+    if "thermal" in sections:
+        jobs += [("thermal", grid, seed, executor.job_threads, (i, init))
+                 for i in range(len(grid.snapshots)) for init in grid.initials]
+    jobs += [(s, grid, seed, executor.job_threads, None) for s in ("pbf", "neighbours") if s in sections]
+    say(f"{len(jobs)} jobs on {executor.describe()}")
+    parts: list[list[dict[str, Any]]] = [[] for _ in jobs]
+    for i, rows in executor.as_completed(section_job, jobs):
+        parts[i] = rows
+        section, part = jobs[i][0], jobs[i][4]
+        say(f"{section}" + (f": snapshot {grid.snapshots[part[0]][0]}, initial {part[1]}" if part else "") + " done")
+    rows = [r for p in parts for r in p]
+    if "render" in sections:
+        say("render: the renderers' own benchmark (here)")
+        rows += render_rows(grid)
+    return rows
 
 
 def _grid_dict(grid: Grid) -> dict[str, Any]:
