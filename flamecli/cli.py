@@ -752,5 +752,16 @@ def _register_inspect() -> None:
 _register_inspect()
 
 
+def _register_serve() -> None:
+    # `flame serve` (flamecli/serve/command.py): only click here; FastAPI and uvicorn (the
+    # [serve] extra) are imported when the command runs
+    from .serve import command
+
+    command.register(main)
+
+
+_register_serve()
+
+
 if __name__ == "__main__":  # python -m flamecli.cli
     sys.exit(main())

@@ -1,0 +1,120 @@
+"""The ``flame serve`` command: options, the checks made before anything starts (exit 2),
+and uvicorn.  Only click is imported here; FastAPI and uvicorn (the ``[serve]`` extra) are
+imported when the command runs."""
+from __future__ import annotations
+
+import ipaddress
+import sys
+from pathlib import Path
+
+import click
+
+from ..cli_common import handle_errors
+from ..params import BadInput
+
+DEFAULT_PORT = 8750
+MIN_TOKEN_CHARS = 16
+
+
+def is_loopback(host: str) -> bool:
+    """127.0.0.0/8, ::1 and ``localhost``; anything else (0.0.0.0, a name, a LAN address) is not."""
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip().strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def read_token(path: str | None) -> str | None:
+    if path is None:
+        return None
+    try:
+        token = Path(path).read_text(encoding="utf-8").strip()
+    except OSError as exc:
+        raise BadInput(f"--token-file {path!r}: cannot read it ({exc.strerror or exc})") from None
+    if len(token) < MIN_TOKEN_CHARS or any(c.isspace() for c in token):
+        raise BadInput(f"--token-file {path!r}: the token must be one word of at least {MIN_TOKEN_CHARS} "
+                       f"characters (e.g. `python -c 'import secrets; print(secrets.token_urlsafe(32))'`)")
+    return token
+
+
+def _positive(name: str, value, low=1):
+    if value is not None and value < low:
+        raise BadInput(f"{name} {value}: must be at least {low}")
+    return value
+
+
+@click.command("serve")
+@click.option("--host", default="127.0.0.1", show_default=True,
+              help="Address to bind. Anything outside loopback (127.0.0.0/8, ::1, localhost) needs --token-file.")
+@click.option("--port", type=click.IntRange(0, 65535), default=DEFAULT_PORT, show_default=True, help="TCP port.")
+@click.option("--data", "data_dir", default="flame-data", show_default=True, metavar="DIR",
+              type=click.Path(file_okay=False), help="Job database (jobs.sqlite) and outputs (DIR/jobs/<id>/).")
+@click.option("--workers", type=int, default=2, show_default=True, help="Worker processes running jobs.")
+@click.option("--token-file", default=None, metavar="FILE", type=click.Path(dir_okay=False),
+              help="File holding a bearer token; every request then needs 'Authorization: Bearer TOKEN'.")
+@click.option("--threads-per-job", type=int, default=None, metavar="N",
+              help="Threads of each job's process (default: the job's own, else all cores).")
+@click.option("--max-side", type=int, default=1024, show_default=True, help="Largest frame width or height (pixels).")
+@click.option("--max-frames", type=int, default=600, show_default=True, help="Most frames of one render.")
+@click.option("--max-duration", type=float, default=20.0, show_default=True,
+              help="Most simulated seconds of one job (render duration, pre-roll, simulate steps, measure window).")
+@click.option("--max-particles", type=int, default=200_000, show_default=True,
+              help="Most live particles (estimated: emission rate x lifetime, from volume and the parameters).")
+@click.option("--max-seeds", type=int, default=10, show_default=True, help="Most seeds of a measure job.")
+@click.option("--max-wall", type=float, default=600.0, show_default=True,
+              help="Wall-clock seconds one job may run before it is stopped and failed.")
+@click.option("--max-queued", type=int, default=1000, show_default=True,
+              help="Jobs waiting at once; more are refused (429).")
+@click.option("--max-body", type=int, default=64 * 1024, show_default=True, help="Largest request body (bytes; 413).")
+@click.option("--lease", type=float, default=10.0, show_default=True, metavar="SECONDS",
+              help="A worker's claim on a job; a job whose worker died runs again once its lease ran out.")
+@handle_errors
+def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, max_frames, max_duration,
+          max_particles, max_seeds, max_wall, max_queued, max_body, lease) -> None:
+    """Serve render jobs over HTTP: submit (POST /jobs), poll, fetch frames, cancel; a page at /.
+
+    \b
+    Jobs are kept in SQLite under --data and run in --workers processes; a restart loses
+    none (queued jobs run, an interrupted one runs again from the start). The API:
+    GET /openapi.json; the page: http://HOST:PORT/ . See docs/serve.md.
+    """
+    token = read_token(token_file)
+    if token is None and not is_loopback(host):
+        raise BadInput(f"--host {host}: binding an address outside loopback (127.0.0.0/8, ::1, localhost) "
+                       f"needs --token-file FILE, so that every request must carry the token")
+    _positive("--workers", workers, 0)
+    _positive("--threads-per-job", threads_per_job)
+    for name, value in (("--max-side", max_side), ("--max-frames", max_frames), ("--max-particles", max_particles),
+                        ("--max-seeds", max_seeds), ("--max-queued", max_queued), ("--max-body", max_body)):
+        _positive(name, value)
+    for name, value in (("--max-duration", max_duration), ("--max-wall", max_wall), ("--lease", lease)):
+        if not value > 0:
+            raise BadInput(f"{name} {value}: must be more than 0 seconds")
+    try:
+        import fastapi  # noqa: F401
+        import uvicorn
+    except ImportError as exc:
+        raise BadInput(f"flame serve needs FastAPI and uvicorn ({exc.name} is missing): "
+                       f"pip install 'flamecli[serve]'") from None
+    from ..jobs import Limits
+    from .app import ServeConfig, create_app
+
+    config = ServeConfig(workers=workers, token=token, max_queued=max_queued, max_body_bytes=max_body,
+                         wall_seconds=max_wall, lease_seconds=lease, threads_per_job=threads_per_job,
+                         limits=Limits(max_side=max_side, max_frames=max_frames, max_duration=max_duration,
+                                       max_particles=max_particles, max_seeds=max_seeds))
+    app = create_app(data_dir, config)
+    shown = f"[{host}]" if ":" in host else host
+    click.echo(f"flame serve: http://{shown}:{port}/ (data {Path(data_dir).resolve()}, {workers} workers"
+               f"{', token required' if token else ''})", err=True)
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False,
+                                           lifespan="on", timeout_graceful_shutdown=5))
+    server.run()
+    if not server.started:
+        sys.exit(1)  # could not bind (uvicorn said why on stderr)
+
+
+def register(main: click.Group) -> None:
+    main.add_command(serve)

@@ -1,0 +1,214 @@
+"""A worker process: claim a job, run it as a ``flame`` subprocess, record how it ended.
+
+``python -m flamecli.serve.worker --data DIR --owner NAME`` (the server starts these).  The
+job runs as ``python -m flamecli render ... --out DIR --json --quiet`` in its own process
+group, so it never blocks the API and is stopped as a whole: every ``--poll`` seconds the
+worker checks that the job is still its own (a ``DELETE`` sets it ``cancelled``) and
+renews its lease; a cancelled job's process group gets SIGTERM (then SIGKILL) at once,
+within a frame's work.  The subprocess also dies with its worker (``PR_SET_PDEATHSIG``),
+so a killed worker leaves nothing writing into a folder that a re-run will use.
+
+A worker whose server has gone (it was killed; this process outlived it) finishes the
+job it holds, keeping the lease, and exits without claiming another.
+
+Files of a job: ``DIR/jobs/<id>/`` is the render's own output folder (the CLI writes
+manifest.json last, so a folder with a manifest holds a finished render);
+``DIR/runs/<id>/`` holds the run's inline preset, its stdout (one JSON object) and stderr,
+and ``result.json``, the stdout of a finished run, renamed into place.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .db import JobStore
+
+#: How much of stderr an error message keeps.
+STDERR_TAIL = 2000
+
+
+def job_dir(data: Path, job_id: str) -> Path:
+    return data / "jobs" / job_id
+
+
+def run_dir(data: Path, job_id: str) -> Path:
+    return data / "runs" / job_id
+
+
+def remove_job_files(data: Path, job_id: str) -> None:
+    for folder in (job_dir(data, job_id), run_dir(data, job_id)):
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _die_with_parent() -> None:  # runs in the child, before exec
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+class Worker:
+    def __init__(self, data: str | os.PathLike, owner: str, *, lease_seconds: float = 10.0,
+                 wall_seconds: float = 600.0, threads: int | None = None, parent: int | None = None,
+                 poll_seconds: float = 0.1):
+        self.data = Path(data)
+        self.owner = owner
+        self.lease = float(lease_seconds)
+        self.wall = float(wall_seconds)
+        self.threads = threads
+        self.parent = parent
+        self.poll = float(poll_seconds)
+        self.stopping = False
+        self.store = JobStore(self.data / "jobs.sqlite")
+
+    def server_gone(self) -> bool:
+        return self.parent is not None and os.getppid() != self.parent
+
+    def run(self) -> None:
+        signal.signal(signal.SIGTERM, self._on_term)
+        signal.signal(signal.SIGINT, self._on_term)
+        while not self.stopping and not self.server_gone():
+            job = self.store.claim(self.owner, self.lease)
+            if job is None:
+                time.sleep(self.poll)
+                continue
+            self.run_job(job)
+
+    def _on_term(self, signum, frame) -> None:
+        self.stopping = True
+
+    # ---------------------------------------------------------------- one job
+    def run_job(self, job: dict) -> None:
+        from ..jobs import Limits, job_argv, validate_job
+
+        job_id = job["id"]
+        out, run = job_dir(self.data, job_id), run_dir(self.data, job_id)
+        remove_job_files(self.data, job_id)  # an earlier, interrupted attempt starts again from nothing
+        run.mkdir(parents=True)
+        try:
+            unlimited = Limits(max_side=10 ** 6, max_frames=10 ** 12, max_duration=math.inf,
+                               max_particles=10 ** 15, max_seeds=10 ** 6)  # checked on submission
+            spec = validate_job(job["spec"], unlimited)
+            if self.threads is not None and (spec.threads is None or spec.threads > self.threads):
+                from dataclasses import replace
+
+                spec = replace(spec, threads=self.threads)
+            argv = job_argv(spec, out, preset_file=run / "preset.toml")
+        except Exception as exc:  # a spec that validated on submission: the code changed under it
+            self.store.finish(job_id, self.owner, "failed", {"kind": "bad_input", "message": str(exc),
+                                                              "stage": None, "step": None})
+            return
+        if spec.kind == "render":
+            out.parent.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        started = time.monotonic()
+        with open(run / "stdout.json", "wb") as stdout, open(run / "stderr.txt", "wb") as stderr:
+            proc = subprocess.Popen(argv, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL, env=env,
+                                    start_new_session=True, preexec_fn=_die_with_parent)
+        last_renew = time.monotonic()
+        outcome = None
+        while True:
+            try:
+                proc.wait(timeout=self.poll)
+                break
+            except subprocess.TimeoutExpired:
+                pass
+            now = time.monotonic()
+            if self.stopping:
+                outcome = "stopping"
+            elif not self.store.still_mine(job_id, self.owner):
+                outcome = "cancelled"
+            elif now - started > self.wall:
+                outcome = "wall"
+            elif now - last_renew > self.lease / 4:
+                if not self.store.renew(job_id, self.owner, self.lease):
+                    outcome = "cancelled"
+                last_renew = now
+            if outcome is not None:
+                _stop(proc)
+                break
+        if outcome == "stopping":
+            self.store.release(job_id, self.owner)  # runs again, from the start, after a restart
+            return
+        if outcome == "cancelled":
+            current = self.store.get(job_id)
+            if current is not None and current["remove_files"]:
+                remove_job_files(self.data, job_id)
+                self.store.mark_files_removed(job_id)
+            return
+        if outcome == "wall":
+            self.store.finish(job_id, self.owner, "failed", {
+                "kind": "limit", "message": f"the job ran longer than the wall-time limit of {self.wall:g} s and "
+                                            f"was stopped", "stage": None, "step": None})
+            return
+        self._record(job_id, spec.kind, proc.returncode, out, run)
+
+    def _record(self, job_id: str, kind: str, rc: int, out: Path, run: Path) -> None:
+        raw = (run / "stdout.json").read_bytes()
+        try:
+            result = json.loads(raw) if raw.strip() else None
+        except ValueError:
+            result = None
+        tail = (run / "stderr.txt").read_bytes()[-STDERR_TAIL:].decode("utf-8", "replace").strip()
+        if rc == 0 and isinstance(result, dict) and (kind != "render" or (out / "manifest.json").is_file()):
+            _write_atomic(run / "result.json", raw)
+            self.store.finish(job_id, self.owner, "done")
+            return
+        if isinstance(result, dict) and isinstance(result.get("error"), dict):
+            error = {k: result["error"].get(k) for k in ("kind", "message", "stage", "step")}
+        elif rc < 0:
+            error = {"kind": "crashed", "message": f"the flame process was ended by signal {-rc}: {tail}",
+                     "stage": None, "step": None}
+        else:
+            error = {"kind": "failed", "message": f"the flame process exited with {rc}: {tail}",
+                     "stage": None, "step": None}
+        self.store.finish(job_id, self.owner, "failed", error)
+
+
+def _stop(proc: subprocess.Popen, grace: float = 2.0) -> None:
+    """Stop the job's whole process group: SIGTERM, then SIGKILL after ``grace`` seconds."""
+    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 10.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+        try:
+            proc.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m flamecli.serve.worker", description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--owner", required=True)
+    ap.add_argument("--lease", type=float, default=10.0)
+    ap.add_argument("--wall", type=float, default=600.0)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--parent", type=int, default=None)
+    ap.add_argument("--poll", type=float, default=0.1)
+    a = ap.parse_args(argv)
+    Worker(a.data, a.owner, lease_seconds=a.lease, wall_seconds=a.wall, threads=a.threads, parent=a.parent,
+           poll_seconds=a.poll).run()
+
+
+if __name__ == "__main__":
+    main()
