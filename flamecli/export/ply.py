@@ -1,0 +1,62 @@
+"""PLY particles: ``particles_NNNNN.ply`` per frame, binary little-endian, one ``vertex``
+element per live particle with float32 properties ``x y z`` (m, y up), ``vx vy vz`` (m/s),
+``temperature`` (K) and ``density`` (the particle's SPH density, kg/m^3).  Blender, Houdini
+and most point-cloud tools read it; no faces are written.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import frame_name
+
+PROPERTIES = ("x", "y", "z", "vx", "vy", "vz", "temperature", "density")
+
+
+def particle_array(sim) -> np.ndarray:
+    """A structured array of the live particles (a state without velocities gets zeros)."""
+    state = sim.state
+    x = np.asarray(state.x, dtype=np.float64).reshape(-1, 3)
+    n = len(x)
+    v = getattr(state, "v", None)
+    v = np.zeros((n, 3)) if v is None else np.asarray(v, dtype=np.float64).reshape(-1, 3)
+    rho = getattr(state, "rho", None)
+    rho = np.zeros(n) if rho is None else np.asarray(rho, dtype=np.float64).reshape(-1)
+    out = np.empty(n, dtype=[(p, "<f4") for p in PROPERTIES])
+    for a, p in enumerate("xyz"):
+        out[p] = x[:, a]
+        out["v" + p] = v[:, a]
+    out["temperature"] = np.asarray(state.T, dtype=np.float64).reshape(-1)
+    out["density"] = rho
+    return out
+
+
+def write_ply(path, particles: np.ndarray, comments: list[str] | None = None):
+    """Write a vertex-only PLY atomically (temporary name, then rename)."""
+    from plyfile import PlyData, PlyElement
+
+    from ..render.output import atomic_write
+
+    element = PlyElement.describe(particles, "vertex")
+    data = PlyData([element], text=False, byte_order="<", comments=list(comments or []))
+    return atomic_write(path, data.write)
+
+
+class PlyExporter:
+    """``--export ply``: the particles behind each frame."""
+
+    name = "ply"
+
+    def begin(self, context) -> None:
+        self.out = context.out
+
+    def frame(self, index: int, frame_meta: dict, image, volume, sim) -> list[dict]:
+        name = frame_name("particles", index, "ply")
+        particles = particle_array(sim)
+        rest = getattr(sim, "params", {}).get("rest_density")
+        write_ply(self.out / name, particles,
+                  [f"flamecli step {frame_meta.get('step')} time {frame_meta.get('time')} s",
+                   "units: m, m/s, K, kg/m^3; y up" + (f"; rest density {rest}" if rest else "")])
+        return [{"file": name, "format": "ply", "channels": list(PROPERTIES), "particles": int(len(particles))}]
+
+    def end(self) -> dict:
+        return {}
