@@ -355,6 +355,7 @@ def create_app(data_dir: str | os.PathLike, config: ServeConfig | None = None, *
             await run_in_threadpool(svc.pool.stop)
 
     app = FastAPI(title="flame serve", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None,
+                  redirect_slashes=False,
                   description="Render jobs over HTTP: submit, poll, fetch frames, cancel (docs/serve.md).")
     app.state.service = svc
     app.add_middleware(BearerAuth, token=config.token)
