@@ -1,0 +1,143 @@
+"""Run inside Blender (``blender -b --factory-startup --python tests/blender_import.py -- ...``):
+import what ``flame render`` exported the way an artist would and report what Blender saw as
+one JSON object, for tests/test_export_blender.py to check (Blender's Python has no numpy,
+so the comparisons happen on the test's side).
+
+Arguments after ``--``: ``report.json`` then any of ``vdb=PATH``, ``exr=PATH``, ``ply=PATH``
+(repeatable), and ``render=PNG`` to render the first imported volume with Cycles (the
+picture in docs/images/blender_vdb.png).
+"""
+import json
+import math
+import sys
+import traceback
+
+import bpy
+
+
+def import_vdb(path):
+    before = set(bpy.data.objects)
+    bpy.ops.object.volume_import(filepath=path, files=[])
+    obj = next(o for o in bpy.data.objects if o not in before)
+    volume = obj.data
+    loaded = volume.grids.load()
+    grids = []
+    for grid in volume.grids:
+        ok = grid.load()
+        grids.append({"name": grid.name, "data_type": grid.data_type, "channels": grid.channels,
+                      "loaded": bool(ok and grid.is_loaded),
+                      "matrix": [list(row) for row in grid.matrix_object]})
+    return obj, {"path": path, "loaded": bool(loaded), "error": volume.grids.error_message,
+                 "grids": grids, "bound_box": [list(v) for v in obj.bound_box]}
+
+
+def load_exr(path):
+    image = bpy.data.images.load(path)
+    image.alpha_mode = "PREMUL"  # what the file holds; Blender's own float buffer is premultiplied
+    width, height = image.size
+    return {"path": path, "size": [width, height], "channels": image.channels,
+            "is_float": image.is_float, "file_format": image.file_format,
+            "colorspace": image.colorspace_settings.name,
+            # bottom row first, RGBA interleaved
+            "pixels": list(image.pixels[:])}
+
+
+def import_ply(path):
+    before = set(bpy.data.objects)
+    bpy.ops.import_mesh.ply(filepath=path)
+    obj = next(o for o in bpy.data.objects if o not in before)
+    mesh = obj.data
+    return {"path": path, "vertices": len(mesh.vertices),
+            "positions": [list(v.co) for v in mesh.vertices],
+            "attributes": sorted(a.name for a in mesh.attributes)}
+
+
+def render_volume(obj, path, opacity=3.0):
+    """A quick Cycles render of the imported flame with flamecli's emission-absorption model."""
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = 16
+    scene.cycles.use_denoising = False  # Debian's build has no OpenImageDenoise
+    scene.render.resolution_x, scene.render.resolution_y = 256, 384
+    scene.view_settings.view_transform = "Standard"  # plain sRGB, as flamecli writes
+    scene.render.film_transparent = False
+    scene.world = bpy.data.worlds.new("black")
+    scene.world.color = (0.0, 0.0, 0.0)
+    # the files are y-up (as OpenVDB and Houdini are); Blender is z-up
+    obj.rotation_euler = (math.radians(90.0), 0.0, 0.0)
+    # flamecli's own model: extinction render.opacity * density per metre, emission of the
+    # same strength with the blackbody ramp's colour at the flame grid's t (1000 K..4500 K,
+    # brightness 0.6..1), no scattering
+    material = bpy.data.materials.new("flame")
+    material.use_nodes = True
+    tree = material.node_tree
+    nodes, links = tree.nodes, tree.links
+    nodes.clear()
+    out = nodes.new("ShaderNodeOutputMaterial")
+    shader = nodes.new("ShaderNodeVolumePrincipled")
+    shader.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    shader.inputs["Density"].default_value = opacity
+    shader.inputs["Density Attribute"].default_value = "density"
+    density = nodes.new("ShaderNodeAttribute")
+    density.attribute_name = "density"
+    flame = nodes.new("ShaderNodeAttribute")
+    flame.attribute_name = "flame"
+    strength = nodes.new("ShaderNodeMath")
+    strength.operation = "MULTIPLY"
+    strength.inputs[1].default_value = opacity
+    links.new(density.outputs["Fac"], strength.inputs[0])
+    kelvin = nodes.new("ShaderNodeMapRange")
+    kelvin.inputs["To Min"].default_value = 1000.0
+    kelvin.inputs["To Max"].default_value = 4500.0
+    links.new(flame.outputs["Fac"], kelvin.inputs["Value"])
+    blackbody = nodes.new("ShaderNodeBlackbody")
+    links.new(kelvin.outputs["Result"], blackbody.inputs["Temperature"])
+    links.new(blackbody.outputs["Color"], shader.inputs["Emission Color"])
+    links.new(strength.outputs["Value"], shader.inputs["Emission Strength"])
+    links.new(shader.outputs["Volume"], out.inputs["Volume"])
+    obj.data.materials.append(material)
+    lo = [min(v[a] for v in obj.bound_box) for a in range(3)]
+    hi = [max(v[a] for v in obj.bound_box) for a in range(3)]
+    # world-space centre after the rotation: (x, y, z) -> (x, -z, y)
+    cx, cy, cz = (lo[0] + hi[0]) / 2, -(lo[2] + hi[2]) / 2, (lo[1] + hi[1]) / 2
+    height = hi[1] - lo[1]
+    camera_data = bpy.data.cameras.new("camera")
+    camera = bpy.data.objects.new("camera", camera_data)
+    scene.collection.objects.link(camera)
+    distance = 2.2 * height
+    camera.location = (cx, cy - distance, cz)
+    camera.rotation_euler = (math.radians(90.0), 0.0, 0.0)
+    camera_data.lens = 50
+    scene.camera = camera
+    scene.render.filepath = path
+    bpy.ops.render.render(write_still=True)
+    return {"path": path}
+
+
+def main():
+    argv = sys.argv[sys.argv.index("--") + 1:]
+    report_path, items = argv[0], argv[1:]
+    report = {"blender": bpy.app.version_string, "vdb": [], "exr": [], "ply": [], "errors": []}
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    first_volume = None
+    for item in items:
+        kind, path = item.split("=", 1)
+        try:
+            if kind == "vdb":
+                obj, info = import_vdb(path)
+                first_volume = first_volume or obj
+                report["vdb"].append(info)
+            elif kind == "exr":
+                report["exr"].append(load_exr(path))
+            elif kind == "ply":
+                report["ply"].append(import_ply(path))
+            elif kind == "render":
+                report["render"] = render_volume(first_volume, path)
+        except Exception:
+            report["errors"].append({"item": item, "traceback": traceback.format_exc()})
+    with open(report_path, "w") as fh:
+        json.dump(report, fh)
+
+
+main()
