@@ -204,22 +204,26 @@ def test_floor_lattice_site_sees_rest_density_from_the_floor(rho0):
     assert rho[0] - M * float(W(0.0, h)) == pytest.approx(rho0, rel=1e-12)
 
 
-def test_simulation_density_with_and_without_the_floor():
-    """The solver's density stage (eq. 2.2 with the floor's psi, eq. 2.17): a particle resting
-    on the floor surface at the centre, against a hand sum over an ideal infinite layer."""
-    spots = np.array([[0.0, 0.0, 0.0], [0.0, 2 * H, 0.0], [0.07, 0.03, -0.04]])
-    sim_on, sim_off = tiny_sim(floor=True), tiny_sim()
+@pytest.mark.parametrize("rho0", [1.0, 2.0])
+def test_simulation_density_with_and_without_the_floor(rho0):
+    """The solver's density stage (eq. 2.2 with the floor's psi, eq. 2.17): particles near the
+    floor surface at the centre, against a hand sum over an ideal infinite layer half a rest
+    spacing below the floor."""
+    h = support_radius(M, rho0, 30)
+    spacing = (M / rho0) ** (1 / 3)
+    spots = np.array([[0.0, 0.0, 0.0], [0.0, 2 * h, 0.0], [0.07, 0.03, -0.04]])
+    sim_on, sim_off = tiny_sim(floor=True, rest_density=rho0), tiny_sim(rest_density=rho0)
     for sim in (sim_on, sim_off):
         place(sim, spots)
         find_neighbours_at_positions(sim)
         sim._density()
     d2 = ((spots[:, None] - spots[None]) ** 2).sum(-1)
-    fluid = M * W(d2).sum(1)
+    fluid = M * W(d2, h).sum(1)
     np.testing.assert_allclose(sim_off.state.rho, fluid, rtol=1e-13)
-    layer = floor_layer(20)  # every boundary particle near the centre is interior
-    S0 = W(((layer - layer[centre_index(layer, [0, -0.05, 0])]) ** 2).sum(1)).sum()
-    floor = RHO0 * np.array([W(((layer - p) ** 2).sum(1)).sum() for p in spots]) / S0
-    assert floor[0] > 0.3 and floor[1] == 0.0  # the hand case: the floor matters at the bottom only
+    layer = floor_layer(20, spacing)  # every boundary particle near the centre is interior
+    S0 = W(((layer - layer[centre_index(layer, [0, -0.5 * spacing, 0])]) ** 2).sum(1), h).sum()
+    floor = rho0 * np.array([W(((layer - p) ** 2).sum(1), h).sum() for p in spots]) / S0
+    assert floor[0] > 0.3 * rho0 and floor[1] == 0.0  # the floor matters at the bottom only
     np.testing.assert_allclose(sim_on.state.rho, fluid + floor, rtol=1e-10)
 
 
