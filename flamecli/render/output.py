@@ -10,6 +10,8 @@ deleted there):
 * ``preview.gif`` (composited over black: GIF has no partial transparency) or
   ``preview.apng`` (an animated PNG that keeps the alpha channel);
 * ``flipbook.png`` and ``flipbook.json``: frames tiled left to right, top to bottom;
+* exports (``--format exr``, ``--export vdb,ply``, ``--motion-vectors``; docs/exports.md):
+  ``frame_00000.exr``, ``volume_00000.vdb``, ``particles_00000.ply``, ``flipbook_motion.png``;
 * ``.flamecli-render``: marks a folder this command made, so a later run may reuse it.
 
 Every file is written under a temporary name in the same folder and renamed into place
@@ -43,10 +45,13 @@ PREVIEW_MAX_SIDE = 512
 #: files are about 10-20% larger on these smooth images.
 PNG_COMPRESS_LEVEL = 1
 
-_OUR_FILES = re.compile(r"^(frame_\d{5,}\.png|manifest\.json|particles\.npz|preview\.(gif|apng)|flipbook\.(png|json))$")
+#: exports (flamecli.export): frame_NNNNN.exr, volume_NNNNN.vdb, particles_NNNNN.ply, flipbook_motion.png
+_EXPORTS = r"frame_\d{5,}\.exr|volume_\d{5,}\.vdb|particles_\d{5,}\.ply|flipbook_motion\.png"
+_OUR_FILES = re.compile(r"^(frame_\d{5,}\.png|manifest\.json|particles\.npz|preview\.(gif|apng)|flipbook\.(png|json)|"
+                        + _EXPORTS + r")$")
 #: temporary files of an interrupted write that could not clean up (killed process)
 _OUR_TEMPS = re.compile(r"^\.(frame_\d{5,}\.png|manifest\.json|particles\.npz|preview\.(gif|apng)|flipbook\.(png|json)|"
-                        r"\.flamecli-render)\.\d+\.part$")
+                        + _EXPORTS + r"|\.flamecli-render)\.\d+\.part$")
 
 
 def prepare_out_dir(path: str | os.PathLike, overwrite: bool) -> Path:
@@ -153,7 +158,8 @@ def flipbook_frames(n_frames: int, cols: int, rows: int) -> tuple[int, int]:
 
 
 def write_flipbook(out: Path, frames: Sequence[dict], cols: int, rows: int, *, fps: float,
-                   simulated_seconds_per_frame: float, warn: Callable[[str], None]) -> dict:
+                   simulated_seconds_per_frame: float, warn: Callable[[str], None],
+                   motion_vectors: dict | None = None) -> dict:
     """Tile the last ``cols * rows`` frames into ``flipbook.png`` (row-major, top-left first)
     and describe it in ``flipbook.json``."""
     from PIL import Image
@@ -184,6 +190,8 @@ def write_flipbook(out: Path, frames: Sequence[dict], cols: int, rows: int, *, f
         "first_frame_index": first,
         "frames": [{"file": f["file"], "step": f["step"], "time": f["time"]} for f in chosen],
     }
+    if motion_vectors is not None:  # the second sheet and its encoding (flamecli.export.motion)
+        meta["motion_vectors"] = motion_vectors
     write_json(out / FLIPBOOK_JSON, meta)
     return meta
 
