@@ -13,9 +13,15 @@ import click
 
 from . import __version__
 from .cli_common import (
+    FlameGroup,
+    MAX_MEMORY_OPTION,
     Progress,
     atomic_path,
+    check_memory,
+    declared_option,
     handle_errors,
+    parse_memory,
+    probe_writable,
     pop_scene_options,
     print_json,
     scene_from_options,
@@ -44,7 +50,7 @@ class _recording:
         return False
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.group(cls=FlameGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, prog_name="flame")
 def main() -> None:
     """Simulate, measure and render art-directable particle flames (Position Based Fluids with
@@ -65,7 +71,8 @@ def main() -> None:
 @main.command()
 @scene_options
 @rerun_options
-@click.option("--steps", type=int, default=200, show_default=True, help="Time steps to simulate.")
+@declared_option("--steps", kind=int, default=200, low=0, high=10_000_000, show_default=True,
+                 help="Time steps to simulate (0: resolve and report only).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--save", type=click.Path(dir_okay=False), default=None, metavar="FILE.npz",
               help="Save the final particle state (positions, velocities, temperatures, densities).")
@@ -85,14 +92,17 @@ def simulate(steps: int, as_json: bool, save: str | None, save_preset: str | Non
 
     opts = pop_scene_options(kwargs)
     rerun_opts = pop_rerun_options(kwargs)
-    if steps < 0:
-        raise BadInput(f"--steps {steps}: must be zero or more")
     if save is not None and not save.endswith(".npz"):
         raise BadInput(f"--save {save!r}: the file name must end in .npz")
     if save_preset is not None and not save_preset.endswith(".toml"):
         raise BadInput(f"--save-preset {save_preset!r}: the file name must end in .toml")
+    for flag, path in (("--save", save), ("--save-preset", save_preset)):
+        if path is not None:
+            probe_writable(path, flag)  # before the run, not after it
     scene = scene_from_options(opts)
-    sim = Simulation(scene, threads=opts.get("threads"))
+    resolved = scene.resolve()
+    check_memory(resolved.params, steps * resolved["dt"], opts)
+    sim = Simulation(resolved, threads=opts.get("threads"))
     with _recording(rerun_opts, sim) as rec:
         progress = Progress(steps, "simulating", quiet)
         try:
@@ -115,12 +125,30 @@ def simulate(steps: int, as_json: bool, save: str | None, save_preset: str | Non
         from .presets import to_toml
 
         with atomic_path(save_preset) as tmp:
-            tmp.write_text(to_toml(sim.scene.to_preset()), encoding="utf-8")
+            tmp.write_text(to_toml(_saved_preset(sim, opts, save_preset)), encoding="utf-8")
         result["saved_preset"] = save_preset
     if as_json:
         print_json(result)
     else:
         _print_simulate_table(result)
+
+
+def _saved_preset(sim, opts: dict, path: str) -> dict:
+    """The run's scene as a preset named after its file, with the resolved values of every
+    override and a description of what it changed (not the base preset's description)."""
+    from pathlib import Path
+
+    preset = sim.scene.to_preset()
+    preset["params"] = {k: sim.params[k] for k in preset["params"]}
+    changed = [f"--{k} {opts[k]:g}" for k in ("volume", "height", "spread", "turbulence", "dt", "conductivity")
+               if opts.get(k) is not None]
+    changed += [f"--{k} {opts[k]}" for k in ("mapper", "thermal", "neighbours") if opts.get(k)]
+    changed += [f"--set {item}" for item in opts.get("sets") or ()]
+    base = str(opts.get("preset") or "default")
+    preset["description"] = (f"saved by `flame simulate` from preset {base!r}"
+                             + (f" with {' '.join(changed)}" if changed else ""))
+    preset["name"] = Path(path).stem
+    return preset
 
 
 def _print_simulate_table(r: dict) -> None:

@@ -3,10 +3,12 @@ handling (exit codes 0 / 1 / 2, one JSON object with ``--json``), progress on st
 atomic file writes."""
 from __future__ import annotations
 
+import errno
 import functools
 import json
 import math
 import os
+import signal
 import sys
 import tempfile
 from contextlib import contextmanager
@@ -16,14 +18,165 @@ from typing import Any, Callable, Iterator
 import click
 
 from .errors import SimulationError
-from .params import BadInput
+from .params import BadInput, Param
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+# --------------------------------------------------------------------------- declared options
+class _OptionBadInput(click.UsageError):
+    """A value a declared option refuses; the message is already in the project's form."""
+
+
+class Declared(click.ParamType):
+    """A click type that converts through a :class:`~flamecli.params.Param`: one validation
+    path for command options and parameters alike (range, NaN and infinities refused by name)."""
+
+    def __init__(self, param: Param | Callable[[], Param], flag: str, kind: type = float):
+        self._param, self.flag = param, flag
+        self.name = "integer" if kind is int else "number"
+
+    @property
+    def param(self) -> Param:
+        if not isinstance(self._param, Param):  # a scene parameter, looked up on first use
+            self._param = self._param()
+        return self._param
+
+    def convert(self, value, param, ctx):
+        if value is None:
+            return None
+        try:
+            return self.param.coerce(value, where=self.flag)
+        except BadInput as exc:
+            raise _OptionBadInput(str(exc), ctx) from None
+
+
+def declared_option(flag: str, *, help: str, default: Any = None, low: float | None = None,
+                    high: float | None = None, kind: type = float, unit: str = "",
+                    open_low: bool = False, dest: str | None = None, metavar: str | None = None,
+                    show_range: bool = True, **click_kwargs) -> Callable:
+    """``click.option`` for a number declared like a parameter, e.g.
+    ``declared_option("--preroll", low=0, high=600, unit="s", help=...)``; the help ends with
+    the allowed range."""
+    name = flag.lstrip("-").replace("-", "_")
+    param = Param(name, default, help, unit, low, high, kind, open_low=open_low, group="option")
+    text = help + (f" Allowed {param.range_text()}{' ' + unit if unit else ''}." if show_range else "")
+    decls = (flag,) if dest is None else (flag, dest)
+    return click.option(*decls, type=Declared(param, flag, kind), default=default, help=text,
+                        metavar=metavar or ("N" if kind is int else "X"), **click_kwargs)
+
+
+class FlameGroup(click.Group):
+    """The ``flame`` group: click's own usage errors (an unknown option, a value click cannot
+    convert) are reported in the project's form, exit 2, and as one JSON error object on
+    stdout whenever ``--json`` is anywhere on the command line; an interrupt or SIGTERM at any
+    moment is exit 130 without a traceback."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        argv = list(sys.argv[1:] if args is None else args)
+        as_json = "--json" in argv
+        handlers = _terminate_as_interrupt()
+        try:
+            return self._main(argv, as_json, prog_name, complete_var, standalone_mode, **extra)
+        finally:
+            for signum, handler in handlers.items():
+                signal.signal(signum, handler)
+
+    def _main(self, argv, as_json, prog_name, complete_var, standalone_mode, **extra):
+        try:
+            rv = super().main(argv, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.NoArgsIsHelpError as exc:
+            exc.show()
+            sys.exit(exc.exit_code)
+        except click.UsageError as exc:
+            message = exc.message if isinstance(exc, _OptionBadInput) else exc.format_message()
+            if not isinstance(exc, _OptionBadInput) and exc.ctx is not None:
+                message += f" (see `{exc.ctx.command_path} --help`)"
+            _fail(as_json, _error("bad_input", message), EXIT_BAD_INPUT, standalone_mode)
+            return EXIT_BAD_INPUT
+        except click.ClickException as exc:
+            if not standalone_mode:
+                raise
+            exc.show()
+            sys.exit(exc.exit_code)
+        except (click.Abort, KeyboardInterrupt, EOFError):
+            _fail(as_json, _error("interrupted", "interrupted"), EXIT_INTERRUPTED, standalone_mode)
+            return EXIT_INTERRUPTED
+        if standalone_mode:
+            sys.exit(rv if isinstance(rv, int) else 0)
+        return rv
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C: the run stops cleanly with exit code 130."""
+
+
+def _terminate_as_interrupt() -> dict:
+    """SIGTERM raises :class:`Terminated`; returns the handlers to restore afterwards."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    saved = {signal.SIGINT: signal.getsignal(signal.SIGINT), signal.SIGTERM: signal.getsignal(signal.SIGTERM)}
+    if saved[signal.SIGTERM] in (signal.SIG_DFL, None):
+        def on_term(signum, frame):
+            raise Terminated()
+
+        signal.signal(signal.SIGTERM, on_term)
+    return {k: v for k, v in saved.items() if v is not None}
+
+
+def _interrupted(exc: BaseException) -> bool:
+    """An interrupt, possibly wrapped: Ctrl-C while numba loads a cached kernel surfaces as
+    ``SystemError(... returned a result with an exception set)`` caused by it."""
+    seen = 0
+    while exc is not None and seen < 10:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return False
+
+
+def _declared(name: str, flag: str, kind: type = float) -> Declared:
+    """The type of an option that sets the scene parameter (or knob) ``name``: validated by
+    that parameter's own declaration, looked up when first used (``flame --help`` stays fast)."""
+    def lookup() -> Param:
+        from .scene import KNOB_SPACE, core_space
+
+        return KNOB_SPACE[name] if name in KNOB_SPACE else core_space()[name]
+
+    return Declared(lookup, f"{flag}: parameter '{name}'", kind)
 
 
 def _knob_option(name: str, what: str):
-    return click.option(f"--{name}", type=float, default=None, metavar="0..1",
+    return click.option(f"--{name}", type=_declared(name, f"--{name}"), default=None, metavar="0..1",
                         help=f"Visual parameter: {what} (0..1; overrides the preset).")
+
+
+def parse_memory(text: str | None) -> int | None:
+    """``--max-memory`` as bytes: ``8G``, ``500M``, ``2.5GB`` or a plain number of bytes."""
+    if text is None:
+        return None
+    raw = str(text).strip().upper().removesuffix("B")
+    scale = 1
+    for suffix, factor in (("K", 2 ** 10), ("M", 2 ** 20), ("G", 2 ** 30), ("T", 2 ** 40)):
+        if raw.endswith(suffix):
+            raw, scale = raw[:-1], factor
+            break
+    try:
+        value = float(raw) * scale
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 2 ** 20):
+        raise BadInput(f"--max-memory {text!r}: expected a size of at least 1M, e.g. 8G or 500M")
+    return int(value)
+
+
+MAX_MEMORY_OPTION = click.option(
+    "--max-memory", "max_memory", default=None, metavar="SIZE",
+    help="Refuse a run whose estimated memory is above SIZE (e.g. 8G, 500M; default: the memory "
+         "available on this machine).")
 
 
 SCENE_OPTIONS = [
@@ -39,12 +192,14 @@ SCENE_OPTIONS = [
                  help="Thermal solver plugin: none, explicit, cg, amg (see `flame plugins`)."),
     click.option("--neighbours", default=None, metavar="NAME",
                  help="Neighbour search plugin: grid, kdtree, brute."),
-    click.option("--dt", type=float, default=None, metavar="SECONDS", help="Time step (s)."),
-    click.option("--conductivity", type=float, default=None, metavar="K",
+    click.option("--dt", type=_declared("dt", "--dt"), default=None, metavar="SECONDS",
+                 help="Time step (s; the parameter dt, see `flame params`)."),
+    click.option("--conductivity", type=_declared("conductivity", "--conductivity"), default=None, metavar="K",
                  help="Thermal conductivity k (W/(m K)); 0 switches heat diffusion off."),
-    click.option("--seed", type=int, default=None, metavar="N", help="Random seed for emission."),
-    click.option("--threads", type=int, default=None, metavar="N",
-                 help="Worker threads (default: all cores)."),
+    declared_option("--seed", kind=int, low=0, high=2 ** 63 - 1, metavar="N", show_range=False,
+                    help="Random seed for emission (0 or more)."),
+    declared_option("--threads", kind=int, low=1, high=4096, metavar="N", show_range=False,
+                    help="Worker threads (default: all cores)."),
     click.option("--calibration", default=None, metavar="FILE",
                  help="Calibration for the calibrated mapper (from `flame calibrate --out FILE`)."),
     click.option("--control/--no-control", default=None,
@@ -53,10 +208,12 @@ SCENE_OPTIONS = [
     click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
                  help="Set any declared parameter (see `flame params`), plugin ones as PLUGIN.KEY, "
                       "e.g. --set cg.rtol=1e-6. Repeatable; wins over values the mapper derives."),
+    MAX_MEMORY_OPTION,
 ]
 
 SCENE_KEYS = ("preset", "volume", "height", "spread", "turbulence", "mapper", "thermal",
-              "neighbours", "dt", "conductivity", "seed", "threads", "calibration", "control", "sets")
+              "neighbours", "dt", "conductivity", "seed", "threads", "calibration", "control", "sets",
+              "max_memory")
 
 
 def scene_options(fn: Callable) -> Callable:
@@ -86,6 +243,10 @@ def scene_from_options(opts: dict[str, Any]):
     knobs = {k: opts[k] for k in ("volume", "height", "spread", "turbulence") if opts.get(k) is not None}
     plugins = {k: opts[k] for k in ("mapper", "thermal", "neighbours") if opts.get(k)}
     overrides = parse_sets(opts.get("sets") or ())
+    for key in overrides:
+        if key in knobs_and_options():
+            raise BadInput(f"--set {key}=...: {key} is {knobs_and_options()[key]}, not a parameter: "
+                           f"use --{key} {overrides[key]}")
     for key in ("dt", "conductivity"):
         if opts.get(key) is not None:
             overrides[key] = opts[key]
@@ -95,6 +256,23 @@ def scene_from_options(opts: dict[str, Any]):
         raise BadInput(f"--seed {opts['seed']}: must be a non-negative integer")
     return scene.with_changes(knobs=knobs, overrides=overrides, plugins=plugins, seed=opts.get("seed"),
                               control=opts.get("control"))
+
+
+def knobs_and_options() -> dict[str, str]:
+    """Names that are command options, not ``--set`` keys, and what they are."""
+    from .scene import KNOBS
+
+    return {**{k: "a visual knob (0..1)" for k in KNOBS},
+            **{k: "an option" for k in ("seed", "threads", "mapper", "thermal", "neighbours", "preset",
+                                         "control", "calibration")}}
+
+
+def check_memory(params, seconds: float, opts: dict[str, Any], driver: str | None = None) -> dict:
+    """Refuse, before anything is allocated, a flame run of ``seconds`` simulated seconds whose
+    estimated memory (:mod:`flamecli.limits`) exceeds ``--max-memory`` or the machine's."""
+    from . import limits
+
+    return limits.check_flame(params, seconds, parse_memory(opts.get("max_memory")), driver)
 
 
 def pop_scene_options(kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -125,9 +303,15 @@ def warn(message: str) -> None:
     click.echo(message, err=True)
 
 
+def _error(kind: str, message: str, stage: str | None = None, step: int | None = None) -> dict:
+    return {"kind": kind, "message": message, "stage": stage, "step": step}
+
+
 def handle_errors(fn: Callable) -> Callable:
-    """Map errors to exit codes: BadInput -> 2, SimulationError -> 1.  With ``--json`` the
-    error is also the one JSON object on stdout."""
+    """Map errors to exit codes: BadInput -> 2, SimulationError and OSError (kind ``io``,
+    naming the path) -> 1, an interrupt -> 130 (kind ``interrupted``).  With ``--json`` the
+    error is also the one JSON object on stdout.  No traceback, ever: anything else is
+    kind ``internal`` (``FLAMECLI_DEBUG=1`` shows the traceback)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -135,23 +319,60 @@ def handle_errors(fn: Callable) -> Callable:
         try:
             return fn(*args, **kwargs)
         except BadInput as exc:
-            _fail(as_json, {"kind": "bad_input", "message": str(exc), "stage": None, "step": None},
-                  EXIT_BAD_INPUT)
+            _fail(as_json, _error("bad_input", str(exc)), EXIT_BAD_INPUT)
         except SimulationError as exc:
             _fail(as_json, exc.as_dict(), EXIT_FAILED)
+        except KeyboardInterrupt as exc:
+            _ignore_interrupts()
+            what = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
+            _fail(as_json, _error("interrupted", what), EXIT_INTERRUPTED)
+        except OSError as exc:
+            if exc.errno == errno.EPIPE:  # stdout closed by the reader (| head): nothing to say
+                sys.exit(EXIT_FAILED)
+            _fail(as_json, _error("io", io_message(exc)), EXIT_FAILED)
+        except MemoryError:
+            _fail(as_json, _error("memory", "out of memory (see --max-memory and the estimate "
+                                            "the run is checked against)"), EXIT_FAILED)
+        except Exception as exc:
+            if _interrupted(exc):
+                _ignore_interrupts()
+                _fail(as_json, _error("interrupted", "interrupted"), EXIT_INTERRUPTED)
+            if os.environ.get("FLAMECLI_DEBUG"):
+                raise
+            _fail(as_json, _error("internal", f"{type(exc).__name__}: {exc} (a bug: please report it; "
+                                              "FLAMECLI_DEBUG=1 shows where)"), EXIT_FAILED)
 
     return wrapper
 
 
-def _fail(as_json: bool, error: dict, code: int) -> None:
+def io_message(exc: OSError) -> str:
+    path = exc.filename if exc.filename is not None else getattr(exc, "flame_path", None)
+    reason = exc.strerror or str(exc)
+    return f"cannot write {path}: {reason}" if path is not None else f"input/output error: {reason}"
+
+
+def _ignore_interrupts() -> None:
+    """A second Ctrl-C while the error is reported must not print a traceback."""
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    except ValueError:  # not the main thread
+        pass
+
+
+def _fail(as_json: bool, error: dict, code: int, exit: bool = True) -> None:
     if as_json:
         print_json({"error": error})
-    label = "error" if code == EXIT_BAD_INPUT else "failed"
+    label = {EXIT_BAD_INPUT: "error", EXIT_INTERRUPTED: "interrupted"}.get(code, "failed")
     where = ""
     if error.get("stage"):
         where = f" [stage {error['stage']}, step {error['step']}]"
-    warn(f"flame: {label}: {error['message']}{where}")
-    sys.exit(code)
+    if code == EXIT_INTERRUPTED:
+        warn(f"flame: {error['message']}")
+    else:
+        warn(f"flame: {label}: {error['message']}{where}")
+    if exit:
+        sys.exit(code)
 
 
 class Progress:
@@ -174,22 +395,101 @@ class Progress:
             self._bar = None
 
 
+def probe_writable(path: str | os.PathLike, option: str) -> Path:
+    """Check before any work that ``path`` can be written, by creating and removing a file
+    next to it: permission bits say nothing when running as root, and /proc or /sys look
+    writable until a write fails."""
+    final = Path(path)
+    directory = final.parent if str(final.parent) else Path(".")
+    if final.is_dir():
+        raise BadInput(f"{option} {str(path)!r} is a folder, not a file")
+    _probe_folder(directory, f"{option} {str(path)!r}")
+    return final
+
+
+def probe_folder(path: str | os.PathLike, option: str) -> Path:
+    """Check before any work that the folder ``path`` (made later if missing) can take files."""
+    folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise BadInput(f"{option} {str(path)!r} exists and is not a folder")
+    existing = folder
+    while not existing.exists():  # the nearest existing folder above: where mkdir will write
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    _probe_folder(existing if existing.is_dir() else existing.parent, f"{option} {str(path)!r}")
+    return folder
+
+
+def _probe_folder(directory: Path, what: str) -> None:
+    if not directory.exists():
+        above = directory
+        while not above.exists() and above.parent != above:
+            above = above.parent
+        if above.exists() and not above.is_dir():
+            raise BadInput(f"cannot write {what}: {above} is a file, not a folder")
+        raise BadInput(f"cannot write {what}: folder {directory} does not exist")
+    if not directory.is_dir():
+        raise BadInput(f"cannot write {what}: {directory} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".flamecli-probe-", dir=directory)
+        try:
+            os.write(fd, b"probe")
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as exc:
+        raise BadInput(f"cannot write {what}: folder {directory} refuses writes "
+                       f"({exc.strerror or exc})") from None
+
+
+def read_text(path: str | os.PathLike, what: str) -> str:
+    """A text file's contents, or :class:`BadInput` naming the file and what was wrong: a
+    folder, missing, unreadable, not UTF-8 text (binary, UTF-16) or empty."""
+    p = Path(path)
+    if p.is_dir():
+        raise BadInput(f"{what} {str(path)!r} is a folder, not a file")
+    try:
+        data = p.read_bytes()
+    except FileNotFoundError:
+        raise BadInput(f"{what} {str(path)!r} does not exist") from None
+    except OSError as exc:
+        raise BadInput(f"{what} {str(path)!r} cannot be read: {exc.strerror or exc}") from None
+    if not data.strip():
+        raise BadInput(f"{what} {str(path)!r} is empty")
+    if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        raise BadInput(f"{what} {str(path)!r} is UTF-16 text; save it as UTF-8")
+    if b"\0" in data[:4096]:
+        raise BadInput(f"{what} {str(path)!r} is not text (it holds binary data)")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise BadInput(f"{what} {str(path)!r} is not UTF-8 text (byte {exc.start}: "
+                       f"{exc.reason})") from None
+
+
 @contextmanager
 def atomic_path(final: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path next to ``final``; rename it over ``final`` only if the block
-    succeeds, so an interrupted write never leaves a partial file under the final name."""
+    succeeds, so an interrupted write never leaves a partial file under the final name.
+    An ``OSError`` while writing (a full disk) carries the final path for the message."""
     final = Path(final)
     directory = final.parent if str(final.parent) else Path(".")
-    if not directory.is_dir():
-        raise BadInput(f"cannot write {final}: folder {directory} does not exist")
-    if not os.access(directory, os.W_OK):
-        raise BadInput(f"cannot write {final}: folder {directory} is not writable")
+    _probe_folder(directory, str(final))
     fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".part" + final.suffix, dir=directory)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
-        yield tmp_path
-        os.replace(tmp_path, final)
+        try:
+            yield tmp_path
+            os.replace(tmp_path, final)
+        except OSError as exc:
+            exc.filename = str(final)
+            raise
     finally:
         if tmp_path.exists():
-            tmp_path.unlink()
+            try:
+                tmp_path.unlink()
+            except OSError:
+                pass

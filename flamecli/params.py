@@ -29,6 +29,7 @@ class Param:
     kind: type = float
     choices: tuple[str, ...] | None = None
     group: str = "physics"
+    open_low: bool = False  # the range is (low, high]: low itself is refused
 
     def range_text(self) -> str:
         if self.choices is not None:
@@ -39,19 +40,22 @@ class Param:
             return "text"
         lo = "-inf" if self.low is None else _fmt(self.low)
         hi = "inf" if self.high is None else _fmt(self.high)
-        return f"[{lo}, {hi}]"
+        return f"{'(' if self.open_low else '['}{lo}, {hi}]"
 
-    def coerce(self, value: Any) -> Any:
-        """Convert ``value`` (possibly a string from the command line) and check its range."""
-        where = f"parameter '{self.name}'"
+    def coerce(self, value: Any, where: str | None = None) -> Any:
+        """Convert ``value`` (possibly a string from the command line) and check its range.
+        ``where`` names the value in messages (default ``parameter 'NAME'``; an option's
+        ``--NAME``)."""
+        shown = value if (where is not None and isinstance(value, str)) else repr(value)  # as typed
+        where = where or f"parameter '{self.name}'"
         if self.kind is str and self.choices is None:
             if not isinstance(value, str):
-                raise BadInput(f"{where} = {value!r} is not text")
+                raise BadInput(f"{where} = {shown} is not text")
             return value
         if self.choices is not None:
             text = str(value)
             if text not in self.choices:
-                raise BadInput(f"{where} = {value!r} is not allowed: expected {self.range_text()}")
+                raise BadInput(f"{where} = {shown} is not allowed: expected {self.range_text()}")
             return text
         if self.kind is bool:
             if isinstance(value, bool):
@@ -61,27 +65,59 @@ class Param:
                 return True
             if text in ("0", "false", "no", "off"):
                 return False
-            raise BadInput(f"{where} = {value!r} is not a boolean: expected {self.range_text()}")
+            raise BadInput(f"{where} = {shown} is not a boolean: expected {self.range_text()}")
+        unit = f" {self.unit}" if self.unit else ""
         try:
             if self.kind is int:
-                if isinstance(value, float) and not value.is_integer():
+                number = value
+                if isinstance(value, str):  # "100000" or "1e5"
+                    text = value.strip()
+                    number = int(text) if text.lstrip("+-").isdigit() else float(text)
+                if isinstance(number, float) and not math.isfinite(number):
+                    raise BadInput(f"{where} = {shown} is {'NaN' if math.isnan(number) else 'infinite'}, "
+                                   f"not an integer in the allowed range {self.range_text()}{unit}")
+                if isinstance(number, bool) or (isinstance(number, float) and not number.is_integer()):
                     raise ValueError
-                number = int(str(value)) if isinstance(value, str) else int(value)
+                number = int(number)
             else:
                 if isinstance(value, bool):
                     raise ValueError
                 number = float(value)
-        except (TypeError, ValueError):
+        except BadInput:
+            raise
+        except (TypeError, ValueError, OverflowError):
             raise BadInput(
-                f"{where} = {value!r} is not {'an integer' if self.kind is int else 'a number'}"
+                f"{where} = {shown} is not {'an integer' if self.kind is int else 'a number'}"
                 f" (allowed range {self.range_text()}{' ' + self.unit if self.unit else ''})"
             ) from None
         if isinstance(number, float) and not math.isfinite(number):
-            raise BadInput(f"{where} = {value!r} is not finite (allowed range {self.range_text()})")
-        if (self.low is not None and number < self.low) or (self.high is not None and number > self.high):
-            unit = f" {self.unit}" if self.unit else ""
-            raise BadInput(f"{where} = {value!r} is out of range: allowed {self.range_text()}{unit}")
+            what = "NaN" if math.isnan(number) else "infinite"
+            raise BadInput(f"{where} = {shown} is {what}, not a number in the allowed range "
+                           f"{self.range_text()}{unit}")
+        if not self.in_range(number):
+            raise BadInput(f"{where} = {shown} is out of range: allowed {self.range_text()}{unit}")
         return number
+
+    def in_range(self, number: float) -> bool:
+        if self.low is not None and (number <= self.low if self.open_low else number < self.low):
+            return False
+        return self.high is None or number <= self.high
+
+    def check_type(self, value: Any, where: str) -> None:
+        """Refuse a value of the wrong type from a typed file (TOML, JSON): a string where a
+        number or a boolean is declared is not converted, e.g. ``dt = "0.001"``."""
+        if self.choices is not None or self.kind is str:
+            ok = isinstance(value, str)
+            expected = "text"
+        elif self.kind is bool:
+            ok = isinstance(value, bool)
+            expected = "true or false"
+        else:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            expected = "an integer" if self.kind is int else "a number"
+        if not ok:
+            raise BadInput(f"{where} = {value!r} is a {_type_name(value)}, expected {expected}"
+                           f" ({self.range_text()}{' ' + self.unit if self.unit else ''})")
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -96,6 +132,11 @@ class Param:
 
 def _fmt(x: float) -> str:
     return f"{x:g}"
+
+
+def _type_name(value: Any) -> str:
+    return {str: "string", bool: "boolean", int: "integer", float: "number", list: "list",
+            dict: "table"}.get(type(value), type(value).__name__)
 
 
 @dataclass
@@ -160,4 +201,5 @@ def _prefixed(p: Param, prefix: str) -> Param:
         kind=p.kind,
         choices=p.choices,
         group=prefix,
+        open_low=p.open_low,
     )
