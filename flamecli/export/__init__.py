@@ -1,9 +1,11 @@
 """Outputs artists open in their own tools: EXR frames, OpenVDB volumes, PLY particles and
 flipbook motion vectors (``flame render --format png,exr --export vdb,ply --motion-vectors``).
 
-A frame exporter is a small object (:class:`FrameExporter`): ``begin(context)`` once the render
-grid and camera are fixed, ``frame(...)`` after every rendered frame, returning the manifest
-entries of the files it wrote (``{"file", "format", "channels", ...}``), and ``end()``,
+A frame exporter is a small object (:class:`FrameExporter`) with four hooks, matching the two
+passes of a render (simulate every frame, then render every frame on one fitted grid):
+``particles(...)`` right after each frame is simulated, ``begin(context)`` once the grid and
+camera are fixed, ``frame(...)`` after each frame is rendered (each returning the manifest
+entries of the files it wrote: ``{"file", "format", "channels", ...}``), and ``end()``,
 returning what the manifest says about the exporter as a whole.  Every file is written
 atomically (temporary name, then rename) through :func:`flamecli.render.output.atomic_write`.
 
@@ -54,30 +56,66 @@ EXPORTERS: dict[str, ExporterInfo] = {
 }
 
 
-@dataclass(frozen=True)
+@dataclass
 class ExportContext:
-    """What an exporter is told once the sequence's grid and camera are fixed."""
+    """What the exporters of one render are told, filled in as the run learns it: the folder,
+    the frame count and the sheet layout before the simulation; the grid, camera, size,
+    settings, transfer function, renderer and the frames' entries before the render pass."""
 
     out: Path
-    grid: Any  # flamecli.render.volume.VolumeGrid
-    camera: Any  # flamecli.render.camera.Camera, resolved (distance and target fitted)
-    size: tuple[int, int]  # (width, height) pixels
-    settings: Any  # flamecli.render.settings.RenderSettings
-    transfer: Any  # flamecli.render.colour.Transfer
-    engine: Any  # the renderer plugin instance (render(volume, camera, transfer, size))
     n_frames: int
-    frame_interval_s: float  # simulated seconds between two frames
     flipbook: tuple[int, int] | None = None  # (cols, rows)
+    grid: Any = None  # flamecli.render.volume.VolumeGrid
+    camera: Any = None  # flamecli.render.camera.Camera, resolved (distance and target fitted)
+    size: tuple[int, int] | None = None  # (width, height) pixels
+    settings: Any = None  # flamecli.render.settings.RenderSettings
+    transfer: Any = None  # flamecli.render.colour.Transfer
+    engine: Any = None  # the renderer plugin instance (render(volume, camera, transfer, size))
+    frames: list[dict] | None = None  # the manifest's frame entries (step, time, sim_time, ...)
+
+    def frame_interval(self, index: int) -> float:
+        """Simulated seconds from frame ``index`` to the next (the last: from the one before)."""
+        times = [float(f.get("sim_time", f["time"])) for f in self.frames or []]
+        if len(times) < 2:
+            return 0.0
+        i = min(index, len(times) - 2)
+        return times[i + 1] - times[i]
 
 
 class FrameExporter(Protocol):
+    """``particles`` runs in the simulation pass, right after frame ``index`` was simulated
+    (``sim`` holds that frame's particles); ``begin`` once the grid and camera are fitted;
+    ``frame`` after frame ``index`` was rendered (``image``: the renderer's premultiplied
+    linear float RGBA; ``volume``: its voxels); each returns the manifest entries of the files
+    it wrote.  ``end`` returns what the manifest says about the exporter as a whole."""
+
     name: str
+
+    def particles(self, index: int, frame_meta: dict, sim, context: ExportContext) -> list[dict]: ...
 
     def begin(self, context: ExportContext) -> None: ...
 
-    def frame(self, index: int, frame_meta: dict, image, volume, sim) -> list[dict]: ...
+    def frame(self, index: int, frame_meta: dict, image, volume, context: ExportContext) -> list[dict]: ...
 
-    def end(self) -> dict: ...
+    def end(self, context: ExportContext) -> dict: ...
+
+
+class Exporter:
+    """Do-nothing defaults for :class:`FrameExporter`'s hooks."""
+
+    name = "exporter"
+
+    def particles(self, index: int, frame_meta: dict, sim, context: ExportContext) -> list[dict]:
+        return []
+
+    def begin(self, context: ExportContext) -> None:
+        pass
+
+    def frame(self, index: int, frame_meta: dict, image, volume, context: ExportContext) -> list[dict]:
+        return []
+
+    def end(self, context: ExportContext) -> dict:
+        return {}
 
 
 def _split(option: str, value: Any) -> list[str]:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import ExportContext, frame_name
+from . import ExportContext, Exporter, frame_name
 
 #: half float's largest finite value; the renderer's values are far below it
 HALF_MAX = 65504.0
@@ -48,19 +48,13 @@ def write_exr(path, image: np.ndarray, attributes: dict | None = None):
     return atomic_write(path, write)
 
 
-class ExrExporter:
+class ExrExporter(Exporter):
     """``--format exr``: one ``frame_NNNNN.exr`` per frame."""
 
     name = "exr"
 
-    def begin(self, context: ExportContext) -> None:
-        self.out = context.out
-
-    def frame(self, index: int, frame_meta: dict, image, volume, sim) -> list[dict]:
+    def frame(self, index: int, frame_meta: dict, image, volume, context: ExportContext) -> list[dict]:
         name = frame_name("frame", index, "exr")
-        write_exr(self.out / name, image, {"comment": "flamecli: linear light, premultiplied alpha"})
+        write_exr(context.out / name, image, {"comment": "flamecli: linear light, premultiplied alpha"})
         return [{"file": name, "format": "exr", "channels": list(CHANNELS),
                  "pixel_type": "half", "colour": "linear (sRGB/Rec.709 primaries), premultiplied alpha"}]
-
-    def end(self) -> dict:
-        return {}

@@ -34,8 +34,8 @@ import numpy as np
 from ..params import BadInput
 
 MOTION_IMAGE = "flipbook_motion.png"
-#: below this accumulated alpha a pixel's mean is noise: it is written as no motion
-MIN_ALPHA = 1e-3
+#: a pixel whose alpha rounds to 0 in the 8-bit frame (transparent there) gets no motion
+MIN_ALPHA = 0.5 / 255
 ENCODING = ("8-bit RGBA, linear (not sRGB): R = 128 + 127 * dx / scale_px, G = 128 + 127 * dy / "
             "scale_px (rounded, clipped to [1, 255]); dx to the right, dy down the image, in pixels "
             "of one frame, the motion of the gas from this frame to the next; 128 is no motion; "
@@ -148,28 +148,30 @@ def decode(rgba: np.ndarray, scale_px: float) -> np.ndarray:
 
 
 class MotionVectorExporter:
-    """``--motion-vectors`` (with ``--flipbook``): ``flipbook_motion.png``."""
+    """``--motion-vectors`` (with ``--flipbook``): ``flipbook_motion.png``, whose encoding the
+    flipbook's sidecar describes (:meth:`end`'s dictionary goes to ``flipbook.json``)."""
 
     name = "motion"
 
-    def begin(self, context) -> None:
+    def __init__(self) -> None:
+        self.kept: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.tiles: list[np.ndarray] = []
+        self.no_velocity_warned = False
+
+    def _first(self, context) -> int:
         from ..render import output
 
         if context.flipbook is None:
             raise BadInput("--motion-vectors needs --flipbook COLSxROWS: the vectors are a second "
                            "sheet of the flipbook's layout")
-        self.ctx = context
-        self.cols, self.rows = context.flipbook
-        self.first, self.count = output.flipbook_frames(context.n_frames, self.cols, self.rows)
-        self.view = context.camera.view(context.size)
-        self.tiles: list[np.ndarray] = []
-        self.no_velocity_warned = False
+        return output.flipbook_frames(context.n_frames, *context.flipbook)[0]
 
-    def frame(self, index: int, frame_meta: dict, image, volume, sim) -> list[dict]:
-        if index < self.first:
+    def particles(self, index: int, frame_meta: dict, sim, context) -> list[dict]:
+        """Keep the sheet's frames' positions and velocities for the render pass."""
+        if index < self._first(context):
             return []
         state = sim.state
-        x = np.asarray(state.x)
+        x = np.asarray(state.x, dtype=np.float32).copy()
         v = getattr(state, "v", None)
         if v is None:
             if not self.no_velocity_warned:
@@ -178,35 +180,46 @@ class MotionVectorExporter:
                 stderr_warn("flame render: the simulation state has no velocities: motion vectors are zero")
                 self.no_velocity_warned = True
             v = np.zeros_like(x)
-        params = sim.params
-        splat_args = dict(support_radius=float(sim.h), particle_mass=float(params["particle_mass"]),
-                          rest_density=float(params["rest_density"]))
-        velocity = voxel_velocity(self.ctx.grid, x, v, splat_args)
-        motion = voxel_motion(self.ctx.grid, self.view, velocity, self.ctx.frame_interval_s)
-        tile, _ = render_motion(self.ctx.engine, volume, self.ctx.camera, self.ctx.transfer,
-                                self.ctx.size, motion)
+        self.kept[index] = (x, np.asarray(v, dtype=np.float32).copy())
+        if not hasattr(self, "splat_args"):
+            params = sim.params
+            self.splat_args = dict(support_radius=float(sim.h), particle_mass=float(params["particle_mass"]),
+                                   rest_density=float(params["rest_density"]))
+        return []
+
+    def begin(self, context) -> None:
+        self.view = context.camera.view(context.size)
+
+    def frame(self, index: int, frame_meta: dict, image, volume, context) -> list[dict]:
+        if index not in self.kept:
+            return []
+        x, v = self.kept.pop(index)
+        velocity = voxel_velocity(context.grid, x, v, self.splat_args)
+        motion = voxel_motion(context.grid, self.view, velocity, context.frame_interval(index))
+        tile, _ = render_motion(context.engine, volume, context.camera, context.transfer, context.size, motion)
         self.tiles.append(tile)
         return []
 
-    def end(self) -> dict:
-        from ..render.output import atomic_write
-
+    def end(self, context) -> dict:
         from PIL import Image
 
-        if len(self.tiles) != self.count:
-            raise RuntimeError(f"motion vectors: {len(self.tiles)} tiles for a sheet of {self.count}")
-        width, height = self.ctx.size
+        from ..render.output import atomic_write
+
+        cols, rows = context.flipbook
+        if len(self.tiles) != cols * rows:
+            raise RuntimeError(f"motion vectors: {len(self.tiles)} tiles for a {cols}x{rows} sheet")
+        width, height = context.size
         peak = max(float(np.abs(t).max()) for t in self.tiles)
-        scale = max(1.0, float(np.ceil(peak * 4.0) / 4.0))  # a quarter pixel above the peak, at least 1
-        sheet = np.zeros((self.rows * height, self.cols * width, 4), dtype=np.uint8)
+        scale = max(1.0, float(np.ceil(peak * 4.0) / 4.0))  # the peak, rounded up to 1/4 pixel; at least 1
+        sheet = np.zeros((rows * height, cols * width, 4), dtype=np.uint8)
         for i, tile in enumerate(self.tiles):
-            r, c = divmod(i, self.cols)
+            r, c = divmod(i, cols)
             sheet[r * height:(r + 1) * height, c * width:(c + 1) * width] = encode(tile, scale)
         image = Image.fromarray(sheet, "RGBA")
-        atomic_write(self.ctx.out / MOTION_IMAGE, lambda fh: image.save(fh, format="PNG", compress_level=6))
+        atomic_write(context.out / MOTION_IMAGE, lambda fh: image.save(fh, format="PNG", compress_level=6))
         return {"image": MOTION_IMAGE, "format": "png", "channels": ["R", "G", "B", "A"],
                 "encoding": ENCODING, "scale_px": scale, "scale_uv": [scale / width, scale / height],
-                "y_axis": "down (image rows)", "peak_px": peak,
-                "frame_interval_s": self.ctx.frame_interval_s,
-                "source": "particle velocities splatted into the render grid, projected, and weighed "
-                          "along each ray as the picture is"}
+                "x_axis": "right", "y_axis": "down (image rows)", "peak_px": peak,
+                "source": "particle velocities splatted into the render grid, times the simulated "
+                          "time to the next frame, projected by the camera and weighed along each "
+                          "ray as the picture is"}

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import frame_name
+from . import ExportContext, Exporter, frame_name
 
 PROPERTIES = ("x", "y", "z", "vx", "vy", "vz", "temperature", "density")
 
@@ -41,22 +41,16 @@ def write_ply(path, particles: np.ndarray, comments: list[str] | None = None):
     return atomic_write(path, data.write)
 
 
-class PlyExporter:
-    """``--export ply``: the particles behind each frame."""
+class PlyExporter(Exporter):
+    """``--export ply``: the particles behind each frame, written as it is simulated."""
 
     name = "ply"
 
-    def begin(self, context) -> None:
-        self.out = context.out
-
-    def frame(self, index: int, frame_meta: dict, image, volume, sim) -> list[dict]:
+    def particles(self, index: int, frame_meta: dict, sim, context: ExportContext) -> list[dict]:
         name = frame_name("particles", index, "ply")
         particles = particle_array(sim)
-        rest = getattr(sim, "params", {}).get("rest_density")
-        write_ply(self.out / name, particles,
-                  [f"flamecli step {frame_meta.get('step')} time {frame_meta.get('time')} s",
+        rest = (getattr(sim, "params", None) or {}).get("rest_density")
+        write_ply(context.out / name, particles,
+                  [f"flamecli step {frame_meta.get('step')} simulated time {frame_meta.get('sim_time')} s",
                    "units: m, m/s, K, kg/m^3; y up" + (f"; rest density {rest}" if rest else "")])
         return [{"file": name, "format": "ply", "channels": list(PROPERTIES), "particles": int(len(particles))}]
-
-    def end(self) -> dict:
-        return {}

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..params import BadInput
-from . import EXPORTERS, ExportContext, FrameExporter, make_exporters, parse_exports, parse_formats
+from . import EXPORTERS, ExportContext, FrameExporter, frame_name, make_exporters, parse_exports, parse_formats
 
 
 @dataclass
@@ -44,17 +44,46 @@ class ExportSession:
     def active(self) -> bool:
         return bool(self.exporters)
 
-    def begin(self, context: ExportContext) -> None:
-        for exporter in self.exporters:
-            exporter.begin(context)
+    def start(self, out, n_frames: int, flipbook: tuple[int, int] | None) -> ExportContext:
+        """Before the simulation pass: the folder, frame count and sheet layout."""
+        self.context = ExportContext(out=out, n_frames=int(n_frames), flipbook=flipbook)
+        return self.context
 
-    def frame(self, index: int, frame_meta: dict, image, volume, sim) -> list[dict]:
+    def particles(self, index: int, frame_meta: dict, sim) -> list[dict]:
+        """Right after frame ``index`` was simulated (``sim`` holds its particles).  Gives the
+        frame's manifest entry its ``files`` list (the PNG first, where there is one) and, when
+        no PNG is written, makes ``file`` the frame's EXR."""
+        entries: list[dict] = []
+        if self.png:
+            entries.append({"file": frame_meta["file"], "format": "png", "channels": ["R", "G", "B", "A"],
+                            "colour": "8-bit sRGB, straight alpha"})
+        else:
+            frame_meta["file"] = frame_name("frame", index, "exr")
+        for exporter in self.exporters:
+            entries += exporter.particles(index, frame_meta, sim, self.context)
+        frame_meta["files"] = entries
+        return entries
+
+    def begin(self, *, grid, camera, size, settings, transfer, engine, frames: list[dict]) -> None:
+        """Once the grid and camera are fitted, before the render pass."""
+        ctx = self.context
+        ctx.grid, ctx.camera, ctx.size = grid, camera, tuple(size)
+        ctx.settings, ctx.transfer, ctx.engine, ctx.frames = settings, transfer, engine, frames
+        for exporter in self.exporters:
+            exporter.begin(ctx)
+
+    def frame(self, index: int, frame_meta: dict, image, volume) -> list[dict]:
+        """After frame ``index`` was rendered: ``image`` is the renderer's float RGBA.  The
+        entries are added to the frame's ``files``."""
         entries: list[dict] = []
         for exporter in self.exporters:
-            entries += exporter.frame(index, frame_meta, image, volume, sim)
+            entries += exporter.frame(index, frame_meta, image, volume, self.context)
+        frame_meta.setdefault("files", []).extend(entries)
         return entries
 
     def end(self) -> dict:
+        """The manifest's ``exports`` section (the motion vectors' part also goes to
+        flipbook.json)."""
         return {"formats": self.formats, "exports": self.exports, "motion_vectors": self.motion_vectors,
-                **{e.name: e.end() for e in self.exporters},
+                **{e.name: e.end(self.context) for e in self.exporters},
                 "descriptions": {e.name: EXPORTERS[e.name].description for e in self.exporters}}

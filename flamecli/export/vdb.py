@@ -293,25 +293,31 @@ class VdbExporter:
 
     @classmethod
     def from_settings(cls, settings: dict) -> "VdbExporter":
-        return cls(settings.get("vdb_compression", "zip"))
+        return cls(settings.get("vdb_compression") or "zip")
+
+    def particles(self, index: int, frame_meta: dict, sim, context) -> list[dict]:
+        return []
 
     def begin(self, context) -> None:
-        self.out = context.out
-        self.grid = context.grid
-        self.t_cool, self.t_hot = context.settings.t_cool, context.settings.t_hot
         # voxel centres at integer index coordinates: translate by half a voxel
         self.translation = tuple(float(o) + 0.5 * context.grid.voxel for o in context.grid.origin)
 
-    def frame(self, index: int, frame_meta: dict, image, volume, sim) -> list[dict]:
+    def frame(self, index: int, frame_meta: dict, image, volume, context) -> list[dict]:
         from . import frame_name
 
         name = frame_name("volume", index, "vdb")
-        grids = volume_grids(volume, self.t_cool, self.t_hot)
-        write_vdb(self.out / name, grids, self.grid.voxel, self.translation, self.compression)
+        grids = volume_grids(volume, context.settings.t_cool, context.settings.t_hot)
+        write_vdb(context.out / name, grids, context.grid.voxel, self.translation, self.compression)
         return [{"file": name, "format": "vdb", "channels": [g.name for g in grids],
-                 "active_voxels": grids[0].active_voxel_count, "voxel_m": self.grid.voxel,
-                 "compression": self.compression}]
+                 "active_voxels": grids[0].active_voxel_count, "compression": self.compression}]
 
-    def end(self) -> dict:
-        return {"voxel_m": self.grid.voxel, "index_to_world": "translation + voxel * (i, j, k) metres, "
-                "y up", "translation_m": list(self.translation), "shape_xyz": list(self.grid.shape)}
+    def end(self, context) -> dict:
+        return {"voxel_m": context.grid.voxel, "translation_m": list(self.translation),
+                "index_to_world": "translation + voxel * (i, j, k) metres, y up (OpenVDB's and Houdini's "
+                                  "convention; Blender is z up)",
+                "shape_xyz": list(context.grid.shape), "compression": self.compression,
+                "grids": {"density": "splatted SPH density / rest density (fog volume; extinction "
+                                     "render.opacity * density per metre)",
+                          "temperature": "density-weighted mean temperature, K",
+                          "flame": "the same normalised to [0, 1] over render.t_cool..t_hot: the "
+                                   "colour ramp's coordinate"}}
