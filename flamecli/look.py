@@ -38,6 +38,7 @@ import math
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
+import numba as nb
 import numpy as np
 
 from .params import BadInput
@@ -260,9 +261,8 @@ def particle_masks(snapshots: Sequence[np.ndarray], view, radius: float) -> list
     :class:`flamecli.render.camera.View`); pixels whose centres fall inside a disc are set."""
     W, H = view.width, view.height
     masks = []
-    rr, cc = np.mgrid[0:H, 0:W]
     for x in snapshots:
-        mask = np.zeros((H, W), dtype=bool)
+        mask = np.zeros((H, W), dtype=np.bool_)
         x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
         if len(x):
             rel = x - view.eye
@@ -272,15 +272,22 @@ def particle_masks(snapshots: Sequence[np.ndarray], view, radius: float) -> list
             col = ((rel @ view.right) / (z * view.tan_x) + 1.0) * 0.5 * W - 0.5
             row = (1.0 - (rel @ view.up) / (z * view.tan_y)) * 0.5 * H - 0.5
             rad = radius / (z * view.tan_y) * 0.5 * H
-            for r0, c0, rp in zip(row, col, rad):
-                i0, i1 = max(int(math.floor(r0 - rp)), 0), min(int(math.ceil(r0 + rp)), H - 1)
-                j0, j1 = max(int(math.floor(c0 - rp)), 0), min(int(math.ceil(c0 + rp)), W - 1)
-                if i0 > i1 or j0 > j1:
-                    continue
-                sub_r, sub_c = rr[i0:i1 + 1, j0:j1 + 1], cc[i0:i1 + 1, j0:j1 + 1]
-                mask[i0:i1 + 1, j0:j1 + 1] |= (sub_r - r0) ** 2 + (sub_c - c0) ** 2 <= rp * rp
+            _draw_discs(mask, row, col, rad)
         masks.append(mask)
     return masks
+
+
+@nb.njit(cache=True)
+def _draw_discs(mask, row, col, rad):  # pragma: no cover - compiled
+    H, W = mask.shape
+    for p in range(len(row)):
+        r0, c0, rp = row[p], col[p], rad[p]
+        i0, i1 = max(int(math.floor(r0 - rp)), 0), min(int(math.ceil(r0 + rp)), H - 1)
+        j0, j1 = max(int(math.floor(c0 - rp)), 0), min(int(math.ceil(c0 + rp)), W - 1)
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                if (i - r0) ** 2 + (j - c0) ** 2 <= rp * rp:
+                    mask[i, j] = True
 
 
 def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],

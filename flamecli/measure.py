@@ -122,7 +122,9 @@ def snapshot(sim) -> dict[str, float]:
     counts = sim.fluid_neighbour_counts()
     keep = counts >= min_neighbours(sim.params["n_max"])
     size = size_from_extent(filtered_aabb(sim.state.x, counts, sim.params["n_max"]), sim.params)
-    return {**size, "turbulence_metric": swirl(sim.state.x, sim.state.v, keep)}
+    # in the thesis's time units (m per thesis second), so one calibration serves every time scale
+    scale = float(sim.params.get("time_scale", 1.0))
+    return {**size, "turbulence_metric": scale * swirl(sim.state.x, sim.state.v, keep)}
 
 
 def measure_run(sim, first: int, last: int, callback=None) -> dict[str, Any]:

@@ -22,6 +22,7 @@ _g = "geometry"
 _f = "fixed"
 _m = "mapped"
 _s = "solver"
+_x = "fire"
 
 CORE_PARAMS: tuple[Param, ...] = (
     # ---- geometry and emission (section 9 item 1: a 10 m domain, as table 3.6 implies)
@@ -52,6 +53,15 @@ CORE_PARAMS: tuple[Param, ...] = (
           "heat diffusion off", "W/(m K)", 0.0, 1000.0, group=_f),
     Param("gravity_scale", 1.0, "alpha of eq. 2.12, scales gravity (not given by the thesis; "
           "negligible beside buoyancy)", "", 0.0, 100.0, group=_f),
+    Param("time_scale", 10.0, "similarity scale of time (decision): the thesis's flame, whose "
+          "eq. 2.12 buoyancy accelerates the gas at about 2,460 m/s^2, runs this many times "
+          "slower, so that it rises, lives and flickers at the speed of a real flame of its "
+          "size; the defaults and what the mapper derives are converted (rates and speeds "
+          "divided by it, accelerations by its square, dt multiplied), so the trajectories and "
+          "sizes stay those of the thesis's equations. At 10 the buoyancy 0.33 becomes "
+          "0.0033 = 1/T_amb: the Boussinesq g (T - T_amb) / T_amb. Values set explicitly "
+          "(--dt, --set, a preset's [params]) are taken as they are, in seconds. 1: the "
+          "thesis's time (the `thesis` preset)", "", 0.01, 1000.0, group=_f),
     # ---- mapped from the visual parameters (the mapper sets them; --set overrides win)
     Param("emitter_radius", 0.5, "emitter disc radius R (eq. 2.47)", "m", 0.001, 100.0, group=_m),
     Param("emission_rate", 30000.0, "particles emitted per second (eq. 2.48's n_gene per "
@@ -61,6 +71,27 @@ CORE_PARAMS: tuple[Param, ...] = (
           "K/s", 0.0, 1e8, group=_m),
     Param("vorticity", 0.0, "eps_vort of eq. 2.38 (confinement strength; 0 switches it off)",
           "", 0.0, 10.0, group=_m),
+    # ---- beyond the thesis: what the ambient air does to a real flame (flamecli/fire.py);
+    # each stage is off at 0, and the `thesis` preset switches every one off
+    Param("surface_cooling", 4.0, "heat loss to the air at the flame's surface: dT/dt = -k_s e "
+          "(T - T_amb), e the particle's exposure (its density deficit against the flame's "
+          "90th percentile); the edges and the top burn out first, so the flame narrows to a "
+          "tip; 0: off", "1/s", 0.0, 1e4, group=_x),
+    Param("entrainment", 0.1, "alpha of the air the rising plume entrains (Morton, Taylor & "
+          "Turner 1956: about 0.1): exposed gas is carried towards the bulk at alpha v_y e; "
+          "0: off", "", 0.0, 2.0, group=_x),
+    Param("puffing", 0.0, "circulation of the vortex rings shed at f = 0.48 sqrt(g / D) "
+          "(Cetegen & Ahmed 1993), in units of sqrt(g D) D; the mapper sets it from turbulence "
+          "(puffing_gain); 0: off", "", 0.0, 10.0, group=_x),
+    Param("puffing_gain", 0.0, "puffing at turbulence 1 (the mapper sets puffing = turbulence "
+          "x this)", "", 0.0, 10.0, group=_x),
+    Param("curl_noise", 0.0, "RMS speed of the divergence-free curl noise (Bridson et al. "
+          "2007), in units of sqrt(g D); the mapper sets it from turbulence (curl_noise_gain); "
+          "0: off", "", 0.0, 10.0, group=_x),
+    Param("curl_noise_gain", 0.0, "curl noise at turbulence 1 (the mapper sets curl_noise = "
+          "turbulence x this)", "", 0.0, 10.0, group=_x),
+    Param("curl_noise_scale", 0.5, "wavelength of the curl noise, as a fraction of the emitter "
+          "diameter D", "", 0.01, 100.0, group=_x),
     # ---- solver settings
     Param("pbf_iterations", 3, "density-constraint iterations per step (decision: 3)", "", 0, 100,
           kind=int, group=_s),
@@ -83,6 +114,33 @@ CORE_PARAMS: tuple[Param, ...] = (
     Param("temperature_tolerance", 0.5, "a heat step that leaves [T_amb, T0] by more than this "
           "stops the run as unstable", "K", 0.0, 1e4, group=_s),
 )
+
+
+#: How each time-dependent parameter converts under ``time_scale`` s (value x s^power):
+#: a pure change of the time unit, under which the equations of chapter 2 give the same
+#: trajectories (PBF, XSPH and the heat solve act per step; a step is s times longer).
+TIME_POWERS = {
+    "dt": 1,
+    "emit_speed": -1,
+    "emission_rate": -1,
+    "cooling_rate": -1,
+    "conductivity": -1,  # eq. 2.39: dT/dt ~ k, so the same diffusion per step
+    "vorticity": -1,  # eq. 2.38: eps_vort (N x omega), omega ~ 1/s, applied as an acceleration
+    "buoyancy": -2,  # eq. 2.12: an acceleration
+    "gravity_scale": -2,
+}
+
+
+def to_time_scale(values: Mapping[str, Any], scale: float, inverse: bool = False) -> dict[str, Any]:
+    """``values`` with every key of :data:`TIME_POWERS` converted from the thesis's time to
+    ``scale`` (or back, ``inverse``)."""
+    out = dict(values)
+    if scale == 1.0:
+        return out
+    for key, power in TIME_POWERS.items():
+        if key in out and not isinstance(out[key], bool):
+            out[key] = out[key] * scale ** (-power if inverse else power)
+    return out
 
 
 def core_space() -> ParamSpace:
@@ -186,10 +244,16 @@ def resolve(scene: Scene, reg: Registry | None = None) -> Resolved:
     mapper_cls = reg.get("mapper", mapper_name).cls
     mapper = mapper_cls(**{p.name: overrides.get(f"{mapper_name}.{p.name}", p.default)
                            for p in mapper_cls.params})
-    fixed = {**values, **overrides}
+    # the mapper works in the thesis's time (its calibration was measured there); explicit
+    # values are in seconds, so they are converted to the thesis's time for it, and the
+    # defaults and the mapper's results are converted to the scene's time scale after it
+    scale = float(overrides.get("time_scale", values["time_scale"]))
+    fixed = {**values, **to_time_scale(overrides, scale, inverse=True)}
     for key, value in mapper.physical(knobs, fixed).items():
         values[key] = space[key].coerce(value)
         source[key] = "mapper"
+    for key, value in to_time_scale({k: values[k] for k in TIME_POWERS}, scale).items():
+        values[key] = space[key].coerce(value)
     for key, value in overrides.items():
         values[key] = value
         source[key] = "override"

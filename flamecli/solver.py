@@ -16,7 +16,7 @@ from typing import Any, Callable
 import numba
 import numpy as np
 
-from . import jit, pbf
+from . import fire, jit, pbf
 from .errors import SimulationError, Unstable
 from .kernels import poly6, rest_spacing, support_radius
 from .plugins import HeatProblem, Registry, registry as default_registry
@@ -35,6 +35,10 @@ STAGES = (
     "vorticity",  # eqs. 2.37-2.38
     "heat",  # eqs. 2.39-2.46 via the thermal plugin
     "cooling",  # Delta_T as a rate
+    "surface_cooling",  # beyond the thesis (fire.py): heat loss at the flame's surface
+    "entrainment",  # beyond the thesis (fire.py): air drawn in by the plume
+    "puffing",  # beyond the thesis (fire.py): vortex rings shed at 1.5 / sqrt(D) Hz
+    "curl_noise",  # beyond the thesis (fire.py): divergence-free detail
     "deletion",  # below T_min, outside the side and top walls
     "control",  # feedback control of the shape (--control; the thesis's future work)
 )
@@ -56,6 +60,7 @@ class RunStats:
     last_heat_residual: float = 0.0
     dt_lambda_max: float | None = None
     density_error: list[float] = field(default_factory=list)  # mean |C| after each iteration, last step
+    cfl_max: float = 0.0  # the largest max |v| dt / h of any step (the time-step bound's measure)
 
 
 class Simulation:
@@ -100,6 +105,9 @@ class Simulation:
         self._pipeline = [(name, getattr(self, f"_{name}")) for name in STAGES if self.enabled[name]]
         self._pts = np.zeros((0, 3))
         self._nbrs = None
+        self._exposure_step, self._exposure_cache = -1, None
+        self._rings = None
+        self._noise = None
         self.compile_seconds = 0.0
         if warmup:
             self.compile_seconds = _warm_up(self)
@@ -138,6 +146,10 @@ class Simulation:
             "vorticity": p["vorticity"] > 0 or self.controller is not None,
             "heat": heat,
             "cooling": p["cooling_rate"] > 0,
+            "surface_cooling": p["surface_cooling"] > 0,
+            "entrainment": p["entrainment"] > 0,
+            "puffing": p["puffing"] > 0,
+            "curl_noise": p["curl_noise"] > 0,
             "deletion": True,
             "control": self.controller is not None,
         }
@@ -168,6 +180,8 @@ class Simulation:
         if self.state.n:
             st.t_min = min(st.t_min, float(self.state.T.min()))
             st.t_max = max(st.t_max, float(self.state.T.max()))
+            v = self.state.v
+            st.cfl_max = max(st.cfl_max, float(np.sqrt(np.einsum("ij,ij->i", v, v).max())) * self.dt / self.h)
 
     def run(self, steps: int, callback: Callable[["Simulation"], None] | None = None) -> "Simulation":
         for _ in range(int(steps)):
@@ -298,6 +312,45 @@ class Simulation:
     def _cooling(self) -> None:
         self.state.T[:] -= self.params["cooling_rate"] * self.dt
 
+    # ------------------------------------------------------------------ beyond the thesis
+    def _exposure(self) -> np.ndarray:
+        if self._exposure_step != self.step_index:
+            self._exposure_cache = fire.exposure(self.state.rho)
+            self._exposure_step = self.step_index
+        return self._exposure_cache
+
+    def _surface_cooling(self) -> None:
+        p = self.params
+        fire.surface_cooling(self.state.T, self._exposure(), p["surface_cooling"], p["ambient_temperature"],
+                             self.dt)
+
+    def _entrainment(self) -> None:
+        s = self.state
+        nb = self._nbrs
+        normals = np.empty((s.n, 3))
+        fire.inward_normals(s.x, s.n, nb.offsets, nb.indices, self.h, normals)
+        s.x[:] += self.dt * fire.entrainment_velocity(s.v, self._exposure(), normals, self.params["entrainment"])
+
+    def _flow_rng(self, salt: int) -> np.random.Generator:
+        # streams of their own: switching a stage on leaves the emitter's draws unchanged
+        return np.random.Generator(np.random.PCG64([self.scene.seed, salt]))
+
+    def _puffing(self) -> None:
+        p = self.params
+        if self._rings is None:
+            self._rings = fire.Puffing(p["puffing"], p["emitter_radius"], p["gravity"], p["emit_height"],
+                                       self._flow_rng(1))
+        self.state.x[:] += self.dt * self._rings.velocity(self.state.x, self.time)
+
+    def _curl_noise(self) -> None:
+        p = self.params
+        if self._noise is None:
+            D = 2.0 * p["emitter_radius"]
+            speed = math.sqrt(p["gravity"] * D)
+            self._noise = fire.CurlNoise(p["curl_noise"] * speed, p["curl_noise_scale"] * D, speed,
+                                         self._flow_rng(2))
+        self.state.x[:] += self.dt * self._noise.velocity(self.state.x, self.time)
+
     def _control(self) -> None:
         self.controller(self)
 
@@ -365,6 +418,7 @@ class Simulation:
                      "last_iterations": st.last_heat_iterations, "last_residual": st.last_heat_residual,
                      "dt_lambda_max": st.dt_lambda_max},
             "density_error": st.density_error,
+            "cfl_max": st.cfl_max,
             "threads": self.threads,
             "seed": self.scene.seed,
             "plugins": dict(self.scene.plugins),

@@ -56,4 +56,7 @@ class CalibratedMapper:
         out = calibration.evaluate(cal, knobs)
         out["emitter_radius"] = radius
         out["emission_rate"] = cal["emission_per_area"] * radius ** 2  # eq. 2.48: n ~ R^2
+        # the unsteady stages beyond the thesis follow the turbulence knob from off to full
+        out["puffing"] = knobs["turbulence"] * fixed["puffing_gain"]
+        out["curl_noise"] = knobs["turbulence"] * fixed["curl_noise_gain"]
         return out

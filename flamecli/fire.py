@@ -1,0 +1,197 @@
+"""Stages beyond the thesis that make the flame look like fire (FIRE.md; issue "The flame
+looks like fire").  Each is off, and costs nothing, when its parameter is zero; the
+`thesis` preset switches every one off.
+
+The thesis models the flame gas only: no ambient air.  What the air does to a real flame
+is modelled here from the gas particles' own state:
+
+* **exposure** ``e_i = clip(1 - rho_i / rho_ref, 0, 1)``: how much of a particle's support
+  is empty (ambient air), from its SPH density (eq. 2.2) against a reference, the
+  ``SURFACE_PERCENTILE``-th percentile of the flame's densities (decision: a percentile of
+  the flame itself, not rho0, because the thesis-literal PBF holds no particular density);
+  0 in the bulk, about 0.5 on a flat surface, near 1 for an isolated particle;
+* **surface cooling**: heat loss to the air at the flame's surface,
+  ``dT/dt = -k_s e_i (T - T_amb)``, integrated exactly over a step
+  (``T_amb + (T - T_amb) exp(-k_s e_i dt)``: never below T_amb, stable for any dt).  The
+  edges and the thinning top burn out first, so the flame narrows to a tip;
+* **entrainment**: the rising plume draws air in at ``alpha`` times its rise speed (Morton,
+  Taylor & Turner 1956, alpha about 0.1): exposed gas is carried horizontally towards the
+  bulk (the local inward normal ``sum_j (x_j - x_i) W_ij``) at ``alpha max(v_y, 0) e_i``;
+* **puffing**: the toroidal vortices that buoyancy rolls up at a flame's edge and that pinch
+  it periodically.  They do not emerge here (no ambient air to roll up), so this stage ties
+  them to the measured law (Cetegen & Ahmed 1993): rings of radius R are shed at the emitter
+  at ``f = St sqrt(g / D)`` (St = 0.48, i.e. 1.5 / sqrt(D) Hz) with a random 15% jitter of
+  each period, rise at ``sqrt(g D)`` and carry a circulation ``Gamma = puffing sqrt(g D) D``
+  that decays over ``RING_LIFE_PERIODS`` periods.  Each induces the flow of a pair of
+  Lamb-Oseen vortices in its meridian plane (at r = +-R): up inside the ring, down outside,
+  in below it (the neck) and out above it (the bulge);
+* **curl noise** (Bridson, Hourihan & Nordenstam 2007): art-directed detail from the curl
+  of a sum of random Fourier modes, ``u = sum_m (k_m x a_m) cos(k_m . (x - U t y) + w_m t +
+  phi_m)``, divergence-free exactly (``k . (k x a) = 0``), scrolled upwards at the rise speed.
+
+The three flows are kinematic: they displace the gas (``x += u dt``) without changing its
+momentum, as an ambient flow carries it.
+"""
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from .jit import kernel
+from .kernels import poly6_c, poly6_coef
+
+#: The percentile of the flame's SPH densities that counts as "fully surrounded".
+SURFACE_PERCENTILE = 90.0
+#: Strouhal number of puffing, f sqrt(D / g) (Cetegen & Ahmed 1993: f = 1.5 / sqrt(D)).
+PUFFING_STROUHAL = 0.48
+#: A ring's circulation decays as exp(-age / (RING_LIFE_PERIODS / f)).
+RING_LIFE_PERIODS = 1.5
+#: Lamb-Oseen core radius of a ring, as a fraction of its radius.
+RING_CORE = 0.5
+#: Relative jitter of each puffing period (real puffing is periodic, not a metronome).
+PERIOD_JITTER = 0.15
+#: Fourier modes of the curl noise.
+NOISE_MODES = 12
+
+
+def exposure(rho: np.ndarray) -> np.ndarray:
+    """``e_i = clip(1 - rho_i / rho_ref, 0, 1)`` with ``rho_ref`` the flame's
+    ``SURFACE_PERCENTILE``-th density percentile."""
+    if len(rho) == 0:
+        return np.zeros(0)
+    ref = float(np.percentile(rho, SURFACE_PERCENTILE))
+    if not ref > 0:
+        return np.zeros(len(rho))
+    return np.clip(1.0 - rho / ref, 0.0, 1.0)
+
+
+def surface_cooling(T: np.ndarray, e: np.ndarray, rate: float, T_amb: float, dt: float) -> None:
+    """``dT/dt = -rate e (T - T_amb)``, exactly over one step, in place."""
+    T[:] = T_amb + (T - T_amb) * np.exp(-rate * e * dt)
+
+
+@kernel
+def inward_normals(x, n, offsets, indices, h, out):
+    """Unit horizontal direction towards the gas around each particle: the (x, z) part of
+    ``sum_j (x_j - x_i) W(x_i - x_j, h)`` over fluid neighbours, normalised (0 where none)."""
+    coef = poly6_coef(h)
+    h2 = h * h
+    for i in nb.prange(n):
+        sx = 0.0
+        sz = 0.0
+        for e in range(offsets[i], offsets[i + 1]):
+            j = indices[e]
+            if j >= n:
+                continue
+            dx = x[j, 0] - x[i, 0]
+            dy = x[j, 1] - x[i, 1]
+            dz = x[j, 2] - x[i, 2]
+            w = poly6_c(dx * dx + dy * dy + dz * dz, h2, coef)
+            sx += dx * w
+            sz += dz * w
+        norm = math.sqrt(sx * sx + sz * sz)
+        if norm > 0.0:
+            out[i, 0] = sx / norm
+            out[i, 1] = 0.0
+            out[i, 2] = sz / norm
+        else:
+            out[i, 0] = 0.0
+            out[i, 1] = 0.0
+            out[i, 2] = 0.0
+
+
+def entrainment_velocity(v: np.ndarray, e: np.ndarray, normals: np.ndarray, alpha: float) -> np.ndarray:
+    """``alpha max(v_y, 0) e_i`` along the inward normal: the inflow of entrained air."""
+    return (alpha * np.maximum(v[:, 1], 0.0) * e)[:, None] * normals
+
+
+# --------------------------------------------------------------------------- puffing
+class Puffing:
+    """The shed vortex rings (see the module docstring); ``velocity(x, t)`` is their flow."""
+
+    def __init__(self, strength: float, radius: float, gravity: float, base_height: float,
+                 rng: np.random.Generator, strouhal: float = PUFFING_STROUHAL):
+        D = 2.0 * radius
+        self.radius = radius
+        self.frequency = strouhal * math.sqrt(gravity / D)
+        self.speed = math.sqrt(gravity * D)
+        self.circulation = strength * self.speed * D
+        self.base = base_height
+        self.rng = rng
+        self.births: list[float] = []
+        self._next = 0.0
+
+    def _update(self, t: float) -> None:
+        period = 1.0 / self.frequency
+        while self._next <= t:
+            self.births.append(self._next)
+            self._next += period * (1.0 + PERIOD_JITTER * (2.0 * self.rng.random() - 1.0))
+        life = RING_LIFE_PERIODS * period
+        self.births = [b for b in self.births if t - b < 6.0 * life]
+
+    def rings(self, t: float) -> list[tuple[float, float]]:
+        """(height, circulation) of every live ring at time ``t``."""
+        self._update(t)
+        life = RING_LIFE_PERIODS / self.frequency
+        return [(self.base + self.speed * (t - b), self.circulation * math.exp(-(t - b) / life))
+                for b in self.births if t >= b]
+
+    def velocity(self, x: np.ndarray, t: float) -> np.ndarray:
+        u = np.zeros_like(x)
+        rings = self.rings(t)
+        if not rings or len(x) == 0:
+            return u
+        r = np.hypot(x[:, 0], x[:, 2])
+        safe = np.where(r > 1e-12, r, 1.0)
+        cos, sin = np.where(r > 1e-12, x[:, 0] / safe, 0.0), np.where(r > 1e-12, x[:, 2] / safe, 0.0)
+        a, core2 = self.radius, (RING_CORE * self.radius) ** 2
+        ur = np.zeros(len(x))
+        uy = np.zeros(len(x))
+        for height, gamma in rings:
+            dy = x[:, 1] - height
+            for centre, sign in ((a, 1.0), (-a, -1.0)):
+                dr = r - centre
+                d2 = dr * dr + dy * dy + 1e-12
+                # a Lamb-Oseen vortex; the rotation (dy, -dr) is up inside the ring (r < a)
+                s = sign * gamma / (2.0 * math.pi * d2) * (1.0 - np.exp(-d2 / core2))
+                ur += s * dy
+                uy += s * -dr
+        u[:, 0] = ur * cos
+        u[:, 1] = uy
+        u[:, 2] = ur * sin
+        return u
+
+
+# --------------------------------------------------------------------------- curl noise
+class CurlNoise:
+    """``u(x, t) = sum_m (k_m x a_m) cos(k_m . (x - U t y) + w_m t + phi_m)``: divergence-free,
+    RMS speed ``amplitude`` (each mode's ``|k x a|`` is ``amplitude sqrt(2 / M)``)."""
+
+    def __init__(self, amplitude: float, wavelength: float, rise_speed: float, rng: np.random.Generator,
+                 modes: int = NOISE_MODES):
+        k_dir = rng.normal(size=(modes, 3))
+        k_dir /= np.linalg.norm(k_dir, axis=1, keepdims=True)
+        # wavelengths spread over an octave around the given one
+        k_mag = 2.0 * math.pi / wavelength * 2.0 ** rng.uniform(-0.5, 0.5, modes)
+        self.k = k_dir * k_mag[:, None]
+        a = rng.normal(size=(modes, 3))
+        a -= (a * k_dir).sum(axis=1, keepdims=True) * k_dir  # perpendicular to k: |k x a| = |k||a|
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
+        self.ka = np.cross(self.k, a)
+        self.ka *= (amplitude * math.sqrt(2.0 / modes)) / np.linalg.norm(self.ka, axis=1, keepdims=True)
+        self.omega = 2.0 * math.pi * rise_speed / wavelength * rng.uniform(0.5, 1.0, modes)
+        self.phase = rng.uniform(0.0, 2.0 * math.pi, modes)
+        self.rise_speed = rise_speed
+
+    def velocity(self, x: np.ndarray, t: float) -> np.ndarray:
+        shifted = x - np.array([0.0, self.rise_speed * t, 0.0])
+        arg = shifted @ self.k.T + self.omega * t + self.phase  # (n, modes)
+        return np.cos(arg) @ self.ka
+
+    def divergence(self, x: np.ndarray, t: float) -> np.ndarray:
+        """Analytic divergence (zero up to rounding): ``-sum_m (k_m . (k_m x a_m)) sin(...)``."""
+        shifted = x - np.array([0.0, self.rise_speed * t, 0.0])
+        arg = shifted @ self.k.T + self.omega * t + self.phase
+        return -np.sin(arg) @ (self.k * self.ka).sum(axis=1)

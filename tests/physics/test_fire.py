@@ -1,0 +1,200 @@
+"""The stages beyond the thesis (flamecli/fire.py), each on a hand-made case whose answer is
+known independently of the code, and each switched off by a zero parameter."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from flamecli import fire, pbf
+from flamecli.kernels import support_radius
+from flamecli.presets import load_preset
+from flamecli.scene import TIME_POWERS, Scene, to_time_scale
+from flamecli.solver import STAGES, Simulation
+from flamecli_plugins.neighbours_brute import BruteNeighbours
+
+M, RHO0 = 0.001, 1.0
+H = support_radius(M, RHO0, 30)
+A = 0.1  # rest spacing
+
+
+def blob_and_stray(n_side=7):
+    """A cube lattice at the rest spacing (the bulk) and one particle far away from it."""
+    ticks = (np.arange(n_side) - (n_side - 1) / 2) * A
+    gx, gy, gz = np.meshgrid(ticks, ticks + 1.0, ticks, indexing="ij")
+    bulk = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
+    return np.vstack([bulk, [[3.0, 1.0, 0.0]]])
+
+
+def densities(x):
+    nbrs = BruteNeighbours().find(np.ascontiguousarray(x), H, len(x))
+    rho = np.empty(len(x))
+    pbf.density(x, len(x), nbrs.offsets, nbrs.indices, M, np.zeros(0), H, rho)
+    return rho, nbrs
+
+
+def test_exposure_is_zero_in_the_bulk_and_near_one_for_an_isolated_particle():
+    x = blob_and_stray()
+    rho, _ = densities(x)
+    e = fire.exposure(rho)
+    centre = np.argmin(np.linalg.norm(x[:-1] - x[:-1].mean(axis=0), axis=1))
+    assert e[centre] == pytest.approx(0.0, abs=1e-12)
+    # an isolated particle sees only itself: rho = m W(0); the bulk's 90th percentile is
+    # about rho0 (the lattice is at the rest spacing)
+    w0 = 315.0 / (64.0 * math.pi * H ** 9) * H ** 6
+    ref = np.percentile(rho, 90)
+    assert e[-1] == pytest.approx(1.0 - M * w0 / ref)
+    assert e[-1] > 0.7 and 0.2 < e[0] < 0.8, "a corner of the cube is half exposed"
+
+
+def test_surface_cooling_cools_an_isolated_particle_faster_than_one_in_the_bulk_exactly():
+    x = blob_and_stray()
+    rho, _ = densities(x)
+    e = fire.exposure(rho)
+    T = np.full(len(x), 1000.0)
+    rate, T_amb, dt = 5.0, 300.0, 0.02
+    fire.surface_cooling(T, e, rate, T_amb, dt)
+    centre = np.argmin(np.linalg.norm(x[:-1] - x[:-1].mean(axis=0), axis=1))
+    assert T[centre] == pytest.approx(1000.0, abs=1e-9), "no heat loss inside the bulk"
+    # dT/dt = -k e (T - T_amb), integrated over the step: T_amb + (T0 - T_amb) exp(-k e dt)
+    assert T[-1] == pytest.approx(300.0 + 700.0 * math.exp(-rate * e[-1] * dt))
+    assert T[-1] < T[0] < 1000.0, "the stray loses more than a corner, the corner more than the centre"
+    T_long = np.full(len(x), 1000.0)
+    fire.surface_cooling(T_long, e, 1e4, T_amb, 10.0)  # any step: never below the ambient
+    assert T_long.min() >= T_amb
+
+
+def test_entrainment_points_inwards_at_alpha_times_the_rise_speed():
+    # a column of gas and a ring of exposed particles around it, all rising at 2 m/s
+    rng = np.random.default_rng(0)
+    core = rng.uniform(-0.15, 0.15, (400, 3)) + [0.0, 1.0, 0.0]
+    phi = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    ring = np.stack([0.25 * np.cos(phi), np.full(16, 1.0), 0.25 * np.sin(phi)], axis=1)
+    x = np.vstack([core, ring])
+    rho, nbrs = densities(x)
+    e = fire.exposure(rho)
+    normals = np.empty((len(x), 3))
+    fire.inward_normals(x, len(x), nbrs.offsets, nbrs.indices, H, normals)
+    radial = ring[:, [0, 2]] / np.linalg.norm(ring[:, [0, 2]], axis=1, keepdims=True)
+    inward = -(normals[-16:, [0, 2]] * radial).sum(axis=1)
+    assert inward.min() > 0.9, "the ring is carried towards the column"
+    assert np.all(normals[:, 1] == 0), "entrainment is horizontal"
+    v = np.zeros_like(x)
+    v[:, 1] = 2.0
+    v[-1, 1] = -1.0  # falling gas entrains nothing
+    u = fire.entrainment_velocity(v, e, normals, 0.1)
+    speed = np.linalg.norm(u, axis=1)
+    assert speed[-2] == pytest.approx(0.1 * 2.0 * e[-2]) and speed[-1] == 0.0
+    assert e[-2] > e[:400].mean(), "the ring is more exposed than the core"
+
+
+def test_puffing_rings_flow_up_inside_down_outside_and_pinch_below():
+    rng = np.random.default_rng(1)
+    puff = fire.Puffing(strength=1.0, radius=0.3, gravity=9.8, base_height=0.0, rng=rng)
+    D = 0.6
+    assert puff.frequency == pytest.approx(1.5 / math.sqrt(D), rel=0.01), "Cetegen & Ahmed's law"
+    assert puff.circulation == pytest.approx(math.sqrt(9.8 * D) * D)
+    # one ring (at t = 0) at height 0 + sqrt(g D) t
+    t = 0.05
+    (height, gamma), = puff.rings(t)
+    assert height == pytest.approx(math.sqrt(9.8 * D) * t) and 0 < gamma < puff.circulation
+    probe = np.array([
+        [0.0, height, 0.0],  # on the axis, in the ring's plane
+        [0.6, height, 0.0],  # outside the ring
+        [0.3, height - 0.15, 0.0],  # below the vortex core
+        [0.3, height + 0.15, 0.0],  # above it
+        [0.0, height, 0.3 - 0.15],  # inside, on another azimuth
+    ])
+    u = puff.velocity(probe, t)
+    assert u[0, 1] > 0 and abs(u[0, 0]) < 1e-12, "up on the axis, no radial flow there"
+    assert u[1, 1] < 0, "down outside the ring"
+    assert u[2, 0] < 0 and u[3, 0] > 0, "in below the ring (the neck), out above it (the bulge)"
+    assert u[4, 1] > 0 and abs(u[4, 0]) < 1e-12, "axisymmetric"
+    # the baroclinic sense: hot inside (grad T inwards), the vorticity is along grad T x y-hat
+    # (Boussinesq: d omega / dt = grad b x y-hat); at x = +a that is -z: clockwise in (x, y),
+    # which is the flow up inside and down outside checked above; reversing it must fail
+    eps = 1e-4
+    c = np.array([[0.3, height, 0.0]])
+    dudy = (puff.velocity(c + [0, eps, 0], t) - puff.velocity(c - [0, eps, 0], t))[0, 0] / (2 * eps)
+    dvdx = (puff.velocity(c + [eps, 0, 0], t) - puff.velocity(c - [eps, 0, 0], t))[0, 1] / (2 * eps)
+    assert dvdx - dudy < 0, "omega_z < 0 at the right edge of a hot core"
+
+
+def test_puffing_period_follows_the_law_with_bounded_jitter():
+    puff = fire.Puffing(strength=0.5, radius=0.25, gravity=9.8, base_height=0.0, rng=np.random.default_rng(2))
+    puff.rings(20.0)
+    births = np.array(puff.births)
+    gaps = np.diff(births)
+    period = 1.0 / puff.frequency
+    assert abs(gaps.mean() - period) < 0.05 * period
+    assert gaps.min() >= (1 - fire.PERIOD_JITTER) * period - 1e-12
+    assert gaps.max() <= (1 + fire.PERIOD_JITTER) * period + 1e-12
+
+
+def test_curl_noise_is_divergence_free_and_has_the_stated_rms_speed():
+    noise = fire.CurlNoise(amplitude=2.0, wavelength=0.3, rise_speed=1.5, rng=np.random.default_rng(3))
+    rng = np.random.default_rng(4)
+    x = rng.uniform(-1, 1, (2000, 3))
+    assert np.abs(noise.divergence(x, 0.7)).max() < 1e-9
+    eps = 1e-5
+    div = sum((noise.velocity(x + eps * np.eye(3)[a], 0.7) - noise.velocity(x - eps * np.eye(3)[a], 0.7))[:, a]
+              for a in range(3)) / (2 * eps)
+    grad_scale = 2 * math.pi / 0.3 * 2.0  # |k| |u|
+    assert np.abs(div).max() < 1e-5 * grad_scale, "divergence-free to discretisation error"
+    u = noise.velocity(rng.uniform(-20, 20, (20000, 3)), 0.0)
+    assert np.sqrt((u ** 2).sum(axis=1).mean()) == pytest.approx(2.0, rel=0.1)
+
+
+# --------------------------------------------------------------------------- in the solver
+def _scene(**overrides):
+    return load_preset("default").with_changes(overrides=overrides, seed=5)
+
+
+@pytest.mark.parametrize("stage,key", [("surface_cooling", "surface_cooling"), ("entrainment", "entrainment"),
+                                       ("puffing", "puffing"), ("curl_noise", "curl_noise")])
+def test_a_stage_switched_off_is_not_run_and_on_changes_the_flame(stage, key):
+    off = Simulation(_scene(**{key: 0.0}), threads=1).run(60)
+    assert stage not in off.stages_run
+    on = Simulation(_scene(**{key: 0.5 if key != "surface_cooling" else 20.0}), threads=1).run(60)
+    assert stage in on.stages_run
+    assert on.stats.emitted == off.stats.emitted, "the stage draws from its own random stream"
+    assert not np.array_equal(on.state.T if key == "surface_cooling" else on.state.x[:50],
+                              off.state.T if key == "surface_cooling" else off.state.x[:50])
+
+
+def test_thesis_preset_runs_no_stage_beyond_the_thesis():
+    sim = Simulation(load_preset("thesis"), threads=1, warmup=False)
+    extra = {"surface_cooling", "entrainment", "puffing", "curl_noise"}
+    assert extra <= set(STAGES) and not extra & set(sim.stages_run)
+    assert sim.params["time_scale"] == 1.0 and sim.params["dt"] == 0.001
+
+
+def test_time_scale_is_a_change_of_time_unit_only():
+    # the same equations in a time unit 10 times longer: the same flame, 10 times slower
+    slow = Simulation(_scene(time_scale=10.0, surface_cooling=0.0, entrainment=0.0), threads=1).run(150)
+    fast = Simulation(_scene(time_scale=1.0, surface_cooling=0.0, entrainment=0.0), threads=1).run(150)
+    assert slow.time == pytest.approx(10 * fast.time)
+    for key, power in TIME_POWERS.items():
+        assert slow.params[key] == pytest.approx(fast.params[key] * 10.0 ** power), key
+    assert slow.state.n == fast.state.n
+    # rounding differs (v / 10 * (10 dt)), so positions agree closely, not bit for bit
+    assert np.abs(slow.state.x - fast.state.x).max() < 1e-6
+    assert np.allclose(slow.state.v * 10, fast.state.v, atol=1e-5)
+    assert to_time_scale({"dt": 0.002, "floor": True}, 10.0, inverse=True) == {"dt": 0.0002, "floor": True}
+
+
+def test_explicit_values_are_taken_in_seconds():
+    r = Scene().with_changes(overrides={"dt": 0.004, "cooling_rate": 500.0}).resolve()
+    assert r["dt"] == 0.004 and r["cooling_rate"] == 500.0 and r.source["dt"] == "override"
+    assert r["emit_speed"] == pytest.approx(1.0), "a default, converted: 10 m/s in the thesis's time"
+
+
+def test_largest_dt_stays_finite_and_within_the_temperature_bounds():
+    # the declared upper bound of dt, 5 times the default (CFL well above 1)
+    sim = Simulation(_scene(dt=0.05, puffing=1.0, curl_noise=0.5), threads=1).run(40)
+    r = sim.report()
+    assert r["finite"] and sim.state.n > 0
+    assert sim.params["burnout_temperature"] <= sim.state.T.min() and sim.state.T.max() <= 1000.0 + 1e-9
+    default = Simulation(_scene(), threads=1).run(120).report()
+    assert default["cfl_max"] < 0.5 < r["cfl_max"], "the default step keeps CFL under 0.5"
