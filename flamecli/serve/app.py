@@ -58,6 +58,9 @@ class ServeConfig:
     lease_seconds: float = 10.0
     threads_per_job: int | None = None
     poll_seconds: float = 0.1
+    #: Jobs' processes run this much nicer than the server and its workers, so that the API
+    #: answers (and the workers renew their leases) first on a machine the renders fill.
+    job_nice: int = 5
     limits: Any = None  # flamecli.jobs.Limits; None: its defaults
 
 
@@ -180,6 +183,8 @@ class WorkerPool:
                 "--parent", str(os.getpid()), "--poll", repr(c.poll_seconds)]
         if c.threads_per_job is not None:
             argv += ["--threads", str(c.threads_per_job)]
+        if c.job_nice:
+            argv += ["--nice", str(c.job_nice)]
         return subprocess.Popen(argv, stdin=subprocess.DEVNULL)
 
     def start(self) -> None:

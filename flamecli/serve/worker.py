@@ -6,7 +6,9 @@ group, so it never blocks the API and is stopped as a whole: every ``--poll`` se
 worker checks that the job is still its own (a ``DELETE`` sets it ``cancelled``) and
 renews its lease; a cancelled job's process group gets SIGTERM (then SIGKILL) at once,
 within a frame's work.  The subprocess also dies with its worker (``PR_SET_PDEATHSIG``),
-so a killed worker leaves nothing writing into a folder that a re-run will use.
+so a killed worker leaves nothing writing into a folder that a re-run will use, and it
+runs at a higher niceness than the worker (``--nice``), so a busy machine still lets the
+worker renew its lease.
 
 A worker whose server has gone (it was killed; this process outlived it) finishes the
 job it holds, keeping the lease, and exits without claiming another.
@@ -26,6 +28,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -48,7 +51,9 @@ def remove_job_files(data: Path, job_id: str) -> None:
         shutil.rmtree(folder, ignore_errors=True)
 
 
-def _die_with_parent() -> None:  # runs in the child, before exec
+def _job_process_setup(nice: int) -> None:  # runs in the child, before exec
+    if nice and hasattr(os, "nice"):
+        os.nice(nice)
     if sys.platform.startswith("linux"):
         try:
             import ctypes
@@ -64,10 +69,37 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+class _Heartbeat(threading.Thread):
+    """Renews a job's lease every fifth of its length, whatever the worker is busy with
+    (importing, validating, waiting on its job); ``lost`` is set when the job is no longer
+    this worker's (cancelled, or taken by another after the lease ran out)."""
+
+    def __init__(self, db_path: Path, job_id: str, owner: str, lease: float):
+        super().__init__(name=f"lease-{job_id[:8]}", daemon=True)
+        self.args = (db_path, job_id, owner, lease)
+        self.done = threading.Event()
+        self.lost = threading.Event()
+
+    def run(self) -> None:
+        db_path, job_id, owner, lease = self.args
+        store = JobStore(db_path)
+        try:
+            while not self.done.wait(lease / 5):
+                if not store.renew(job_id, owner, lease):
+                    self.lost.set()
+                    return
+        finally:
+            store.close()
+
+    def stop(self) -> None:
+        self.done.set()
+        self.join()
+
+
 class Worker:
     def __init__(self, data: str | os.PathLike, owner: str, *, lease_seconds: float = 10.0,
                  wall_seconds: float = 600.0, threads: int | None = None, parent: int | None = None,
-                 poll_seconds: float = 0.1):
+                 poll_seconds: float = 0.1, nice: int = 0):
         self.data = Path(data)
         self.owner = owner
         self.lease = float(lease_seconds)
@@ -75,6 +107,7 @@ class Worker:
         self.threads = threads
         self.parent = parent
         self.poll = float(poll_seconds)
+        self.nice = int(nice)
         self.stopping = False
         self.store = JobStore(self.data / "jobs.sqlite")
 
@@ -84,18 +117,24 @@ class Worker:
     def run(self) -> None:
         signal.signal(signal.SIGTERM, self._on_term)
         signal.signal(signal.SIGINT, self._on_term)
+        _warm()
         while not self.stopping and not self.server_gone():
             job = self.store.claim(self.owner, self.lease)
             if job is None:
                 time.sleep(self.poll)
                 continue
-            self.run_job(job)
+            heartbeat = _Heartbeat(self.store.path, job["id"], self.owner, self.lease)
+            heartbeat.start()
+            try:
+                self.run_job(job, heartbeat)
+            finally:
+                heartbeat.stop()
 
     def _on_term(self, signum, frame) -> None:
         self.stopping = True
 
     # ---------------------------------------------------------------- one job
-    def run_job(self, job: dict) -> None:
+    def run_job(self, job: dict, heartbeat: _Heartbeat | None = None) -> None:
         from ..jobs import Limits, job_argv, validate_job
 
         job_id = job["id"]
@@ -121,8 +160,7 @@ class Worker:
         started = time.monotonic()
         with open(run / "stdout.json", "wb") as stdout, open(run / "stderr.txt", "wb") as stderr:
             proc = subprocess.Popen(argv, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL, env=env,
-                                    start_new_session=True, preexec_fn=_die_with_parent)
-        last_renew = time.monotonic()
+                                    start_new_session=True, preexec_fn=lambda: _job_process_setup(self.nice))
         outcome = None
         while True:
             try:
@@ -133,14 +171,10 @@ class Worker:
             now = time.monotonic()
             if self.stopping:
                 outcome = "stopping"
-            elif not self.store.still_mine(job_id, self.owner):
+            elif (heartbeat is not None and heartbeat.lost.is_set()) or not self.store.still_mine(job_id, self.owner):
                 outcome = "cancelled"
             elif now - started > self.wall:
                 outcome = "wall"
-            elif now - last_renew > self.lease / 4:
-                if not self.store.renew(job_id, self.owner, self.lease):
-                    outcome = "cancelled"
-                last_renew = now
             if outcome is not None:
                 _stop(proc)
                 break
@@ -182,6 +216,16 @@ class Worker:
         self.store.finish(job_id, self.owner, "failed", error)
 
 
+def _warm() -> None:
+    """Import the validators and load the plugin registry before the first claim."""
+    try:
+        from ..jobs import validate_job
+
+        validate_job({"kind": "render"})
+    except Exception:
+        pass
+
+
 def _stop(proc: subprocess.Popen, grace: float = 2.0) -> None:
     """Stop the job's whole process group: SIGTERM, then SIGKILL after ``grace`` seconds."""
     for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 10.0)):
@@ -205,9 +249,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--parent", type=int, default=None)
     ap.add_argument("--poll", type=float, default=0.1)
+    ap.add_argument("--nice", type=int, default=0, help="niceness added to each job's process")
     a = ap.parse_args(argv)
     Worker(a.data, a.owner, lease_seconds=a.lease, wall_seconds=a.wall, threads=a.threads, parent=a.parent,
-           poll_seconds=a.poll).run()
+           poll_seconds=a.poll, nice=a.nice).run()
 
 
 if __name__ == "__main__":
