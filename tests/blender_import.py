@@ -5,7 +5,8 @@ so the comparisons happen on the test's side).
 
 Arguments after ``--``: ``report.json`` then any of ``vdb=PATH``, ``exr=PATH``, ``ply=PATH``
 (repeatable), and ``render=PNG`` to render the first imported volume with Cycles (the
-picture in docs/images/blender_vdb.png).
+picture in docs/images/blender_vdb.png), through the camera of ``manifest=PATH`` (a
+``flame render`` manifest.json) where one is given before it.
 """
 import json
 import math
@@ -52,23 +53,32 @@ def import_ply(path):
             "attributes": sorted(a.name for a in mesh.attributes)}
 
 
-def render_volume(obj, path, opacity=3.0):
-    """A quick Cycles render of the imported flame with flamecli's emission-absorption model."""
+def render_volume(obj, path, manifest=None):
+    """A Cycles render of the imported flame with flamecli's emission-absorption model; with a
+    render manifest, through the same camera at the same size (a side-by-side comparison)."""
+    render = (manifest or {}).get("render", {})
+    opacity = float(render.get("settings", {}).get("opacity", 3.0))
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
     scene.cycles.samples = 16
     scene.cycles.use_denoising = False  # Debian's build has no OpenImageDenoise
-    scene.render.resolution_x, scene.render.resolution_y = 256, 384
+    width, height = render.get("size", (256, 384))
+    scene.render.resolution_x, scene.render.resolution_y = int(width), int(height)
+    scene.render.resolution_percentage = 100
     scene.view_settings.view_transform = "Standard"  # plain sRGB, as flamecli writes
     scene.render.film_transparent = False
     scene.world = bpy.data.worlds.new("black")
     scene.world.color = (0.0, 0.0, 0.0)
-    # the files are y-up (as OpenVDB and Houdini are); Blender is z-up
+    # the files are y-up (as OpenVDB and Houdini are); Blender is z-up: (x, y, z) -> (x, -z, y)
     obj.rotation_euler = (math.radians(90.0), 0.0, 0.0)
+
+    def to_blender(p):
+        return (p[0], -p[2], p[1])
+
     # flamecli's own model: extinction render.opacity * density per metre, emission of the
-    # same strength with the blackbody ramp's colour at the flame grid's t (1000 K..4500 K,
-    # brightness 0.6..1), no scattering
+    # same strength with the blackbody ramp's colour at the flame grid's t (1000 K..4500 K),
+    # no scattering
     material = bpy.data.materials.new("flame")
     material.use_nodes = True
     tree = material.node_tree
@@ -93,22 +103,56 @@ def render_volume(obj, path, opacity=3.0):
     links.new(flame.outputs["Fac"], kelvin.inputs["Value"])
     blackbody = nodes.new("ShaderNodeBlackbody")
     links.new(kelvin.outputs["Result"], blackbody.inputs["Temperature"])
-    links.new(blackbody.outputs["Color"], shader.inputs["Emission Color"])
+    # flamecli's ramp: the black-body colour normalised to a largest channel of 1, times a
+    # brightness of 0.6 + 0.4 t (flamecli/render/colour.py)
+    rgb = nodes.new("ShaderNodeSeparateColor")
+    links.new(blackbody.outputs["Color"], rgb.inputs["Color"])
+    peak = nodes.new("ShaderNodeMath")
+    peak.operation = "MAXIMUM"
+    links.new(rgb.outputs[0], peak.inputs[0])
+    links.new(rgb.outputs[1], peak.inputs[1])
+    peak2 = nodes.new("ShaderNodeMath")
+    peak2.operation = "MAXIMUM"
+    links.new(peak.outputs["Value"], peak2.inputs[0])
+    links.new(rgb.outputs[2], peak2.inputs[1])
+    brightness = nodes.new("ShaderNodeMath")
+    brightness.operation = "MULTIPLY_ADD"
+    brightness.inputs[1].default_value = 0.4
+    brightness.inputs[2].default_value = 0.6
+    links.new(flame.outputs["Fac"], brightness.inputs[0])
+    factor = nodes.new("ShaderNodeMath")
+    factor.operation = "DIVIDE"
+    links.new(brightness.outputs["Value"], factor.inputs[0])
+    links.new(peak2.outputs["Value"], factor.inputs[1])
+    colour = nodes.new("ShaderNodeVectorMath")
+    colour.operation = "SCALE"
+    links.new(blackbody.outputs["Color"], colour.inputs[0])
+    links.new(factor.outputs["Value"], colour.inputs["Scale"])
+    links.new(colour.outputs["Vector"], shader.inputs["Emission Color"])
     links.new(strength.outputs["Value"], shader.inputs["Emission Strength"])
     links.new(shader.outputs["Volume"], out.inputs["Volume"])
     obj.data.materials.append(material)
-    lo = [min(v[a] for v in obj.bound_box) for a in range(3)]
-    hi = [max(v[a] for v in obj.bound_box) for a in range(3)]
-    # world-space centre after the rotation: (x, y, z) -> (x, -z, y)
-    cx, cy, cz = (lo[0] + hi[0]) / 2, -(lo[2] + hi[2]) / 2, (lo[1] + hi[1]) / 2
-    height = hi[1] - lo[1]
+
     camera_data = bpy.data.cameras.new("camera")
     camera = bpy.data.objects.new("camera", camera_data)
     scene.collection.objects.link(camera)
-    distance = 2.2 * height
-    camera.location = (cx, cy - distance, cz)
-    camera.rotation_euler = (math.radians(90.0), 0.0, 0.0)
-    camera_data.lens = 50
+    spec = render.get("camera")
+    if spec:  # flamecli's camera (flamecli/render/camera.py), in Blender's axes
+        el, az = math.radians(spec["elevation"]), math.radians(spec["azimuth"])
+        towards = (math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az))
+        target = spec["target"]
+        eye = [t + spec["distance"] * d for t, d in zip(target, towards)]
+        camera.location = to_blender(eye)
+        # Blender's camera looks down its -z; tilt it down by the elevation, turn by the azimuth
+        camera.rotation_euler = (math.radians(90.0) - el, 0.0, az)
+        camera_data.sensor_fit = "VERTICAL"
+        camera_data.angle_y = math.radians(spec["fov"])
+    else:
+        lo = [min(v[a] for v in obj.bound_box) for a in range(3)]
+        hi = [max(v[a] for v in obj.bound_box) for a in range(3)]
+        centre = to_blender([(lo[a] + hi[a]) / 2 for a in range(3)])
+        camera.location = (centre[0], centre[1] - 2.2 * (hi[1] - lo[1]), centre[2])
+        camera.rotation_euler = (math.radians(90.0), 0.0, 0.0)
     scene.camera = camera
     scene.render.filepath = path
     bpy.ops.render.render(write_still=True)
@@ -120,7 +164,7 @@ def main():
     report_path, items = argv[0], argv[1:]
     report = {"blender": bpy.app.version_string, "vdb": [], "exr": [], "ply": [], "errors": []}
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    first_volume = None
+    first_volume, manifest = None, None
     for item in items:
         kind, path = item.split("=", 1)
         try:
@@ -132,8 +176,11 @@ def main():
                 report["exr"].append(load_exr(path))
             elif kind == "ply":
                 report["ply"].append(import_ply(path))
+            elif kind == "manifest":
+                with open(path) as fh:
+                    manifest = json.load(fh)
             elif kind == "render":
-                report["render"] = render_volume(first_volume, path)
+                report["render"] = render_volume(first_volume, path, manifest)
         except Exception:
             report["errors"].append({"item": item, "traceback": traceback.format_exc()})
     with open(report_path, "w") as fh:
