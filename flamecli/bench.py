@@ -33,31 +33,68 @@ def run_speed(case: str, *, particles: int | None = None, iterations: int | None
 
         raise BadInput(f"--repeats {repeats}: must be at least 1")
     if case == "dambreak":
-        return _dambreak(particles or 80_000, iterations or 4, steps or 10, repeats, threads)
+        return _dambreak(particles or DAMBREAK_DEFAULT, iterations or 4, steps or 10, repeats, threads)
     return _flame(case, particles, iterations, steps, repeats, threads)
 
 
-def _flame(case, particles, iterations, steps, repeats, threads) -> dict[str, Any]:
+DAMBREAK_DEFAULT = 80_000
+LARGE_DEFAULT = 100_000
+
+
+def check_memory(case: str, particles: int | None, max_memory: int | None = None) -> dict:
+    """Refuse (``BadInput``, naming ``--particles``) a case whose estimated memory does not fit,
+    before anything is allocated (:mod:`flamecli.limits`)."""
+    from . import limits
+
+    if case == "dambreak":
+        n = particles or DAMBREAK_DEFAULT
+        return limits.check(n, 33.0, f"--particles {n}", max_memory)  # about 33 neighbours (see above)
+    scene, _, preroll = _flame_scene(case, particles, None)
+    params = scene.resolve().params
+    driver = f"--particles {particles}" if particles else None
+    return limits.check_flame(params, preroll * params["dt"], max_memory, driver)
+
+
+def _flame_scene(case, particles, iterations):
+    """The scene of the ``default`` or ``large`` case, its timed steps' default and its pre-roll."""
+    from .params import BadInput
     from .presets import load_preset
-    from .solver import Simulation
 
     scene = load_preset("thesis")
     overrides: dict[str, Any] = {}
     if iterations is not None:
         overrides["pbf_iterations"] = iterations
-    if case == "large":
-        target = particles or 100_000
-        resolved = scene.resolve()
-        f = target / DEFAULT_LIVE
-        radius = resolved["emitter_radius"] * math.sqrt(f)  # eq. 2.48: n ~ R^2
-        overrides.update(emitter_radius=radius, emission_rate=resolved["emission_rate"] * f,
-                         domain_size=max(10.0, 5.0 * radius))
-        steps = steps or 10
-        preroll = 90
-    else:
-        steps = steps or 200
-        preroll = 150
-    sim = Simulation(scene.with_changes(overrides=overrides), threads=threads)
+    if case != "large":
+        return scene.with_changes(overrides=overrides), 200, 150
+    target = particles or LARGE_DEFAULT
+    resolved = scene.resolve()
+    f = target / DEFAULT_LIVE
+    radius = resolved["emitter_radius"] * math.sqrt(f)  # eq. 2.48: n ~ R^2
+    domain = max(10.0, 5.0 * radius)
+    from .plugins import registry
+    from .scene import full_space
+
+    decl = full_space(registry())
+    for key, value in (("emitter_radius", radius), ("domain_size", domain),
+                       ("emission_rate", resolved["emission_rate"] * f)):
+        if not decl[key].in_range(value):
+            r0, rate0 = resolved["emitter_radius"], resolved["emission_rate"]
+            f_most = min((decl["emitter_radius"].high / r0) ** 2, (decl["domain_size"].high / (5.0 * r0)) ** 2,
+                         decl["emission_rate"].high / rate0)
+            most = int(DEFAULT_LIVE * f_most)
+            raise BadInput(f"--particles {target}: the large case scales the emitter with sqrt(particles) "
+                           f"(eq. 2.48), and {key} = {value:g} would leave its declared range "
+                           f"{decl[key].range_text()}; at most about {most:,} particles")
+    overrides.update(emitter_radius=radius, emission_rate=resolved["emission_rate"] * f, domain_size=domain)
+    return scene.with_changes(overrides=overrides), 10, 90
+
+
+def _flame(case, particles, iterations, steps, repeats, threads) -> dict[str, Any]:
+    from .solver import Simulation
+
+    scene, default_steps, preroll = _flame_scene(case, particles, iterations)
+    steps = steps or default_steps
+    sim = Simulation(scene, threads=threads)
     sim.run(preroll)
     per_repeat = []
     for _ in range(repeats):

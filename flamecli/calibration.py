@@ -73,13 +73,20 @@ def default_path() -> Path:
 def load(path: str | Path | None = None) -> dict[str, Any]:
     from .params import BadInput
 
+    from .cli_common import read_text
+
     path = Path(path) if path else default_path()
+    if not path.exists():
+        raise BadInput(f"calibration file {path} does not exist (make one with `flame calibrate --out FILE`)")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise BadInput(f"calibration file {path} does not exist (make one with `flame calibrate --out FILE`)") from None
+        data = json.loads(read_text(path, "calibration file"))
     except json.JSONDecodeError as exc:
         raise BadInput(f"calibration file {path} is not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise BadInput(f"calibration file {path}: expected a JSON object, got a {type(data).__name__}")
+    for key in ("curves", "compensation", "fingerprint", "grid", "refine", "jacobian"):
+        if key in data and not isinstance(data[key], dict):
+            raise BadInput(f"calibration file {path}: '{key}' must be an object, got {data[key]!r:.40}")
     if data.get("format") != FORMAT_VERSION:
         raise BadInput(f"calibration file {path}: format {data.get('format')!r}, expected {FORMAT_VERSION}")
     return data

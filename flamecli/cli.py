@@ -96,7 +96,7 @@ def simulate(steps: int, as_json: bool, save: str | None, save_preset: str | Non
         raise BadInput(f"--save {save!r}: the file name must end in .npz")
     if save_preset is not None and not save_preset.endswith(".toml"):
         raise BadInput(f"--save-preset {save_preset!r}: the file name must end in .toml")
-    for flag, path in (("--save", save), ("--save-preset", save_preset)):
+    for flag, path in (("--save", save), ("--save-preset", save_preset), ("--rerun", rerun_opts.get("rerun"))):
         if path is not None:
             probe_writable(path, flag)  # before the run, not after it
     scene = scene_from_options(opts)
@@ -281,16 +281,17 @@ def render(out_dir, duration, fps, steps, every, preroll, size, renderer, ramp, 
 @click.option("--window", default="auto", show_default=True, metavar="auto|thesis|START:END",
               help="Steps measured: 'auto' starts after 4 particle lifetimes and lasts 10; 'thesis' is "
                    "steps 71-100 exactly; START:END in simulated seconds.")
-@click.option("--seeds", type=int, default=None, metavar="N",
-              help="Independent seeds --seed .. --seed+N-1 (default 5; 1 with --window thesis).")
+@declared_option("--seeds", kind=int, low=1, high=1000, metavar="N",
+                 help="Independent seeds --seed .. --seed+N-1 (default 5; 1 with --window thesis).")
 @click.option("--sweep", default=None, metavar="NAME",
               help="Sweep a knob (volume, height, spread, turbulence) or any declared parameter; 'all' "
                    "sweeps every knob (the others at the scene's values) and reports linearity and "
                    "cross-talk as fractions of each metric's own range.")
-@click.option("--points", type=int, default=11, show_default=True, help="Points of a sweep.")
+@declared_option("--points", kind=int, default=11, low=2, high=1000, show_default=True, help="Points of a sweep.")
 @click.option("--range", "value_range", default=None, metavar="LO:HI",
               help="Range of a parameter sweep (knobs: 0:1; parameters: 0.5x to 1.5x of the resolved value).")
-@click.option("--workers", type=int, default=1, show_default=True, help="Processes for a sweep.")
+@declared_option("--workers", kind=int, default=1, low=1, high=1024, show_default=True,
+                 help="Processes for a sweep.")
 @cluster_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
@@ -300,7 +301,8 @@ def measure(window, seeds, sweep, points, value_range, workers, cluster, as_json
 
     Size is the bounding box of the particles with at least 10% of N_max neighbours,
     normalised by the domain, per step over the window, reduced by the median and averaged
-    over the seeds (stderr: standard error over seeds). The turbulence metric is the RMS
+    over the seeds, each with its standard error over the seeds (the JSON key "stderr"; "-"
+    for one seed, which has none). The turbulence metric is the RMS
     azimuthal (swirling) velocity in m/s. A sweep prints the thesis's table (3.4-3.6) with the
     straight-line R^2 of the knob's own metric and its cross-talk into the others.
     """
@@ -309,9 +311,13 @@ def measure(window, seeds, sweep, points, value_range, workers, cluster, as_json
     opts = pop_scene_options(kwargs)
     rerun_opts = pop_rerun_options(kwargs)
     scene = scene_from_options(opts)
-    win = m.parse_window(window)
+    win = _checked_window(window)
     if seeds is None:
         seeds = 1 if win == "thesis" else m.DEFAULT_SEEDS
+    if rerun_opts.get("rerun"):
+        probe_writable(rerun_opts["rerun"], "--rerun")
+    resolved = scene.resolve()
+    check_memory(resolved.params, m.window_steps(win, resolved.params)[1] * resolved["dt"], opts)
     if sweep is None:
         with _recording(rerun_opts) as rec:
             # the recording follows the first seed's run
@@ -334,8 +340,6 @@ def measure(window, seeds, sweep, points, value_range, workers, cluster, as_json
         return
     if rerun_opts.get("rerun") or rerun_opts.get("rerun_connect"):
         raise BadInput("--rerun records one run; it cannot be combined with --sweep")
-    if points < 2:
-        raise BadInput(f"--points {points}: a sweep needs at least 2")
     if sweep == "all":
         from . import calibration as cal
 
@@ -353,6 +357,12 @@ def measure(window, seeds, sweep, points, value_range, workers, cluster, as_json
             _print_summary(summary)
         return
     values = _sweep_values(scene, sweep, points, value_range)
+    from .scene import KNOBS
+
+    for v in values:  # the sweep's largest flame must fit too
+        at = scene.with_changes(knobs={sweep: v}) if sweep in KNOBS else scene.with_changes(overrides={sweep: v})
+        p = at.resolve().params
+        check_memory(p, m.window_steps(win, p)[1] * p["dt"], opts)
     ex = for_command(cluster, workers, scenes=[scene], quiet=quiet)
     progress = Progress(len(values), f"sweeping {sweep}", quiet)
     try:
@@ -360,10 +370,28 @@ def measure(window, seeds, sweep, points, value_range, workers, cluster, as_json
     finally:
         progress.close()
         ex.close()
+    _cross_talk_of_range(result)
     if as_json:
         print_json(result)
     else:
         _print_sweep(result)
+
+
+#: The longest simulated time any command runs (--window, --preroll, --duration), seconds.
+MAX_SIM_SECONDS = 600.0
+
+
+def _checked_window(text):
+    """--window START:END within [0, MAX_SIM_SECONDS] seconds, NaN and infinities refused by name."""
+    from .measure import parse_window
+    from .params import Param
+
+    parts = str(text).split(":")
+    if len(parts) == 2:
+        bound = Param("window", 0.0, "", "s", 0.0, MAX_SIM_SECONDS)
+        for label, value in zip(("START", "END"), parts):
+            bound.coerce(value.strip(), where=f"--window {text}: {label}")
+    return parse_window(text)
 
 
 def _sweep_values(scene, name, points, value_range):
@@ -392,6 +420,18 @@ def _sweep_values(scene, name, points, value_range):
     return [v.item() for v in values]
 
 
+def _cross_talk_of_range(result) -> None:
+    """Cross-talk as a fraction of each metric's range, as in --sweep all and the README: a
+    one-knob sweep does not measure the other knobs, so the range is the one they aim at
+    (:data:`flamecli.targets.RANGES`)."""
+    from .targets import RANGES
+
+    for metric, c in result["analysis"].get("cross_talk", {}).items():
+        if c.get("of_own_range") is None and metric in RANGES:
+            lo, hi = RANGES[metric]
+            c["of_own_range"] = c["change"] / (hi - lo)
+
+
 def _print_summary(rows) -> None:
     click.echo(f"  {'knob':<11} {'metric':<18} {'R^2':>7} {'max dev':>8}  cross-talk (fraction of own range)")
     for row in rows:
@@ -404,25 +444,28 @@ def _print_measure(r):
     w = r["window"]
     click.echo(f"window  steps {w['start_step']}-{w['end_step']} ({w['start_seconds']:.3f}-{w['end_seconds']:.3f} s), "
                f"seeds {r['seeds'][0]}..{r['seeds'][-1]}")
+    one_seed = len(r["seeds"]) < 2
     for k in ("lx", "ly", "lz", "width", "spread", "turbulence_metric"):
         value = size[k] if k in size else r[k]
-        click.echo(f"{k:<18} {value:10.5f}  +- {err[k]:.5f}")
+        spread = "  +- -  (one seed: no standard error)" if one_seed else f"  +- {err[k]:.5f}"
+        click.echo(f"{k:<18} {value:10.5f}{spread}")
     click.echo(f"{'steps/s':<18} {r['steps_per_second']:10.1f}")
 
 
 def _print_sweep(r):
     cols = ("lx", "ly", "lz", "width", "spread", "turbulence_metric", "steps_per_second")
-    click.echo(f"{r['name']:>10} " + " ".join(f"{c[:10]:>10}" for c in cols))
+    widths = [max(10, len(c)) for c in cols]
+    click.echo(f"{r['name']:>10} " + " ".join(f"{c:>{w}}" for c, w in zip(cols, widths)))
     for row in r["rows"]:
-        click.echo(f"{row['value']:>10.4g} " + " ".join(f"{row[c]:>10.4f}" for c in cols))
+        click.echo(f"{row['value']:>10.4g} " + " ".join(f"{row[c]:>{w}.4f}" for c, w in zip(cols, widths)))
     a = r["analysis"]
     if "own_metric" in a:
         lin = a["linearity"]
         click.echo(f"\n{r['name']} -> {a['own_metric']}: R^2 {lin['r2']:.4f}, largest deviation from the line "
                    f"{100 * lin['max_deviation']:.1f}% of its range")
         for metric, c in a["cross_talk"].items():
-            of_mean = "-" if c["of_mean"] is None else f"{100 * c['of_mean']:+.1f}% of its mean"
-            click.echo(f"cross-talk into {metric}: {c['change']:+.5f} over the sweep ({of_mean})")
+            of_range = "-" if c.get("of_own_range") is None else f"{100 * c['of_own_range']:+.1f}% of its range"
+            click.echo(f"cross-talk into {metric}: {c['change']:+.5f} over the sweep ({of_range})")
 
 
 # --------------------------------------------------------------------------- calibrate
@@ -431,16 +474,16 @@ def _print_sweep(r):
               help="Scene whose solver settings the calibration is fitted for.")
 @click.option("--out", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="Where to write the calibration (default: print the tables only, write nothing).")
-@click.option("--points", type=int, default=6, show_default=True, help="Controlled runs per knob.")
-@click.option("--lifetimes", type=float, default=40.0, show_default=True,
-              help="Length of each controlled run, in particle lifetimes.")
-@click.option("--grid-levels", type=int, default=3, show_default=True,
+@declared_option("--points", kind=int, default=6, low=3, high=100, show_default=True, help="Controlled runs per knob.")
+@declared_option("--lifetimes", default=40.0, low=0.0, open_low=True, high=1000.0, show_default=True,
+                 help="Length of each controlled run, in particle lifetimes.")
+@declared_option("--grid-levels", kind=int, default=3, low=0, high=20, show_default=True,
               help="Also run controlled flames at every combination of the knobs at this many levels "
                    "(3: 0, 0.5, 1; 81 runs) for the interactions; 0: separable compensation only.")
-@click.option("--refine", "refine_passes", type=int, default=1, show_default=True,
+@declared_option("--refine", dest="refine_passes", kind=int, default=1, low=0, high=100, show_default=True,
               help="Refinement passes: measure the open-loop flame at every grid node through the "
                    "new calibration and correct it onto the targets (81 measurements a pass).")
-@click.option("--refine-seeds", type=int, default=5, show_default=True,
+@declared_option("--refine-seeds", kind=int, default=5, low=1, high=1000, show_default=True,
               help="Seeds of each refinement measurement (the default window).")
 @click.option("--refine-levels", default=None, metavar="LIST",
               help="Knob levels of the refinement's nodes, e.g. 0,0.5,0.75,1 (default: the grid's); "
@@ -456,22 +499,24 @@ def _print_sweep(r):
 @click.option("--refine-fresh", is_flag=True,
               help="Count every node as never measured: full Newton steps instead of 1/n of one "
                    "(after the step's Jacobian changed, so the steps so far were biased).")
-@click.option("--jacobian-seeds", type=int, default=4, show_default=True,
+@declared_option("--jacobian-seeds", kind=int, default=4, low=0, high=1000, show_default=True,
               help="Seeds of the Jacobian measurement before the first refinement pass (18 "
                    "measurements; 0: the curves' secants instead). A --start-from file's is kept.")
 @click.option("--start-from", "start_from", type=click.Path(exists=True, dir_okay=False), default=None,
               metavar="FILE", help="Skip the controlled runs: refine and check this calibration instead.")
-@click.option("--check-points", type=int, default=6, show_default=True,
+@declared_option("--check-points", kind=int, default=6, low=0, high=1000, show_default=True,
               help="Points per knob of the before/after linearity sweeps (0: skip them).")
-@click.option("--check-seeds", type=int, default=2, show_default=True, help="Seeds of the check sweeps.")
-@click.option("--workers", type=int, default=None, help="Processes (default: all cores).")
+@declared_option("--check-seeds", kind=int, default=2, low=1, high=1000, show_default=True,
+                 help="Seeds of the check sweeps.")
+@declared_option("--workers", kind=int, low=1, high=1024, help="Processes (default: all cores).")
+@MAX_MEMORY_OPTION
 @cluster_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
 def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, refine_levels,
               refine_knob_levels, refine_only_new, refine_only, refine_fresh, jacobian_seeds, start_from, check_points,
-              check_seeds, workers, cluster, as_json, quiet) -> None:
+              check_seeds, workers, max_memory, cluster, as_json, quiet) -> None:
     """Fit the calibrated mapper to this solver, and show linearity before and after.
 
     For each knob, a sweep of flames held at the knobs' linear targets by the feedback
@@ -486,6 +531,7 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
     """
     import itertools
     import json as _json
+    import math
     import os
     import tempfile
 
@@ -494,17 +540,20 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
     from . import calibration as cal
     from .presets import load_preset
 
-    if points < 3:
-        raise BadInput(f"--points {points}: need at least 3")
+    if out:
+        probe_writable(out, "--out")  # before the run (a full calibration takes over half an hour)
     workers = workers or os.cpu_count() or 1
     scene = load_preset(preset).with_changes(plugins={"mapper": "thesis"}, control=False)
     resolved = scene.resolve()
-    if grid_levels == 1 or grid_levels < 0:
+    if grid_levels == 1:
         raise BadInput(f"--grid-levels {grid_levels}: 0, or at least 2")
-    if refine_passes < 0 or refine_seeds < 1:
-        raise BadInput(f"--refine {refine_passes} --refine-seeds {refine_seeds}: need passes >= 0 and seeds >= 1")
-    if jacobian_seeds < 0:
-        raise BadInput(f"--jacobian-seeds {jacobian_seeds}: need 0 or more")
+    if check_points == 1:
+        raise BadInput(f"--check-points {check_points}: 0 (no check sweeps), or at least 2")
+    from .measure import lifetime
+
+    largest = scene.with_changes(knobs={k: 1.0 for k in ("volume", "height", "spread", "turbulence")}).resolve()
+    tau = lifetime(largest.params)
+    check_memory(largest.params, lifetimes * (tau if math.isfinite(tau) else 0.05), {"max_memory": max_memory})
     if refine_fresh and refine_only_new:
         raise BadInput("--refine-fresh measures every node; it cannot go with --refine-only-new")
     if start_from:
@@ -713,16 +762,18 @@ def bench() -> None:
 @bench.command("speed")
 @click.option("--case", "cases", multiple=True, type=click.Choice(["default", "large", "dambreak"]),
               help="Case(s) to run (repeatable; default: all three).")
-@click.option("--particles", type=int, default=None,
-              help="Particles for `large` (live, default 100000) and `dambreak` (default 80000).")
-@click.option("--iterations", type=int, default=None,
-              help="PBF iterations (default: the case's own, 3 for flames, 4 for dambreak).")
-@click.option("--steps", type=int, default=None, help="Timed steps per repeat (default per case).")
-@click.option("--repeats", type=int, default=3, show_default=True, help="Repeats; the median is reported.")
-@click.option("--threads", type=int, default=None, help="Worker threads (default: all cores).")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
+@declared_option("--particles", kind=int, low=8, high=50_000_000,
+                 help="Particles for `large` (live, default 100000) and `dambreak` (default 80000).")
+@declared_option("--iterations", kind=int, low=1, high=100,
+                 help="PBF iterations (default: the case's own, 3 for flames, 4 for dambreak).")
+@declared_option("--steps", kind=int, low=1, high=100_000, help="Timed steps per repeat (default per case).")
+@declared_option("--repeats", kind=int, default=3, low=1, high=1000, show_default=True,
+                 help="Repeats; the median is reported.")
+@declared_option("--threads", kind=int, low=1, high=4096, help="Worker threads (default: all cores).")
+@MAX_MEMORY_OPTION
+@click.option("--json", "as_json", is_flag=True, help='Print one JSON object {"cases": {NAME: ...}}.')
 @handle_errors
-def bench_speed(cases, particles, iterations, steps, repeats, threads, as_json) -> None:
+def bench_speed(cases, particles, iterations, steps, repeats, threads, max_memory, as_json) -> None:
     """Particle-steps per second with the time split by stage (medians after warm-up).
 
     \b
@@ -732,13 +783,17 @@ def bench_speed(cases, particles, iterations, steps, repeats, threads, as_json) 
     """
     from .bench import run_speed
 
-    names = list(cases) or ["default", "large", "dambreak"]
+    from .bench import check_memory as check_bench_memory
+
+    names = list(dict.fromkeys(cases)) or ["default", "large", "dambreak"]
+    for name in names:  # every case must fit before the first one starts
+        check_bench_memory(name, particles, parse_memory(max_memory))
     results = {}
     for name in names:
         results[name] = run_speed(name, particles=particles, iterations=iterations, steps=steps,
                                   repeats=repeats, threads=threads)
     if as_json:
-        print_json(results[names[0]] if len(names) == 1 else {"cases": results})
+        print_json({"cases": results})  # the same shape for one case or several
         return
     for name, r in results.items():
         click.echo(f"{name}: {r['particles']:,.0f} particles, {r['steps_per_second']:.1f} steps/s, "
@@ -753,8 +808,9 @@ def bench_speed(cases, particles, iterations, steps, repeats, threads, as_json) 
               help="Frame sizes (repeatable).")
 @click.option("--renderer", "renderers", multiple=True, default=("raymarch", "gl"), show_default=True,
               help="Renderers (repeatable).")
-@click.option("--particles", type=int, default=1250, show_default=True, help="Particles of the flame-like cloud.")
-@click.option("--repeats", type=int, default=10, show_default=True, help="Frames timed per case.")
+@declared_option("--particles", kind=int, default=1250, low=1, high=10_000_000, show_default=True,
+                 help="Particles of the flame-like cloud.")
+@declared_option("--repeats", kind=int, default=10, low=1, high=10_000, show_default=True, help="Frames timed per case.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @handle_errors
 def bench_render_cmd(sizes, renderers, particles, repeats, as_json) -> None:

@@ -53,12 +53,12 @@ def list_presets() -> list[dict[str, str]]:
 
 def load_preset(name_or_path: str | Path) -> Scene:
     """Load a built-in preset by name, or a preset file by path."""
+    from .cli_common import read_text
+
     text_name = str(name_or_path)
     path = Path(text_name)
     if text_name.endswith(".toml") or path.exists():
-        if not path.is_file():
-            raise BadInput(f"preset file {text_name!r} does not exist")
-        return preset_from_dict(_parse(path.read_text(encoding="utf-8"), str(path)), str(path))
+        return preset_from_dict(_parse(read_text(path, "preset file"), str(path)), str(path))
     presets = builtin()
     key = normalise(text_name)
     if key not in presets:
@@ -82,17 +82,25 @@ def preset_from_dict(data: Mapping[str, Any], where: str = "<preset>") -> Scene:
     Parameter *values* are checked against their declarations when the scene is resolved
     (plugins' keys are known only then); structure, knobs and plugin kinds are checked here.
     """
+    if not data:
+        raise BadInput(f"preset {where}: empty (a preset needs at least a name, a description or "
+                       "[knobs]; see `flame presets`)")
     unknown = set(data) - _TOP_KEYS
     if unknown:
         raise BadInput(f"preset {where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_TOP_KEYS)}")
     for table in ("knobs", "plugins", "params"):
         if table in data and not isinstance(data[table], dict):
             raise BadInput(f"preset {where}: '{table}' must be a table")
+    for key in ("name", "description"):
+        if key in data and not isinstance(data[key], str):
+            raise BadInput(f"preset {where}: '{key}' must be text (in quotes), got {data[key]!r}")
     knobs = dict(data.get("knobs", {}))
     bad = set(knobs) - set(KNOBS)
     if bad:
         raise BadInput(f"preset {where}: unknown knob(s) {sorted(bad)}; knobs are {', '.join(KNOBS)}")
     try:
+        for key, value in knobs.items():
+            KNOB_SPACE[key].check_type(value, f"knob '{key}'")
         knobs = KNOB_SPACE.validate(knobs)
     except BadInput as exc:
         raise BadInput(f"preset {where}: knobs: {exc}") from None
@@ -100,6 +108,10 @@ def preset_from_dict(data: Mapping[str, Any], where: str = "<preset>") -> Scene:
     bad = set(plugins) - set(PLUGIN_DEFAULTS)
     if bad:
         raise BadInput(f"preset {where}: plugins: unknown kind(s) {sorted(bad)}; kinds are {', '.join(PLUGIN_DEFAULTS)}")
+    for kind, plugin in plugins.items():
+        if not isinstance(plugin, str):
+            raise BadInput(f"preset {where}: plugins: '{kind}' must be a plugin name (text), got {plugin!r}")
+    _check_param_types(data.get("params", {}), where)
     seed = data.get("seed", 0)
     if not isinstance(seed, int) or seed < 0:
         raise BadInput(f"preset {where}: 'seed' must be a non-negative integer, got {seed!r}")
@@ -125,6 +137,23 @@ def preset_from_dict(data: Mapping[str, Any], where: str = "<preset>") -> Scene:
         control=control,
         ramp=ramp,
     )
+
+
+def _check_param_types(params: Mapping[str, Any], where: str) -> None:
+    """A value of the wrong type in [params] is refused, not converted: ``dt = "0.001"`` is a
+    string where a number is declared.  Knobs put in [params] are pointed to [knobs]."""
+    from .plugins import registry
+    from .scene import full_space
+
+    space = full_space(registry())
+    for key, value in params.items():
+        if key in KNOBS:
+            raise BadInput(f"preset {where}: params: '{key}' is a visual knob: put it in [knobs]")
+        if key in space:
+            try:
+                space[key].check_type(value, f"'{key}'")
+            except BadInput as exc:
+                raise BadInput(f"preset {where}: params: {exc}") from None
 
 
 def to_toml(scene_dict: Mapping[str, Any]) -> str:

@@ -69,6 +69,10 @@ import numpy as np
 
 from .params import BadInput
 
+#: Seconds :meth:`Recorder.close` waits for rerun to flush and close before giving up (the
+#: process then exits without it; the partial file stays under its partial name).
+CLOSE_TIMEOUT = 10.0
+
 #: rerun's own default viewer address (``rerun`` listens there).
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 _URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
@@ -193,11 +197,9 @@ class Recorder:
             self.path = Path(path)
             if self.path.suffix != ".rrd":
                 raise BadInput(f"--rerun {str(path)!r}: the file name must end in .rrd")
-            folder = self.path.parent if str(self.path.parent) else Path(".")
-            if not folder.is_dir():
-                raise BadInput(f"cannot write {self.path}: folder {folder} does not exist")
-            if not os.access(folder, os.W_OK):
-                raise BadInput(f"cannot write {self.path}: folder {folder} is not writable")
+            from .cli_common import probe_writable
+
+            probe_writable(self.path, "--rerun")  # /proc and full disks fail here, before the run
             self.temp_path = self.path.with_name(f"{self.path.stem}.partial-{os.getpid()}.rrd")
         if connect:
             self.url = DEFAULT_URL if connect is True else str(connect)
@@ -341,22 +343,50 @@ class Recorder:
             return None
         self._closed = True
         start = time.perf_counter()
-        try:
-            self.stream.flush(timeout_sec=5.0)
-        except RuntimeError as exc:  # an unreachable viewer; the file sink is flushed regardless
-            _warn(f"flame: rerun: could not stream to {self.url}: {exc}")
-        finally:
-            self.stream.disconnect()  # closes the file sink (writes its footer)
+        finished = self._finish_stream()
         self.seconds += time.perf_counter() - start
         if self.temp_path is None:
             return None
-        if ok:
+        if ok and finished:
             os.replace(self.temp_path, self.path)
             return self.path
+        if ok:
+            from .errors import SimulationError
+
+            raise SimulationError("io", f"cannot write {self.path}: the recording did not finish writing "
+                                        f"within {CLOSE_TIMEOUT:g} s (a full disk?); partial recording kept "
+                                        f"at {self.temp_path}")
         if self.temp_path.exists():
             _warn(f"flame: rerun: the run did not finish; partial recording kept at {self.temp_path}")
             return self.temp_path
         return None
+
+    def _finish_stream(self) -> bool:
+        """Flush and disconnect (which writes the file's footer) within :data:`CLOSE_TIMEOUT`
+        seconds: on a full disk rerun's disconnect can wait forever.  True when it finished."""
+        import threading
+
+        def finish() -> None:
+            try:
+                self.stream.flush(timeout_sec=min(5.0, CLOSE_TIMEOUT))
+            except Exception as exc:  # an unreachable viewer or a failed write; the footer still follows
+                _warn(f"flame: rerun: could not flush the recording ({self.url or self.temp_path}): {exc}")
+            try:
+                self.stream.disconnect()
+            except Exception as exc:
+                _warn(f"flame: rerun: could not close the recording: {exc}")
+
+        worker = threading.Thread(target=finish, name="rerun-close", daemon=True)
+        worker.start()
+        worker.join(CLOSE_TIMEOUT)
+        if worker.is_alive():
+            _warn(f"flame: rerun: closing the recording took more than {CLOSE_TIMEOUT:g} s; gave up")
+            try:  # rerun's own exit hook would wait on the same stuck sink
+                self._rr.unregister_shutdown()
+            except Exception:
+                pass
+            return False
+        return True
 
     def __enter__(self) -> "Recorder":
         return self
