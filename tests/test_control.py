@@ -46,11 +46,11 @@ def test_settles_on_reachable_target_without_oscillating():
 def test_saturates_cleanly_on_unreachable_target():
     sim, ctl = controlled(0.002, 40)  # shorter than one particle spacing: impossible
     loop = ctl.loops["ly"]
-    _, lo = BOUNDS["cooling_rate"]  # the fastest cooling allowed
-    assert loop.saturated and sim.params["cooling_rate"] == lo
+    _, fastest = BOUNDS["cooling_rate"]  # the upper bound: the fastest cooling allowed
+    assert loop.saturated and sim.params["cooling_rate"] == fastest
     assert ctl.report()["saturated"] == ["ly"]
     tail = [h[2] for h in loop.history[-10:]]
-    assert all(v == lo for v in tail)  # pinned at the bound: no oscillation, no divergence
+    assert all(v == fastest for v in tail)  # pinned at the bound: no oscillation, no divergence
     assert sim.report()["finite"]
 
 

@@ -25,14 +25,15 @@ def test_poly6_hand_values(h):
 
 
 @pytest.mark.parametrize("h", H)
-def test_spiky_gradient_antisymmetric_and_hand_values(h):
+def test_spiky_gradient_hand_values_and_support(h):
+    """The printed form of eq. 2.15 (a typo check).  That it is the gradient of the Spiky
+    kernel, and that gradients sum to zero over a symmetric neighbourhood, is tested in
+    tests/physics/test_equations.py."""
     rng = np.random.default_rng(1)
     for _ in range(50):
         d = rng.uniform(-h, h, 3)
         r = np.linalg.norm(d)
         g = spiky_grad_scale(r, h) * d
-        g_back = spiky_grad_scale(r, h) * (-d)
-        assert np.allclose(g, -g_back, rtol=0, atol=0)
         if r < h:
             # eq. 2.15: -45/(pi h^6) (h - r)^2 r_hat, pointing towards the other particle
             expect = -45 / (math.pi * h ** 6) * (h - r) ** 2 * d / r
@@ -55,6 +56,8 @@ def test_spiky_gradient_is_derivative_of_spiky_kernel(h):
 
 @pytest.mark.parametrize("h", H)
 def test_viscosity_laplacian_values(h):
+    # the printed form of eq. 2.16 (a typo check); that it is the Laplacian of the viscosity
+    # kernel: tests/physics/test_equations.py, against finite differences
     assert viscosity_laplacian(0.0, h) == pytest.approx(45 / (math.pi * h ** 5))
     assert viscosity_laplacian(0.25 * h, h) == pytest.approx(45 / (math.pi * h ** 6) * 0.75 * h)
     assert viscosity_laplacian(h, h) == 0.0

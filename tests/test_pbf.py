@@ -51,11 +51,8 @@ def test_mass_consistent_factor_holds_density_near_rest():
     assert errors.max() == errors[0]
 
 
-def test_thesis_literal_factor_is_mass_times_mass_consistent():
-    _, lit, _ = iterate(block(), M, 1)
-    _, mc, _ = iterate(block(), 1.0, 1)
-    assert np.abs(mc[0]).max() > 1e-3
-    np.testing.assert_allclose(lit[0], M * mc[0], rtol=1e-12, atol=1e-18)
+# The thesis-literal factor against eqs. 2.33-2.36 as printed, typed independently of the
+# code: tests/physics/test_equations.py::test_pbf_thesis_literal_equations_as_printed.
 
 
 def test_thesis_literal_factor_leaves_density_nearly_unchanged():

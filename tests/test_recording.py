@@ -146,19 +146,44 @@ def _free_port() -> int:
 
 
 @needs_rerun
-def test_streams_to_a_viewer(sim_factory):
-    import rerun as rr
+def test_streams_to_a_viewer(sim_factory, tmp_path):
+    """A listening rerun process (``rerun --port P --save FILE``, the viewer's receiving end
+    without its window) gets every step's particles."""
+    import shutil
 
-    server = rr.RecordingStream("flamecli-test-viewer")
-    url = server.serve_grpc(grpc_port=_free_port())
+    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    if not Path(exe).exists():
+        pytest.skip("the rerun executable is not installed")
+    port = _free_port()
+    received = tmp_path / "received.rrd"
+    viewer = subprocess.Popen([exe, "--port", str(port), "--save", str(received)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
     try:
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
         sim = sim_factory()
         rec = recorder_from_options({"rerun": None, "rerun_connect": url}, sim)
         assert rec.url == url and rec.path is None
         sim.run(2, callback=rec)
         assert rec.close() is None  # flushed to the server without error
+        time.sleep(1.0)
     finally:
-        server.disconnect()
+        viewer.send_signal(signal.SIGINT)
+        try:
+            viewer.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
+            viewer.wait(timeout=30)
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a streamed file has no footer: read it by a scan
+        counts: Counter = Counter()
+        for chunk in RrdReader(str(received)).stream().to_chunks():
+            if not chunk.is_static:
+                counts[chunk.entity_path] += chunk.num_rows
+    assert counts["/world/particles"] == 2
 
 
 def test_click_options():
@@ -213,6 +238,7 @@ def test_chain_and_colours():
     ["render", "--steps", "4", "--every", "2", "--preroll", "0.01", "--size", "32x32", "--renderer", "raymarch",
      "--quiet"],
 ])
+@needs_rerun
 def test_each_command_records_the_documented_entities(tmp_path, command):
     from click.testing import CliRunner
 

@@ -1,6 +1,7 @@
 """The flame solver as a whole: determinism, stages that are switched off, the particle
 store, deletion at the walls, reported instability, stability at the extremes."""
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -44,16 +45,26 @@ def test_serial_and_parallel_kernels_agree(monkeypatch):
         assert np.array_equal(par[key], ser[key]), key
 
 
-def test_thesis_flame_size_within_15_percent_of_table_3_3():
-    sim = sim_of()
-    sizes = []
-    for step in range(1, 101):
-        sim.step()
-        if step >= 71:  # thesis 2.5.1: median over steps 71-100
-            sizes.append(sim.size())
+def test_thesis_flame_size_reproduces_table_3_3():
+    """A reproduction of table 3.3, not a guard of any one stage: the flame's size is nearly
+    insensitive to PBF (thesis-literal), XSPH, vorticity or the floor, so those are guarded
+    one equation at a time in tests/physics.  Three seeds (one seed scatters by about 2-3%,
+    METHOD.md 9.14), the thesis's measurement (median of steps 71-100).  Measured: l_x -3.6%,
+    l_y +9.6%, l_z -1.3% from the table's values (seeds 0-2)."""
+    medians = {axis: [] for axis in THESIS_SIZE}
+    for seed in range(3):
+        sim = sim_of(seed=seed)
+        sizes = []
+        for step in range(1, 101):
+            sim.step()
+            if step >= 71:  # thesis 2.5.1: median over steps 71-100
+                sizes.append(sim.size())
+        for axis in THESIS_SIZE:
+            medians[axis].append(float(np.median([s[axis] for s in sizes])))
+    tolerance = {"lx": 0.07, "ly": 0.13, "lz": 0.07}
     for axis, ref in THESIS_SIZE.items():
-        med = float(np.median([s[axis] for s in sizes]))
-        assert abs(med - ref) / ref < 0.15, (axis, med, ref)
+        mean = float(np.mean(medians[axis]))
+        assert abs(mean - ref) / ref < tolerance[axis], (axis, mean, ref)
 
 
 def test_mass_consistent_factor_makes_a_wider_blob():
@@ -97,9 +108,24 @@ def test_wall_deletions_are_counted():
 
 
 def test_cooled_particles_are_deleted_and_lifetime_follows_cooling_rate():
-    sim = sim_of().run(200)
-    assert (sim.state.T >= sim.params["burnout_temperature"]).all()
-    assert sim.stats.deleted_cooled > 0
+    """In the running flame a particle lives ceil((T0 - T_min) / (cooling_rate dt)) steps (42
+    at the thesis's settings; heat diffusion moves heat between particles but conserves it),
+    so at steady state about emission_rate dt (42 - 1) particles are alive at the end of a
+    step (METHOD.md 9.1: about 1,250).  The single-particle lifetime, exactly:
+    tests/physics/test_equations.py::test_cooling_is_a_rate_and_sets_the_lifetime."""
+    sim = sim_of()
+    p = sim.params
+    lifetime = math.ceil((p["emit_temperature"] - p["burnout_temperature"]) / (p["cooling_rate"] * p["dt"]))
+    assert lifetime == 42
+    live = []
+    for step in range(200):
+        sim.step()
+        if step >= 100:
+            live.append(sim.state.n)
+    assert np.mean(live) == pytest.approx(p["emission_rate"] * p["dt"] * (lifetime - 1), rel=0.02)
+    assert (sim.state.T >= p["burnout_temperature"]).all()
+    assert sim.stats.deleted_walls == 0
+    assert sim.stats.deleted_cooled == sim.stats.emitted - sim.state.n
 
 
 def test_dt_change_keeps_emission_and_cooling_rates():

@@ -3,6 +3,7 @@ solvers pass every case; explicit's failures are reported as failures where
 dt*lambda_max > 3)."""
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
@@ -23,15 +24,23 @@ def flame_cli() -> click.Group:
 
 
 def test_full_grid_covers_every_corner():
+    """The grid is the full product of its axes, each case once, and its knob sets are all 16
+    corners of the unit hypercube (the claim of ``flame stress``); the quick grid is a subset
+    of the full one's axes with both ends of k and dt."""
     cases = stress.grid()
-    assert len(cases) == 3 * 16 * 4 * 4 * 2
-    corners = {tuple(c["knobs"][k] for k in stress.KNOB_NAMES) for c in cases}
-    assert len(corners) == 16
-    assert {c["k"] for c in cases} == {0.01, 0.5, 3.0, 30.0}
-    assert {c["dt"] for c in cases} == {0.0005, 0.001, 0.004, 0.01}
-    assert {c["emission_factor"] for c in cases} == {1, 10}
-    assert {c["sim_time"] for c in cases} == {stress.SIM_TIME}
-    assert len(stress.grid(quick=True)) == 3 * 2 * 2 * 2
+    keys = [(c["thermal"], tuple(c["knobs"][k] for k in stress.KNOB_NAMES), c["k"], c["dt"],
+             c["emission_factor"]) for c in cases]
+    assert len(set(keys)) == len(keys)  # no case twice
+    axes = [sorted({key[a] for key in keys}) for a in range(5)]
+    assert set(keys) == set(itertools.product(*axes))  # every combination present
+    assert set(axes[1]) == set(itertools.product((0.0, 1.0), repeat=4))  # every corner
+    assert set(axes[0]) == {"explicit", "cg", "amg"}
+    quick = stress.grid(quick=True)
+    q_axes = [{(c["thermal"], tuple(c["knobs"][k] for k in stress.KNOB_NAMES), c["k"], c["dt"],
+                c["emission_factor"])[a] for c in quick} for a in range(5)]
+    assert all(q <= set(full) for q, full in zip(q_axes, axes))
+    assert {min(axes[2]), max(axes[2])} <= q_axes[2] and {min(axes[3]), max(axes[3])} <= q_axes[3]
+    assert len({c["sim_time"] for c in cases}) == 1
 
 
 def test_ten_times_emission_scales_the_emitter():

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import sys
 
 import click
 import numpy as np
@@ -83,9 +82,18 @@ def test_pbf_and_neighbours(tiny_result):
     assert all(r["stable"] and r["error"] == 0.0 for r in nbr)
 
 
-def test_render_rows_without_the_renderer(monkeypatch):
-    monkeypatch.setitem(sys.modules, "flamecli.render.bench", None)  # import fails
-    assert trade.render_rows(TINY) == []
+def test_render_rows_when_the_render_bench_fails(monkeypatch):
+    """A failing render bench gives one row saying why; the other sections are kept."""
+    from flamecli.render import bench
+
+    def broken(**kwargs):
+        raise RuntimeError("no context")
+
+    monkeypatch.setattr(bench, "bench_render", broken)
+    rows = trade.render_rows(TINY)
+    assert len(rows) == 1
+    assert rows[0]["section"] == "render" and rows[0]["stable"] is False
+    assert rows[0]["note"] == "render bench failed: RuntimeError: no context"
 
 
 def test_cli_writes_the_files(tmp_path, monkeypatch):
