@@ -2,14 +2,32 @@
 
 stdout carries results (a table, or exactly one JSON object with ``--json``); progress,
 compile notices and warnings go to stderr.  Exit codes: 0 success, 1 the run failed,
-2 bad input.
+2 bad input, 130 interrupted (Ctrl-C or SIGTERM).
 """
 from __future__ import annotations
 
 import json
 import sys
 
-import click
+
+def _interrupted_while_starting(signum, frame):
+    """Ctrl-C or SIGTERM while the command's modules load (a second or more on a busy
+    machine): exit 130 with the project's answer, not a traceback from inside an import."""
+    if "--json" in sys.argv[1:]:
+        print('{"error": {"kind": "interrupted", "message": "interrupted", "stage": null, "step": null}}',
+              flush=True)
+    sys.stderr.write("flame: interrupted\n")
+    raise SystemExit(130)
+
+
+_interrupted_while_starting.flame_startup = True
+if sys.argv and sys.argv[0].endswith(("/flame", "flamecli/__main__.py")):  # the command, not an import
+    import signal as _signal
+
+    _signal.signal(_signal.SIGINT, _interrupted_while_starting)
+    _signal.signal(_signal.SIGTERM, _interrupted_while_starting)
+
+import click  # noqa: E402
 
 from . import __version__
 from .cli_common import (
@@ -695,8 +713,8 @@ def params(as_json: bool) -> None:
     group = None
     for e in entries:
         if e["group"] != group:
+            click.echo(f"{'' if group is None else chr(10)}[{e['group']}]")  # no blank first line
             group = e["group"]
-            click.echo(f"\n[{group}]")
         unit = f" {e['unit']}" if e["unit"] else ""
         click.echo(f"  {e['name']:<24} {e['default']!s:<10}{unit:<10} {e['range']}")
         click.echo(f"      {e['description']}")

@@ -118,7 +118,9 @@ def _terminate_as_interrupt() -> dict:
     if threading.current_thread() is not threading.main_thread():
         return {}
     saved = {signal.SIGINT: signal.getsignal(signal.SIGINT), signal.SIGTERM: signal.getsignal(signal.SIGTERM)}
-    if saved[signal.SIGTERM] in (signal.SIG_DFL, None):
+    if getattr(saved[signal.SIGINT], "flame_startup", False):  # flamecli.cli's, while modules loaded
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if saved[signal.SIGTERM] in (signal.SIG_DFL, None) or getattr(saved[signal.SIGTERM], "flame_startup", False):
         def on_term(signum, frame):
             raise Terminated()
 
