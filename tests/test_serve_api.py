@@ -309,3 +309,17 @@ def test_missing_fastapi_or_uvicorn_names_the_extra(monkeypatch, tmp_path):
     r = CliRunner().invoke(main, ["serve", "--data", str(tmp_path / "d")])
     assert r.exit_code == 2
     assert "pip install 'flamecli[serve]'" in r.output and "uvicorn" in r.output
+
+
+def test_a_port_in_use_is_exit_1(tmp_path):
+    import socket
+
+    from flamecli.cli import main
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        r = CliRunner().invoke(main, ["serve", "--port", str(port), "--workers", "0", "--data", str(tmp_path / "d")])
+    assert r.exit_code == 1, r.output
+    assert "could not start" in r.output

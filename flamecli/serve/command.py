@@ -111,9 +111,17 @@ def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, 
                f"{', token required' if token else ''})", err=True)
     server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False,
                                            lifespan="on", timeout_graceful_shutdown=5))
-    server.run()
+    try:
+        server.run()
+    except KeyboardInterrupt:  # uvicorn re-raises the SIGTERM/Ctrl-C it shut down on
+        pass
+    except SystemExit:  # uvicorn's own exit when it cannot start (it said why on stderr)
+        if server.started:
+            raise
     if not server.started:
-        sys.exit(1)  # could not bind (uvicorn said why on stderr)
+        click.echo(f"flame serve: failed: could not start on {shown}:{port}", err=True)
+        sys.exit(1)
+    click.echo("flame serve: stopped (running jobs go back to the queue)", err=True)
 
 
 def register(main: click.Group) -> None:
