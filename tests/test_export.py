@@ -127,6 +127,30 @@ def test_vdb_flame_volume_every_leaf_and_value(tmp_path):
     np.testing.assert_array_equal(density[density > 0], np.sort(rho[rho > 0]))
 
 
+def test_vdb_velocity_grid_is_a_vector_grid_of_the_splatted_velocities(tmp_path):
+    from flamecli.export.motion import voxel_velocity
+
+    x, T = flame_cloud(500, seed=3)
+    vol = _flame_volume(x, T)
+    v = np.random.default_rng(1).normal(size=x.shape)
+    grids = volume_grids(vol, 650.0, 1000.0)
+    velocity = voxel_velocity(vol.grid, x, v, SPLAT).transpose(2, 1, 0, 3)  # [x, y, z, 3]
+    grids.append(FloatGrid("velocity", velocity, grids[0].active))
+    path = write_vdb(tmp_path / "v.vdb", grids, vol.grid.voxel, (0, 0, 0))
+    read = _tinyvdb_grids(path)["velocity"]
+    assert read.type_name == "Tree_vec3s_5_4_3"
+    leaves = _leaf_nodes(read)
+    assert sum(leaf.active_voxel_count for leaf in leaves) == int(grids[0].active.sum())
+    stored = np.concatenate([np.frombuffer(leaf.data, dtype=np.float32) for leaf in leaves]).reshape(-1, 3)
+    stored = stored[np.any(stored != 0, axis=1)]
+    expected = velocity[grids[0].active].astype(np.float32)
+    np.testing.assert_array_equal(np.sort(stored, axis=0), np.sort(expected, axis=0))
+    # a uniform particle velocity is every voxel's velocity
+    uniform = voxel_velocity(vol.grid, x, np.tile([0.5, -2.0, 1.25], (len(x), 1)), SPLAT)
+    inside = uniform[vol.data[..., 0] > 0]
+    np.testing.assert_allclose(inside, np.broadcast_to([0.5, -2.0, 1.25], inside.shape), rtol=1e-5)
+
+
 def test_vdb_file_is_deterministic_and_zip_is_smaller(tmp_path):
     vol = _flame_volume()
     grids = volume_grids(vol, 650.0, 1000.0)
@@ -140,6 +164,8 @@ def test_vdb_file_is_deterministic_and_zip_is_smaller(tmp_path):
 def test_vdb_grid_shape_checks():
     with pytest.raises(ValueError, match="same 3-D shape"):
         FloatGrid("density", np.zeros((2, 2, 2)), np.zeros((2, 2, 3), bool))
+    with pytest.raises(ValueError, match="an axis of 3"):
+        FloatGrid("velocity", np.zeros((2, 2, 2, 2)), np.zeros((2, 2, 2), bool))
 
 
 # --------------------------------------------------------------------------- EXR

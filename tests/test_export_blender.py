@@ -1,7 +1,7 @@
 """A real client: Blender (Debian's 3.4.1, headless) opens what ``flame render`` exports.
 
-It imports each VDB with ``bpy.ops.object.volume_import`` (the grids density, temperature and
-flame load without error, on our transform), loads the EXR with ``bpy.data.images.load``
+It imports each VDB with ``bpy.ops.object.volume_import`` (the grids density, temperature,
+flame and the vector grid velocity load without error, on our transform), loads the EXR with ``bpy.data.images.load``
 (same size, same pixels) and imports the PLY (every particle where we put it).  Skipped with
 a reason where ``blender`` is not installed, unless FLAMECLI_REQUIRE_BLENDER=1 (CI), where
 it fails instead.
@@ -44,17 +44,20 @@ def test_blender_opens_vdb_exr_and_ply(blender, tmp_path):
     pytest.importorskip("plyfile")
     from flamecli.export.exr import write_exr
     from flamecli.export.ply import particle_array, write_ply
-    from flamecli.export.vdb import volume_grids, write_vdb
+    from flamecli.export.motion import voxel_velocity
+    from flamecli.export.vdb import FloatGrid, volume_grids, write_vdb
     from flamecli.render.synthetic import FLAME_SUPPORT_RADIUS, flame_cloud
     from flamecli.render.volume import VolumeGrid, splat_particles
 
     x, T = flame_cloud(800, seed=4)
     grid = VolumeGrid.fit(x, FLAME_SUPPORT_RADIUS, FLAME_SUPPORT_RADIUS / 4)
-    volume = splat_particles(grid, x, T, support_radius=FLAME_SUPPORT_RADIUS, particle_mass=0.001,
-                             rest_density=1.0, t_cool=650.0, t_hot=1000.0)
+    splat = dict(support_radius=FLAME_SUPPORT_RADIUS, particle_mass=0.001, rest_density=1.0)
+    volume = splat_particles(grid, x, T, t_cool=650.0, t_hot=1000.0, **splat)
     translation = grid.lo + 0.5 * grid.voxel
-    vdbs = [write_vdb(tmp_path / f"volume_{c}.vdb", volume_grids(volume, 650.0, 1000.0), grid.voxel,
-                      translation, c) for c in ("zip", "none")]
+    grids = volume_grids(volume, 650.0, 1000.0)
+    velocity = voxel_velocity(grid, x, np.tile([0.0, 1.5, 0.2], (len(x), 1)), splat)
+    grids.append(FloatGrid("velocity", velocity.transpose(2, 1, 0, 3), grids[0].active))
+    vdbs = [write_vdb(tmp_path / f"volume_{c}.vdb", grids, grid.voxel, translation, c) for c in ("zip", "none")]
 
     rng = np.random.default_rng(5)
     image = rng.random((12, 20, 4)).astype(np.float32)
@@ -85,9 +88,10 @@ def test_blender_opens_vdb_exr_and_ply(blender, tmp_path):
     for info in report["vdb"]:
         assert info["loaded"] and info["error"] == ""
         grids = {g["name"]: g for g in info["grids"]}
-        assert {"density", "temperature", "flame"} <= set(grids)
-        for g in grids.values():
-            assert g["loaded"] and g["data_type"] == "FLOAT" and g["channels"] == 1
+        assert sorted(grids) == ["density", "flame", "temperature", "velocity"]
+        for name, g in grids.items():
+            assert g["loaded"]
+            assert (g["data_type"], g["channels"]) == (("VECTOR_FLOAT", 3) if name == "velocity" else ("FLOAT", 1))
             m = np.array(g["matrix"])
             np.testing.assert_allclose(np.diag(m)[:3], grid.voxel, rtol=1e-6)
             np.testing.assert_allclose(m[:3, 3], translation, rtol=1e-6, atol=1e-6)

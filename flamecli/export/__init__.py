@@ -47,7 +47,7 @@ EXPORTERS: dict[str, ExporterInfo] = {
     "exr": ExporterInfo("exr", "--format", "flamecli.export.exr", "ExrExporter", ("OpenEXR",), "exr",
                         "frame_NNNNN.exr: linear light, premultiplied RGBA, half float (the PNG's picture)"),
     "vdb": ExporterInfo("vdb", "--export", "flamecli.export.vdb", "VdbExporter", (), "vdb",
-                        "volume_NNNNN.vdb: OpenVDB fog volume, grids density, temperature, flame"),
+                        "volume_NNNNN.vdb: OpenVDB fog volume, grids density, temperature, flame (+ velocity)"),
     "ply": ExporterInfo("ply", "--export", "flamecli.export.ply", "PlyExporter", ("plyfile",), "ply",
                         "particles_NNNNN.ply: x y z vx vy vz temperature density per particle"),
     "motion": ExporterInfo("motion", "--motion-vectors", "flamecli.export.motion", "MotionVectorExporter",

@@ -23,7 +23,8 @@ class ExportSession:
 
     @classmethod
     def from_options(cls, formats: Any = None, exports: Any = None, motion_vectors: bool = False, *,
-                     flipbook: Any = None, preview: Any = None, vdb_compression: str = "zip") -> "ExportSession":
+                     flipbook: Any = None, preview: Any = None, vdb_compression: str = "zip",
+                     vdb_velocity: bool = True) -> "ExportSession":
         fmts = parse_formats(formats)
         exps = parse_exports(exports)
         if motion_vectors and not flipbook:
@@ -34,7 +35,8 @@ class ExportSession:
             raise BadInput(f"{what} are made from the PNG frames: add png to --format "
                            f"(e.g. --format png,exr)")
         names = [n for n in fmts if n != "png"] + exps + (["motion"] if motion_vectors else [])
-        return cls(fmts, exps, bool(motion_vectors), make_exporters(names, vdb_compression=vdb_compression))
+        return cls(fmts, exps, bool(motion_vectors),
+                   make_exporters(names, vdb_compression=vdb_compression, vdb_velocity=vdb_velocity))
 
     @property
     def png(self) -> bool:

@@ -68,8 +68,8 @@ UNKNOWN_CLASS = "unknown"
 @dataclass
 class FloatGrid:
     """One float grid: dense ``values`` over an index box starting at index ``(0, 0, 0)``,
-    indexed ``[x, y, z]``; only voxels where ``active`` is true are stored (the rest are the
-    background, 0)."""
+    indexed ``[x, y, z]`` (``[x, y, z, 3]`` for a vector grid, e.g. ``velocity``); only
+    voxels where ``active`` is true are stored (the rest are the background, 0)."""
 
     name: str
     values: np.ndarray
@@ -80,9 +80,19 @@ class FloatGrid:
     def __post_init__(self) -> None:
         self.values = np.asarray(self.values, dtype=np.float32)
         self.active = np.asarray(self.active, dtype=bool)
-        if self.values.ndim != 3 or self.values.shape != self.active.shape:
+        vector = self.values.ndim == 4 and self.values.shape[3] == 3
+        if self.active.ndim != 3 or self.values.shape[:3] != self.active.shape or \
+                not (self.values.ndim == 3 or vector):
             raise ValueError(f"grid {self.name!r}: values {self.values.shape} and active "
-                             f"{self.active.shape} must be the same 3-D shape")
+                             f"{self.active.shape} must be the same 3-D shape (values may add an axis of 3)")
+
+    @property
+    def components(self) -> int:
+        return 3 if self.values.ndim == 4 else 1
+
+    @property
+    def tree_type(self) -> str:
+        return "Tree_vec3s_5_4_3" if self.components == 3 else "Tree_float_5_4_3"
 
     @property
     def active_voxel_count(self) -> int:
@@ -142,15 +152,19 @@ def _values_block(values: np.ndarray, compression: int) -> bytes:
 
 def _leaves(grid: FloatGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The 8^3 leaves holding an active voxel: ``origins`` (n, 3) in index space, sorted as
-    the tree visits them, their ``active`` masks and ``values`` (n, 512), z fastest."""
+    the tree visits them, their ``active`` masks and ``values`` (n, 512[, 3]), z fastest."""
     nx, ny, nz = grid.active.shape
+    c = grid.components
     pad = [(0, (-s) % LEAF_DIM) for s in (nx, ny, nz)]
     act = np.pad(grid.active, pad)
-    val = np.pad(np.where(grid.active, grid.values, np.float32(0)), pad)
+    mask = grid.active if c == 1 else grid.active[..., None]
+    val = np.pad(np.where(mask, grid.values, np.float32(0)), pad + [(0, 0)] * (c == 3))
     bx, by, bz = (s // LEAF_DIM for s in act.shape)
     shape6 = (bx, LEAF_DIM, by, LEAF_DIM, bz, LEAF_DIM)
     act = act.reshape(shape6).transpose(0, 2, 4, 1, 3, 5).reshape(bx * by * bz, LEAF_DIM ** 3)
-    val = val.reshape(shape6).transpose(0, 2, 4, 1, 3, 5).reshape(bx * by * bz, LEAF_DIM ** 3)
+    val = val.reshape(shape6 + (c,)).transpose(0, 2, 4, 1, 3, 5, 6).reshape(bx * by * bz, LEAF_DIM ** 3, c)
+    if c == 1:
+        val = val[..., 0]
     keep = act.any(axis=1)
     idx = np.argwhere(keep.reshape(bx, by, bz)) * LEAF_DIM  # C order: x, then y, then z
     # the tree's order: by top node, then by internal node, then by leaf, each (x, y, z)
@@ -197,7 +211,8 @@ def _grid_stream(grid: FloatGrid, voxel: float, translation: Sequence[float], co
     top = origins // INT2_DIM * INT2_DIM
     mid = origins // INT1_DIM * INT1_DIM
     tops = np.unique(top, axis=0)  # sorted rows: x, then y, then z, the root's order
-    parts.append(struct.pack("<ifII", 1, 0.0, 0, len(tops)))
+    background = struct.pack("<" + "f" * grid.components, *([0.0] * grid.components))
+    parts.append(struct.pack("<i", 1) + background + struct.pack("<II", 0, len(tops)))
     n_top_table, n_mid_table = 1 << (3 * INT2_LOG2), 1 << (3 * INT1_LOG2)
     for t_origin in tops:
         in_top = np.flatnonzero((top == t_origin).all(axis=1))
@@ -233,7 +248,7 @@ def vdb_bytes(grids: Sequence[FloatGrid], voxel: float, translation: Sequence[fl
     body.write(struct.pack("<i", len(grids)))
     header_len = 8 + 4 + 8 + 1 + 36
     for grid in grids:
-        desc = _string(grid.name) + _string("Tree_float_5_4_3") + _string("")
+        desc = _string(grid.name) + _string(grid.tree_type) + _string("")
         grid_pos = header_len + body.tell() + len(desc) + 24
         stream, block_pos = _grid_stream(grid, voxel, translation, flags, grid_pos)
         end_pos = grid_pos + len(stream)
@@ -284,18 +299,30 @@ class VdbExporter:
 
     name = "vdb"
 
-    def __init__(self, compression: str = "zip") -> None:
+    def __init__(self, compression: str = "zip", velocity: bool = True) -> None:
         if compression not in COMPRESSIONS:
             from ..params import BadInput
 
             raise BadInput(f"VDB compression {compression!r}: expected one of {', '.join(COMPRESSIONS)}")
         self.compression = compression
+        self.velocity = bool(velocity)
+        self.kept: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @classmethod
     def from_settings(cls, settings: dict) -> "VdbExporter":
-        return cls(settings.get("vdb_compression") or "zip")
+        velocity = settings.get("vdb_velocity")
+        return cls(settings.get("vdb_compression") or "zip", True if velocity is None else velocity)
 
     def particles(self, index: int, frame_meta: dict, sim, context) -> list[dict]:
+        """Keep the frame's positions and velocities (the render pass has neither) for the
+        ``velocity`` grid; a state without velocities gets none."""
+        v = getattr(sim.state, "v", None)
+        if self.velocity and v is not None:
+            self.kept[index] = (np.asarray(sim.state.x, np.float32).copy(), np.asarray(v, np.float32).copy())
+            if not hasattr(self, "splat_args"):
+                self.splat_args = dict(support_radius=float(sim.h),
+                                       particle_mass=float(sim.params["particle_mass"]),
+                                       rest_density=float(sim.params["rest_density"]))
         return []
 
     def begin(self, context) -> None:
@@ -307,6 +334,13 @@ class VdbExporter:
 
         name = frame_name("volume", index, "vdb")
         grids = volume_grids(volume, context.settings.t_cool, context.settings.t_hot)
+        if index in self.kept:
+            from .motion import voxel_velocity
+
+            x, v = self.kept.pop(index)
+            vel = voxel_velocity(context.grid, x, v, self.splat_args).transpose(2, 1, 0, 3)  # -> [x, y, z, 3]
+            grids.append(FloatGrid("velocity", vel.astype(np.float32), grids[0].active, UNKNOWN_CLASS,
+                                   {"flamecli_units": "m/s, density-weighted mean of the particles'"}))
         write_vdb(context.out / name, grids, context.grid.voxel, self.translation, self.compression)
         return [{"file": name, "format": "vdb", "channels": [g.name for g in grids],
                  "active_voxels": grids[0].active_voxel_count, "compression": self.compression}]
@@ -320,4 +354,6 @@ class VdbExporter:
                                      "render.opacity * density per metre)",
                           "temperature": "density-weighted mean temperature, K",
                           "flame": "the same normalised to [0, 1] over render.t_cool..t_hot: the "
-                                   "colour ramp's coordinate"}}
+                                   "colour ramp's coordinate",
+                          "velocity": "density-weighted mean particle velocity, m/s (vec3s; where the "
+                                      "simulation has velocities)"}}
