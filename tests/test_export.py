@@ -14,7 +14,7 @@ from flamecli.export import ExportContext, check_available, make_exporters, pars
 from flamecli.export.vdb import FloatGrid, volume_grids, write_vdb
 from flamecli.params import BadInput
 from flamecli.render import Camera, Transfer, fit_camera
-from flamecli.render.colour import blackbody_ramp
+from flamecli.render.colour import ramp_from_stops
 from flamecli.render.synthetic import FLAME_SUPPORT_RADIUS, flame_cloud, hot_sphere
 from flamecli.render.volume import Volume, VolumeGrid, splat_particles
 from flamecli_plugins.render_raymarch import RaymarchRenderer
@@ -227,15 +227,22 @@ def _best_shift(a, b, reach=8):
     return arg
 
 
+#: ramps of our own (the built-ins' look may change): opaque throughout, and one whose opacity
+#: multiplier rises with temperature (the motion vectors must weigh the gas the same way)
+OPAQUE_RAMP = ramp_from_stops([[0.0, 0.8, 0.1, 0.0], [1.0, 1.0, 0.9, 0.6]], name="opaque")
+FADING_RAMP = ramp_from_stops([[0.0, 0.8, 0.1, 0.0, 0.3], [1.0, 1.0, 0.9, 0.6, 1.0]], name="fading")
+
+
+@pytest.mark.parametrize("ramp", [OPAQUE_RAMP, FADING_RAMP], ids=["opaque", "fading"])
 @pytest.mark.parametrize("delta", [(0.12, 0.0, 0.0), (0.0, -0.09, 0.0), (0.07, 0.05, 0.3)])
-def test_motion_vectors_of_a_translated_volume(delta):
+def test_motion_vectors_of_a_translated_volume(delta, ramp):
     from flamecli.export.motion import decode, encode, render_motion, voxel_motion, voxel_velocity
 
     x, T = flame_cloud(600, seed=2)
     grid = VolumeGrid.fit(np.vstack([x, x + delta]), FLAME_SUPPORT_RADIUS, FLAME_SUPPORT_RADIUS / 3)
     size = (64, 96)
     cam = fit_camera(Camera(), grid.lo, grid.hi, size)
-    transfer = Transfer(blackbody_ramp(), 3.0)
+    transfer = Transfer(ramp, 3.0)
     engine = RaymarchRenderer()
     vol0 = _flame_volume(x, T, grid)
     vol1 = _flame_volume(x + delta, T, grid)
