@@ -122,7 +122,11 @@ def recorder_from_options(opts: Mapping[str, Any], sim=None) -> "Recorder | None
     every = opts.get("rerun_size_every")
     rec = Recorder(path or None, connect=url or False, size_every=1 if every is None else every)
     if sim is not None:
-        rec.begin(sim)
+        try:
+            rec.begin(sim)
+        except BaseException:  # Ctrl-C while the static entities are logged: still closed, and said
+            rec.close(ok=False)
+            raise
     return rec
 
 
