@@ -270,3 +270,36 @@ def test_motion_vectors_of_a_translated_volume(delta, ramp):
     scale = max(1.0, float(np.abs(motion).max()))
     back = decode(encode(motion, scale), scale)
     assert np.abs(back - motion).max() <= 0.5 * scale / 127 + 1e-9
+
+
+def test_motion_vectors_agree_between_the_renderers():
+    """The gl renderer's vectors equal the ray marcher's (both weigh the gas as their picture)."""
+    import os
+
+    from flamecli.export.motion import render_motion, voxel_motion, voxel_velocity
+    from flamecli.render import select
+
+    probe = select.probe_gl()
+    if not probe.ok:
+        if os.environ.get("FLAMECLI_REQUIRE_GL") == "1":
+            pytest.fail(f"no OpenGL context (FLAMECLI_REQUIRE_GL=1): {probe.reason}")
+        pytest.skip("no OpenGL context")
+    from flamecli_plugins.render_gl import GLRenderer
+
+    x, T = flame_cloud(600, seed=2)
+    delta = np.array([0.1, 0.06, 0.0])
+    grid = VolumeGrid.fit(np.vstack([x, x + delta]), FLAME_SUPPORT_RADIUS, FLAME_SUPPORT_RADIUS / 3)
+    size = (64, 96)
+    cam = fit_camera(Camera(), grid.lo, grid.hi, size)
+    transfer = Transfer(FADING_RAMP, 3.0)
+    vol = _flame_volume(x, T, grid)
+    motion = voxel_motion(grid, cam.view(size), voxel_velocity(grid, x, np.tile(delta / 0.04, (len(x), 1)), SPLAT), 0.04)
+    gl = GLRenderer(platform=probe.platform)
+    try:
+        mv_gl, a_gl = render_motion(gl, vol, cam, transfer, size, motion)
+    finally:
+        gl.close()
+    mv_rm, a_rm = render_motion(RaymarchRenderer(), vol, cam, transfer, size, motion)
+    covered = (a_gl > 0.5) & (a_rm > 0.5)
+    assert covered.sum() > 200
+    assert np.abs(mv_gl[covered] - mv_rm[covered]).max() < 0.5
