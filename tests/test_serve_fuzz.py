@@ -4,14 +4,21 @@ matching its documented status, content type and schema, no file created outside
 CI runs a bounded number of examples per operation (FLAMECLI_FUZZ_EXAMPLES, default 10);
 docs/serve.md gives the longer run (e.g. FLAMECLI_FUZZ_EXAMPLES=1000).
 """
+import atexit
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
 import pytest
 
 pytest.importorskip("fastapi")
+from hypothesis.configuration import set_hypothesis_home_dir  # noqa: E402
+
+HYPOTHESIS_HOME = tempfile.mkdtemp(prefix="flame-serve-hypothesis-")
+set_hypothesis_home_dir(HYPOTHESIS_HOME)  # not .hypothesis/ in the checkout
+atexit.register(shutil.rmtree, HYPOTHESIS_HOME, True)
 schemathesis = pytest.importorskip("schemathesis")
 from hypothesis import HealthCheck, settings  # noqa: E402
 from schemathesis.checks import (  # noqa: E402
@@ -26,6 +33,7 @@ from flamecli.serve.app import create_app  # noqa: E402
 
 EXAMPLES = int(os.environ.get("FLAMECLI_FUZZ_EXAMPLES", "10"))
 ROOT = Path(tempfile.mkdtemp(prefix="flame-serve-fuzz-"))
+atexit.register(shutil.rmtree, ROOT, True)
 DATA = ROOT / "data"
 APP = create_app(DATA, workers=0, max_queued=200)  # jobs only queue: nothing runs while fuzzing
 
