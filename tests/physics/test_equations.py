@@ -269,8 +269,11 @@ def test_isolated_particle_step_is_symplectic_euler():
     np.testing.assert_allclose(sim.state.x[0], x0 + sim.dt * v1, rtol=1e-14)
 
 
-def test_floor_clamp_stops_a_falling_particle_at_the_floor():
-    sim = tiny_sim(buoyancy=0.0, conductivity=0.0, cooling_rate=0.0)
+@pytest.mark.parametrize("iterations", [0, 3])
+def test_floor_clamp_stops_a_falling_particle_at_the_floor(iterations):
+    """The floor y = 0 clamps the prediction (PBF step 1) and, when PBF runs, every Jacobi
+    update too: either alone stops the particle at the floor."""
+    sim = tiny_sim(buoyancy=0.0, conductivity=0.0, cooling_rate=0.0, pbf_iterations=iterations)
     place(sim, [0.0, 0.002, 0.0], [0.0, -5.0, 0.0])
     sim.step()
     assert sim.state.x[0, 1] == 0.0
