@@ -865,5 +865,15 @@ def _register_serve() -> None:
 _register_serve()
 
 
+def _register_batch() -> None:
+    # `flame batch FILE` (flamecli/cli_batch.py): jobs of flamecli.jobs, locally or on Dask
+    from .cli_batch import register
+
+    register(main)
+
+
+_register_batch()
+
+
 if __name__ == "__main__":  # python -m flamecli.cli
     sys.exit(main())

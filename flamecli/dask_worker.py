@@ -19,14 +19,15 @@ one included).  It
 """
 from __future__ import annotations
 
+import logging
 import os
-import sys
 import tempfile
 import time
 from typing import Any, Iterable, Mapping
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
+logger = logging.getLogger("distributed.worker")
 PLUGIN_NAME = "flamecli-worker-setup"
 #: (neighbours, thermal) plugin pairs warmed when the caller names none: every thermal
 #: solver with the default neighbour search.
@@ -103,10 +104,17 @@ class WorkerSetup(WorkerPlugin):
             cache = node_cache_dir()
             os.makedirs(cache, exist_ok=True)
             os.environ["NUMBA_CACHE_DIR"] = cache
-        if "numba" in sys.modules:  # already imported in this process: re-read the variables
-            import numba
+        import numba  # reads the variables now (or re-reads them: reload_config)
 
-            numba.config.reload_config()  # raises if its threads already run with another count
-        seconds = warm(self.warm_pairs)
-        self.report = {"host": host, "numba_threads": int(threads), "warm_seconds": seconds,
-                       "cache": os.environ.get("NUMBA_CACHE_DIR"), "pid": os.getpid()}
+        try:
+            numba.config.reload_config()
+        except RuntimeError as exc:  # its threads already run with another count: keep them
+            logger.warning("flamecli: NUMBA_NUM_THREADS=%s not applied: %s", threads, exc)
+        self.report = {"host": host, "numba_threads": int(numba.config.NUMBA_NUM_THREADS),
+                       "cache": os.environ.get("NUMBA_CACHE_DIR"), "pid": os.getpid(),
+                       "warm_seconds": None, "warm_error": None}
+        try:
+            self.report["warm_seconds"] = warm(self.warm_pairs)
+        except Exception as exc:  # the jobs will meet (and report) the same problem themselves
+            self.report["warm_error"] = f"{type(exc).__name__}: {exc}"
+            logger.warning("flamecli: warm-up failed: %s", self.report["warm_error"])
