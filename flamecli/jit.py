@@ -52,3 +52,39 @@ def kernel(fn=None, *, size_arg: int = 0):
     if fn is None:
         return lambda f: Kernel(f, size_arg)
     return Kernel(fn, size_arg)
+
+
+# --------------------------------------------------------------------------- the compile notice
+def _warm_marker(key) -> "Path":
+    """A marker in numba's cache folder for one combination of plugins and stages, keyed also
+    by the sources' modification times (numba recompiles when a source changes, so the marker
+    must change with it)."""
+    import hashlib
+    from pathlib import Path
+
+    import numba
+
+    here = Path(__file__).resolve().parent
+    sources = sorted(here.glob("*.py")) + sorted((here.parent / "plugins").glob("*.py"))
+    stamp = repr((key, [(p.name, p.stat().st_mtime_ns) for p in sources]))
+    folder = Path(numba.config.CACHE_DIR) if numba.config.CACHE_DIR else here / "__pycache__"
+    name = f".flamecli-warm-{hashlib.sha1(stamp.encode()).hexdigest()[:16]}"
+    return folder / name
+
+
+def compiled_before(key) -> bool:
+    """Whether this combination's kernels were compiled into numba's cache before: then the
+    warm-up only loads them, and the compile notice stays quiet."""
+    try:
+        return _warm_marker(key).exists()
+    except OSError:
+        return False
+
+
+def mark_compiled(key) -> None:
+    try:
+        marker = _warm_marker(key)
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.touch()
+    except OSError:  # a read-only install: the notice then shows each time, which is harmless
+        pass
