@@ -13,9 +13,8 @@ import sys
 
 import click
 
-from .cli_common import EXIT_FAILED, Progress, handle_errors, print_json, warn
+from .cli_common import EXIT_FAILED, Progress, declared_option, handle_errors, print_json, probe_folder, warn
 from .distributed import cluster_option, for_command
-from .params import BadInput
 
 
 # --------------------------------------------------------------------------- stress
@@ -23,13 +22,13 @@ from .params import BadInput
 @click.option("--quick", is_flag=True,
               help="A subset: 2 knob corners (0000, 1111), k 0.01 and 30, dt 0.0005 and 0.01 s, "
                    "emission 1x (24 cases, well under a minute on 2 cores).")
-@click.option("--workers", type=int, default=None, metavar="N",
-              help="Processes running cases in parallel (default: the cores; 1: in this process).")
+@declared_option("--workers", kind=int, low=1, high=1024, metavar="N",
+                 help="Processes running cases in parallel (default: the cores; 1: in this process).")
 @cluster_option
 @click.option("--thermal", "thermals", multiple=True, metavar="NAME",
               help="Thermal solver(s) to stress (repeatable; default: explicit, cg, amg).")
-@click.option("--time", "sim_time", type=float, default=None, metavar="SECONDS",
-              help="Simulated seconds per case (default 0.05).")
+@declared_option("--time", dest="sim_time", low=0.0, open_low=True, high=10.0, unit="s", metavar="SECONDS",
+                 help="Simulated seconds per case (default 0.05).")
 @click.option("--preset", default="default", show_default=True, metavar="NAME|PATH",
               help="Preset the knobs, k and dt are applied to.")
 @click.option("--json", "as_json", is_flag=True, help='Print one JSON object {"cases": [...], "summary": {...}}.')
@@ -56,10 +55,6 @@ def stress(quick: bool, workers: int | None, cluster: str | None, thermals: tupl
     reg = registry()
     for name in names:
         reg.get("thermal", name)  # unknown names: BadInput, exit 2
-    if sim_time is not None and not 0.0 < sim_time <= 10.0:
-        raise BadInput(f"--time {sim_time}: must be in (0, 10] seconds")
-    if workers is not None and workers < 1:
-        raise BadInput(f"--workers {workers}: must be at least 1")
     from .presets import load_preset
 
     load_preset(preset)  # a bad preset fails here, once, not in every worker
@@ -89,7 +84,7 @@ def stress(quick: bool, workers: int | None, cluster: str | None, thermals: tupl
 @click.option("--section", "sections", multiple=True,
               type=click.Choice(["thermal", "pbf", "neighbours", "render"]),
               help="Section(s) to measure (repeatable; default: all).")
-@click.option("--threads", type=int, default=None, metavar="N", help="Worker threads (default: all cores).")
+@declared_option("--threads", kind=int, low=1, high=4096, metavar="N", help="Worker threads (default: all cores).")
 @cluster_option
 @click.option("--json", "as_json", is_flag=True, help='Print one JSON object {"rows": [...], "files": {...}, ...}.')
 @click.option("--quiet", is_flag=True, help="No progress messages.")
@@ -116,8 +111,7 @@ def trade(quick: bool, out_dir: str, sections: tuple[str, ...], threads: int | N
     from .trade import SECTIONS, format_summary, full_grid, quick_grid, run_trade, write_outputs
 
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise BadInput(f"--out {out_dir!r} exists and is not a folder")
+    probe_folder(out, "--out")  # before the measurements, not after them
     chosen = sections or SECTIONS
     say = (lambda message: None) if quiet else (lambda message: warn(f"flame: trade: {message}"))
     # on a cluster: one job per thermal (snapshot, initial field), PBF and neighbours one each;
@@ -126,10 +120,7 @@ def trade(quick: bool, out_dir: str, sections: tuple[str, ...], threads: int | N
                      quiet=quiet) as ex:
         result = run_trade(quick_grid() if quick else full_grid(), sections=chosen, threads=threads, progress=say,
                            executor=ex)
-    try:
-        files = write_outputs(result, out)
-    except OSError as exc:
-        raise BadInput(f"cannot write into --out {out_dir!r}: {exc}") from None
+    files = write_outputs(result, out)  # an OSError here (a full disk) is exit 1, kind io
     result["files"] = files
     if as_json:
         print_json(result)
