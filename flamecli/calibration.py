@@ -89,6 +89,14 @@ def load(path: str | Path | None = None) -> dict[str, Any]:
             raise BadInput(f"calibration file {path}: '{key}' must be an object, got {data[key]!r:.40}")
     if data.get("format") != FORMAT_VERSION:
         raise BadInput(f"calibration file {path}: format {data.get('format')!r}, expected {FORMAT_VERSION}")
+    if "curves" in data:
+        try:  # a file of the right shape but wrong contents fails here, named, not inside a run
+            from .scene import KNOB_SPACE
+
+            evaluate(data, KNOB_SPACE.defaults())
+            float(data["emission_per_area"])
+        except (TypeError, KeyError, ValueError, IndexError, AttributeError) as exc:
+            raise BadInput(f"calibration file {path}: malformed contents ({type(exc).__name__}: {exc})") from None
     return data
 
 

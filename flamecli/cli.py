@@ -47,7 +47,7 @@ from .cli_common import (
 )
 from .distributed import cluster_option, for_command, scratch_dir
 from .params import BadInput
-from .recording import chain, pop_rerun_options, recorder_from_options, rerun_options
+from .recording import chain, check_rerun_options, pop_rerun_options, recorder_from_options, rerun_options
 
 SCHEMA_VERSION = 1
 
@@ -114,7 +114,8 @@ def simulate(steps: int, as_json: bool, save: str | None, save_preset: str | Non
         raise BadInput(f"--save {save!r}: the file name must end in .npz")
     if save_preset is not None and not save_preset.endswith(".toml"):
         raise BadInput(f"--save-preset {save_preset!r}: the file name must end in .toml")
-    for flag, path in (("--save", save), ("--save-preset", save_preset), ("--rerun", rerun_opts.get("rerun"))):
+    check_rerun_options(rerun_opts)
+    for flag, path in (("--save", save), ("--save-preset", save_preset)):
         if path is not None:
             probe_writable(path, flag)  # before the run, not after it
     scene = scene_from_options(opts)
@@ -332,8 +333,7 @@ def measure(window, seeds, sweep, points, value_range, workers, cluster, as_json
     win = _checked_window(window)
     if seeds is None:
         seeds = 1 if win == "thesis" else m.DEFAULT_SEEDS
-    if rerun_opts.get("rerun"):
-        probe_writable(rerun_opts["rerun"], "--rerun")
+    check_rerun_options(rerun_opts)
     resolved = scene.resolve()
     check_memory(resolved.params, m.window_steps(win, resolved.params)[1] * resolved["dt"], opts)
     if sweep is None:
@@ -415,7 +415,7 @@ def _checked_window(text):
 def _sweep_values(scene, name, points, value_range):
     import numpy as np
 
-    from .scene import KNOBS, full_space
+    from .scene import KNOB_SPACE, KNOBS, full_space
     from .plugins import registry
 
     if name in KNOBS:
@@ -432,6 +432,9 @@ def _sweep_values(scene, name, points, value_range):
             lo, hi = (float(t) for t in value_range.split(":"))
         except ValueError:
             raise BadInput(f"--range {value_range!r}: expected LO:HI") from None
+        declared = KNOB_SPACE[name] if name in KNOBS else param
+        for label, value in (("LO", lo), ("HI", hi)):
+            declared.coerce(value, where=f"--range {value_range}: {label} ({name})")
     values = np.linspace(lo, hi, points)
     if name not in KNOBS and param.kind is int:
         values = np.unique(np.round(values).astype(int))
@@ -589,8 +592,8 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
             values = sorted({float(v) for v in text.split(",")})
         except ValueError:
             raise BadInput(f"{option} {text!r}: expected numbers separated by commas") from None
-        if len(values) < 2 or values[0] != 0.0 or values[-1] != 1.0:
-            raise BadInput(f"{option} {text!r}: need at least 0 and 1, all within [0, 1]")
+        if len(values) < 2 or values[0] != 0.0 or values[-1] != 1.0 or not all(0.0 <= v <= 1.0 for v in values):
+            raise BadInput(f"{option} {text!r}: need at least 0 and 1, all within [0, 1] (no NaN)")
         return values
 
     old_levels = cal.knob_levels((data.get("refine") or data["grid"])["levels"]) if start_from and grid_levels else None

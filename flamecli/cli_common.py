@@ -254,6 +254,12 @@ def scene_from_options(opts: dict[str, Any]):
             overrides[key] = opts[key]
     if opts.get("calibration"):
         overrides["calibrated.file"] = opts["calibration"]
+    if opts.get("threads") is not None:
+        import numba
+
+        if opts["threads"] > numba.config.NUMBA_NUM_THREADS:
+            raise BadInput(f"--threads {opts['threads']} is out of range: allowed [1, "
+                           f"{numba.config.NUMBA_NUM_THREADS}] (the cores numba may use)")
     if opts.get("seed") is not None and opts["seed"] < 0:
         raise BadInput(f"--seed {opts['seed']}: must be a non-negative integer")
     return scene.with_changes(knobs=knobs, overrides=overrides, plugins=plugins, seed=opts.get("seed"),

@@ -140,8 +140,9 @@ def preset_from_dict(data: Mapping[str, Any], where: str = "<preset>") -> Scene:
 
 
 def _check_param_types(params: Mapping[str, Any], where: str) -> None:
-    """A value of the wrong type in [params] is refused, not converted: ``dt = "0.001"`` is a
-    string where a number is declared.  Knobs put in [params] are pointed to [knobs]."""
+    """Every [params] entry checked here, so the message names the file: unknown keys, values
+    out of range, and values of the wrong type, which are refused, not converted (``dt =
+    "0.001"`` is a string where a number is declared).  Knobs in [params] are pointed to [knobs]."""
     from .plugins import registry
     from .scene import full_space
 
@@ -149,11 +150,11 @@ def _check_param_types(params: Mapping[str, Any], where: str) -> None:
     for key, value in params.items():
         if key in KNOBS:
             raise BadInput(f"preset {where}: params: '{key}' is a visual knob: put it in [knobs]")
-        if key in space:
-            try:
-                space[key].check_type(value, f"'{key}'")
-            except BadInput as exc:
-                raise BadInput(f"preset {where}: params: {exc}") from None
+        try:
+            space[key].check_type(value, f"'{key}'")  # unknown keys: BadInput with suggestions
+            space[key].coerce(value)
+        except BadInput as exc:
+            raise BadInput(f"preset {where}: params: {exc}") from None
 
 
 def to_toml(scene_dict: Mapping[str, Any]) -> str:

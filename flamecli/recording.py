@@ -67,6 +67,7 @@ from typing import Any, Callable, Mapping
 import click
 import numpy as np
 
+from .cli_common import declared_option
 from .params import BadInput
 
 #: Seconds :meth:`Recorder.close` waits for rerun to flush and close before giving up (the
@@ -87,9 +88,9 @@ RERUN_OPTIONS = [
                  metavar="[URL]",
                  help=f"Stream the run to a running rerun viewer (default URL {DEFAULT_URL}); "
                       "start one with `rerun`."),
-    click.option("--rerun-size-every", "rerun_size_every", type=int, default=1, show_default=True,
-                 metavar="N",
-                 help="Log the flame's size every N steps (each costs a neighbour search)."),
+    declared_option("--rerun-size-every", dest="rerun_size_every", kind=int, default=1, low=0, high=1_000_000,
+                    show_default=True, metavar="N",
+                    help="Log the flame's size every N steps (each costs a neighbour search; 0: never)."),
 ]
 
 RERUN_KEYS = ("rerun", "rerun_connect", "rerun_size_every")
@@ -107,6 +108,22 @@ def rerun_options(fn: Callable) -> Callable:
 def pop_rerun_options(kwargs: dict[str, Any]) -> dict[str, Any]:
     """Remove the rerun options from a command's keyword arguments and return them."""
     return {k: kwargs.pop(k) for k in RERUN_KEYS if k in kwargs}
+
+
+def check_rerun_options(opts: Mapping[str, Any]) -> None:
+    """Refuse bad rerun options before the run starts: a file name not ending in .rrd, a
+    path that cannot be written (probed), a viewer URL of the wrong scheme."""
+    path = opts.get("rerun")
+    if path:
+        if Path(path).suffix != ".rrd":
+            raise BadInput(f"--rerun {str(path)!r}: the file name must end in .rrd")
+        from .cli_common import probe_writable
+
+        probe_writable(path, "--rerun")
+    url = opts.get("rerun_connect")
+    if url and not str(url).startswith(_URL_SCHEMES):
+        raise BadInput(f"--rerun-connect {url!r}: the URL must start with {', '.join(_URL_SCHEMES)} "
+                       f"(e.g. {DEFAULT_URL})")
 
 
 def recorder_from_options(opts: Mapping[str, Any], sim=None) -> "Recorder | None":
