@@ -70,9 +70,11 @@ def _positive(name: str, value, low=1):
 @click.option("--max-body", type=int, default=64 * 1024, show_default=True, help="Largest request body (bytes; 413).")
 @click.option("--lease", type=float, default=10.0, show_default=True, metavar="SECONDS",
               help="A worker's claim on a job; a job whose worker died runs again once its lease ran out.")
+@click.option("--job-nice", type=click.IntRange(0, 19), default=5, show_default=True, metavar="N",
+              help="Niceness added to each job's process, so the API and the leases come first.")
 @handle_errors
 def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, max_frames, max_duration,
-          max_particles, max_seeds, max_wall, max_queued, max_body, lease) -> None:
+          max_particles, max_seeds, max_wall, max_queued, max_body, lease, job_nice) -> None:
     """Serve render jobs over HTTP: submit (POST /jobs), poll, fetch frames, cancel; a page at /.
 
     \b
@@ -102,7 +104,7 @@ def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, 
     from .app import ServeConfig, create_app
 
     config = ServeConfig(workers=workers, token=token, max_queued=max_queued, max_body_bytes=max_body,
-                         wall_seconds=max_wall, lease_seconds=lease, threads_per_job=threads_per_job,
+                         wall_seconds=max_wall, lease_seconds=lease, threads_per_job=threads_per_job, job_nice=job_nice,
                          limits=Limits(max_side=max_side, max_frames=max_frames, max_duration=max_duration,
                                        max_particles=max_particles, max_seeds=max_seeds))
     app = create_app(data_dir, config)

@@ -140,8 +140,8 @@ class JobStore:
         c.execute("BEGIN IMMEDIATE")
         try:
             while True:
-                row = c.execute("SELECT * FROM jobs WHERE state = 'queued' OR (state = 'running' AND lease_expires < ?) "
-                                "ORDER BY seq LIMIT 1", (now,)).fetchone()
+                row = c.execute("SELECT * FROM jobs WHERE state = 'queued' "
+                                "OR (state = 'running' AND lease_expires < ?) ORDER BY seq LIMIT 1", (now,)).fetchone()
                 if row is None:
                     c.execute("COMMIT")
                     return None
@@ -164,7 +164,8 @@ class JobStore:
     def renew(self, job_id: str, owner: str, lease_seconds: float) -> bool:
         """Extend the lease; False when the job is no longer this worker's to run (cancelled,
         or its lease ran out and another worker took it)."""
-        cur = self.conn.execute("UPDATE jobs SET lease_expires = ? WHERE id = ? AND lease_owner = ? AND state = 'running'",
+        cur = self.conn.execute("UPDATE jobs SET lease_expires = ? "
+                                "WHERE id = ? AND lease_owner = ? AND state = 'running'",
                                 (time.time() + lease_seconds, job_id, owner))
         return cur.rowcount == 1
 
