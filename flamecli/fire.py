@@ -5,11 +5,16 @@ looks like fire").  Each is off, and costs nothing, when its parameter is zero; 
 The thesis models the flame gas only: no ambient air.  What the air does to a real flame
 is modelled here from the gas particles' own state:
 
-* **exposure** ``e_i = clip(1 - rho_i / rho_ref, 0, 1)``: how much of a particle's support
-  is empty (ambient air), from its SPH density (eq. 2.2) against a reference, the
-  ``SURFACE_PERCENTILE``-th percentile of the flame's densities (decision: a percentile of
-  the flame itself, not rho0, because the thesis-literal PBF holds no particular density);
-  0 in the bulk, about 0.5 on a flat surface, near 1 for an isolated particle;
+* **the luminous core** (:func:`core_temperature`): the gas is born hottest at the centre of
+  the emitter and cooler towards its rim; the rim's gas rises more slowly and burns out
+  lower, so the flame's silhouette narrows to a tip at any particle resolution (decision:
+  at the default resolution the flame is only 4-5 particles across, too few for the
+  surface-based stages below to shape it);
+* **exposure** ``e_i = clip(1 - rho_i / rho_ref,i, 0, 1)``: how much of a particle's
+  support is empty (ambient air), from its SPH density (eq. 2.2) against the densest gas
+  around it (see :func:`exposure`; decision: the flame's own densities, not rho0, because the
+  thesis-literal PBF holds no particular density); 0 in the bulk, about 0.5 on a flat
+  surface, near 1 for an isolated particle;
 * **surface cooling**: heat loss to the air at the flame's surface,
   ``dT/dt = -k_s e_i (T - T_amb)``, integrated exactly over a step
   (``T_amb + (T - T_amb) exp(-k_s e_i dt)``: never below T_amb, stable for any dt).  The
@@ -42,8 +47,10 @@ import numpy as np
 from .jit import kernel
 from .kernels import poly6_c, poly6_coef
 
-#: The percentile of the flame's SPH densities that counts as "fully surrounded".
+#: The percentile of the flame's SPH densities that counts as "fully surrounded" ...
 SURFACE_PERCENTILE = 90.0
+#: ... and the fraction of it below which no gas counts as surrounding a particle.
+ISOLATED_FLOOR = 0.5
 #: Strouhal number of puffing, f sqrt(D / g) (Cetegen & Ahmed 1993: f = 1.5 / sqrt(D)).
 PUFFING_STROUHAL = 0.48
 #: A ring's circulation decays as exp(-age / (RING_LIFE_PERIODS / f)).
@@ -56,15 +63,37 @@ PERIOD_JITTER = 0.15
 NOISE_MODES = 12
 
 
-def exposure(rho: np.ndarray) -> np.ndarray:
-    """``e_i = clip(1 - rho_i / rho_ref, 0, 1)`` with ``rho_ref`` the flame's
-    ``SURFACE_PERCENTILE``-th density percentile."""
-    if len(rho) == 0:
+@kernel
+def local_max_density(rho, n, offsets, indices, out):
+    """The largest SPH density among each particle's fluid neighbours and itself."""
+    for i in nb.prange(n):
+        m = rho[i]
+        for e in range(offsets[i], offsets[i + 1]):
+            j = indices[e]
+            if j < n and rho[j] > m:
+                m = rho[j]
+        out[i] = m
+
+
+def exposure(rho: np.ndarray, offsets: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """``e_i = clip(1 - rho_i / rho_ref,i, 0, 1)``: the density deficit against the densest
+    gas around the particle, ``rho_ref,i = max(max_j rho_j, ISOLATED_FLOOR x P)`` with ``P``
+    the flame's ``SURFACE_PERCENTILE``-th density percentile (decision: a local reference
+    makes the edge of every cross-section exposed, at any height, so that the flame narrows
+    as it rises; the floor makes a particle with no gas around it exposed too)."""
+    n = len(rho)
+    if n == 0:
         return np.zeros(0)
-    ref = float(np.percentile(rho, SURFACE_PERCENTILE))
-    if not ref > 0:
-        return np.zeros(len(rho))
-    return np.clip(1.0 - rho / ref, 0.0, 1.0)
+    local = np.empty(n)
+    local_max_density(rho, n, offsets, indices, local)
+    ref = np.maximum(local, ISOLATED_FLOOR * float(np.percentile(rho, SURFACE_PERCENTILE)))
+    return np.clip(1.0 - rho / np.where(ref > 0, ref, 1.0), 0.0, 1.0)
+
+
+def core_temperature(r_over_R: np.ndarray, T0: float, T_min: float, c: float) -> np.ndarray:
+    """The luminous core: emission at ``T0 - c (T0 - T_min) (r/R)^2`` (``c < 1``: every
+    particle is born above the burnout temperature, the rim's closest to it)."""
+    return T0 - c * (T0 - T_min) * np.asarray(r_over_R) ** 2
 
 
 def surface_cooling(T: np.ndarray, e: np.ndarray, rate: float, T_amb: float, dt: float) -> None:

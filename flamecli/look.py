@@ -28,6 +28,13 @@ and a meter for the look"):
 * ``f_law_hz``: ``1.5 / sqrt(D)``, ``D`` twice the emitter radius in metres (Cetegen & Ahmed
   1993), None when the manifest does not give the radius.
 
+The particle silhouette (``flame look --particles``): the live particles hotter than the
+temperature the renderer makes visible, projected with the render's camera and drawn as
+discs of the support radius; each pixel counts the discs over it, and that image is
+thresholded the same way (10% of the sequence's 99.5th percentile; decision: the count plays
+the part of the luminance, so a lone particle beside a dense flame counts as little as its
+glow does).
+
 Nothing here imports the solver or the renderers: the meter also measures folders that
 other tools made, from ``manifest.json``'s ``frames[].file`` and ``frames[].time``.
 """
@@ -255,14 +262,17 @@ def look_of_folder(folder: str | Path) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- particles
-def particle_masks(snapshots: Sequence[np.ndarray], view, radius: float) -> list[np.ndarray]:
-    """Silhouettes of particle clouds: each point ``(x, y, z)`` drawn as a filled disc of the
-    projected ``radius`` (metres at the point's depth) through ``view`` (a
-    :class:`flamecli.render.camera.View`); pixels whose centres fall inside a disc are set."""
+def particle_images(snapshots: Sequence[np.ndarray], view, radius: float) -> list[np.ndarray]:
+    """Particle clouds drawn as discs: each point ``(x, y, z)`` a filled disc of the projected
+    ``radius`` (metres at the point's depth) through ``view`` (a
+    :class:`flamecli.render.camera.View`); a pixel counts the discs whose area holds its
+    centre.  Thresholded like the frames' luminance (:func:`metrics_from_luminance`), a lone
+    particle at the tip of a dense flame falls under 10% of the sequence's 99.5th percentile,
+    as its faint glow does in the picture."""
     W, H = view.width, view.height
-    masks = []
+    images = []
     for x in snapshots:
-        mask = np.zeros((H, W), dtype=np.bool_)
+        image = np.zeros((H, W), dtype=np.float64)
         x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
         if len(x):
             rel = x - view.eye
@@ -272,9 +282,15 @@ def particle_masks(snapshots: Sequence[np.ndarray], view, radius: float) -> list
             col = ((rel @ view.right) / (z * view.tan_x) + 1.0) * 0.5 * W - 0.5
             row = (1.0 - (rel @ view.up) / (z * view.tan_y)) * 0.5 * H - 0.5
             rad = radius / (z * view.tan_y) * 0.5 * H
-            _draw_discs(mask, row, col, rad)
-        masks.append(mask)
-    return masks
+            _draw_discs(image, row, col, rad)
+        images.append(image)
+    return images
+
+
+def look_of_particle_images(images: Sequence[np.ndarray], times: Sequence[float],
+                            emitter_radius: float | None = None) -> dict[str, Any]:
+    """The look metrics of disc images (:func:`particle_images`), thresholded as frames are."""
+    return metrics_from_luminance(images, times, emitter_radius)
 
 
 @nb.njit(cache=True)
@@ -287,7 +303,7 @@ def _draw_discs(mask, row, col, rad):  # pragma: no cover - compiled
         for i in range(i0, i1 + 1):
             for j in range(j0, j1 + 1):
                 if (i - r0) ** 2 + (j - c0) ** 2 <= rp * rp:
-                    mask[i, j] = True
+                    mask[i, j] += 1.0
 
 
 def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
@@ -336,9 +352,9 @@ def look_of_particles(folder: str | Path) -> dict[str, Any]:
     for i in range(len(off) - 1):
         xs, ts = x[off[i]:off[i + 1]], T[off[i]:off[i + 1]]
         snaps.append(xs[ts > t_vis])
-    masks = particle_masks(snaps, view, float(data["support_radius"]))
+    images = particle_images(snaps, view, float(data["support_radius"]))
     times = [float(f["time"]) for f in manifest["frames"]]
-    out = metrics_from_masks(masks, times[:len(masks)], emitter_radius_of(manifest))
+    out = look_of_particle_images(images, times[:len(images)], emitter_radius_of(manifest))
     out["visible_temperature"] = t_vis
     return out
 

@@ -49,8 +49,11 @@ CORE_PARAMS: tuple[Param, ...] = (
           "650 K gives the thesis's flame size; T_amb makes it four times taller)", "K",
           0.0, 1e5, group=_f),
     Param("dt", THESIS_DT, "time step", "s", 1e-5, 0.05, group=_f),
-    Param("conductivity", 0.5, "thermal conductivity k of every particle (eq. 2.39); 0 switches "
-          "heat diffusion off", "W/(m K)", 0.0, 1000.0, group=_f),
+    Param("conductivity", 0.1, "thermal conductivity k of every particle (eq. 2.39), in the "
+          "thesis's time (0.01 W/(m K) at time_scale 10); 0 switches heat diffusion off. "
+          "Decision: 0.1, not table 3.2's 0.5: at 0.5 the implicit diffusion (dt lambda_max about "
+          "0.76 a step) mixes the luminous core into the rim within a few steps and the flame "
+          "loses its tip; the `thesis` preset sets 0.5", "W/(m K)", 0.0, 1000.0, group=_f),
     Param("gravity_scale", 1.0, "alpha of eq. 2.12, scales gravity (not given by the thesis; "
           "negligible beside buoyancy)", "", 0.0, 100.0, group=_f),
     Param("time_scale", 10.0, "similarity scale of time (decision): the thesis's flame, whose "
@@ -73,7 +76,16 @@ CORE_PARAMS: tuple[Param, ...] = (
           "", 0.0, 10.0, group=_m),
     # ---- beyond the thesis: what the ambient air does to a real flame (flamecli/fire.py);
     # each stage is off at 0, and the `thesis` preset switches every one off
-    Param("surface_cooling", 4.0, "heat loss to the air at the flame's surface: dT/dt = -k_s e "
+    Param("emission_pattern", "stratified", "where in the disc each step's particles are born: "
+          "'random' (uniform, the thesis) or 'stratified' (one particle on the middle circle of "
+          "each of the step's equal-area rings of the disc, at a random angle: the same uniform "
+          "density, without the gaps and clumps of independent draws that make a small flame's "
+          "tip jitter; decision)", choices=("random", "stratified"), group=_x),
+    Param("core_profile", 0.9, "luminous-core profile of the emission temperature: T = T0 - c "
+          "(T0 - T_min) (r/R)^2, hottest at the centre of the emitter and cooler towards its rim, "
+          "so the rim's gas burns out lower and the flame narrows to a tip (decision, FIRE.md: a "
+          "flame's soot core; the thesis emits at T0 everywhere); 0: off", "", 0.0, 0.99, group=_x),
+    Param("surface_cooling", 0.0, "heat loss to the air at the flame's surface: dT/dt = -k_s e "
           "(T - T_amb), e the particle's exposure (its density deficit against the flame's "
           "90th percentile); the edges and the top burn out first, so the flame narrows to a "
           "tip; 0: off", "1/s", 0.0, 1e4, group=_x),
@@ -83,12 +95,12 @@ CORE_PARAMS: tuple[Param, ...] = (
     Param("puffing", 0.0, "circulation of the vortex rings shed at f = 0.48 sqrt(g / D) "
           "(Cetegen & Ahmed 1993), in units of sqrt(g D) D; the mapper sets it from turbulence "
           "(puffing_gain); 0: off", "", 0.0, 10.0, group=_x),
-    Param("puffing_gain", 0.0, "puffing at turbulence 1 (the mapper sets puffing = turbulence "
+    Param("puffing_gain", 4.0, "puffing at turbulence 1 (the mapper sets puffing = turbulence "
           "x this)", "", 0.0, 10.0, group=_x),
     Param("curl_noise", 0.0, "RMS speed of the divergence-free curl noise (Bridson et al. "
           "2007), in units of sqrt(g D); the mapper sets it from turbulence (curl_noise_gain); "
           "0: off", "", 0.0, 10.0, group=_x),
-    Param("curl_noise_gain", 0.0, "curl noise at turbulence 1 (the mapper sets curl_noise = "
+    Param("curl_noise_gain", 0.1, "curl noise at turbulence 1 (the mapper sets curl_noise = "
           "turbulence x this)", "", 0.0, 10.0, group=_x),
     Param("curl_noise_scale", 0.5, "wavelength of the curl noise, as a fraction of the emitter "
           "diameter D", "", 0.01, 100.0, group=_x),

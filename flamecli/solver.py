@@ -61,6 +61,7 @@ class RunStats:
     dt_lambda_max: float | None = None
     density_error: list[float] = field(default_factory=list)  # mean |C| after each iteration, last step
     cfl_max: float = 0.0  # the largest max |v| dt / h of any step (the time-step bound's measure)
+    heat_unconverged: int = 0  # heat solves that stopped at maxiter above their tolerance
 
 
 class Simulation:
@@ -203,6 +204,8 @@ class Simulation:
             return
         R = p["emitter_radius"]
         u = self.rng.random((count, 2))
+        if p["emission_pattern"] == "stratified":  # beyond the thesis: one per equal-area ring
+            u[:, 0] = (np.arange(count) + 0.5) / count
         r = R * np.sqrt(u[:, 0])
         phi = 2.0 * math.pi * u[:, 1]
         x = np.empty((count, 3))
@@ -211,7 +214,10 @@ class Simulation:
         x[:, 2] = r * np.sin(phi)
         v = np.zeros((count, 3))
         v[:, 1] = p["emit_speed"] * (1.0 - 0.5 * (r / R) ** 2)
-        self.state.append(x, v, p["emit_temperature"], p["conductivity"])
+        T = p["emit_temperature"]
+        if p["core_profile"] > 0:  # beyond the thesis: the luminous core (fire.py)
+            T = fire.core_temperature(r / R, T, p["burnout_temperature"], p["core_profile"])
+        self.state.append(x, v, T, p["conductivity"])
         self.stats.emitted += count
 
     def _external_force(self) -> None:
@@ -295,6 +301,13 @@ class Simulation:
         self.stats.heat_iterations += result.iterations
         self.stats.last_heat_iterations = result.iterations
         self.stats.last_heat_residual = result.residual
+        if (result.iterations >= getattr(self.thermal, "maxiter", math.inf)
+                and result.residual > getattr(self.thermal, "rtol", math.inf)):
+            if not self.stats.heat_unconverged and not getattr(self, "_warm_clone", False):
+                print(f"flamecli: warning: the {self.thermal.name} heat solve stopped at maxiter = "
+                      f"{self.thermal.maxiter} with relative residual {result.residual:.3g} above rtol = "
+                      f"{self.thermal.rtol:g} (step {self.step_index + 1}; said once)", file=sys.stderr, flush=True)
+            self.stats.heat_unconverged += 1
         if result.dt_lambda_max is not None:
             self.stats.dt_lambda_max = result.dt_lambda_max
         if not pbf.all_finite(T):
@@ -315,7 +328,8 @@ class Simulation:
     # ------------------------------------------------------------------ beyond the thesis
     def _exposure(self) -> np.ndarray:
         if self._exposure_step != self.step_index:
-            self._exposure_cache = fire.exposure(self.state.rho)
+            n = self.state.n
+            self._exposure_cache = fire.exposure(self.state.rho, self._nbrs.offsets[:n + 1], self._nbrs.indices)
             self._exposure_step = self.step_index
         return self._exposure_cache
 
@@ -416,7 +430,8 @@ class Simulation:
             "stage_seconds": {k: v for k, v in st.stage_seconds.items() if self.enabled[k]},
             "heat": {"solver": self.thermal.name, "iterations_total": st.heat_iterations,
                      "last_iterations": st.last_heat_iterations, "last_residual": st.last_heat_residual,
-                     "dt_lambda_max": st.dt_lambda_max},
+                     "dt_lambda_max": st.dt_lambda_max, "converged": st.heat_unconverged == 0,
+                     "unconverged_solves": st.heat_unconverged},
             "density_error": st.density_error,
             "cfl_max": st.cfl_max,
             "threads": self.threads,
@@ -452,13 +467,15 @@ def _warm_up(sim: Simulation) -> float:
         return 0.0
     parallel_min = jit.PARALLEL_MIN
     notice = threading.Timer(0.75, lambda: print(
-        "flamecli: compiling numba kernels (first run after install; cached afterwards)...",
+        "flamecli: compiling numba kernels for these plugins and stages (once; cached afterwards)...",
         file=sys.stderr, flush=True))
     notice.daemon = True
     start = time.perf_counter()
-    notice.start()
+    if not jit.compiled_before(key):  # loading the cache on a busy machine also takes a second
+        notice.start()
     try:
         clone = Simulation(sim.resolved, threads=sim.threads, registry=sim.registry, warmup=False)
+        clone._warm_clone = True  # its solves say nothing
         clone.params["temperature_tolerance"] = math.inf  # the clone's values do not matter
         for threshold in (0, sys.maxsize):  # both compilations of every kernel (pbf.Kernel)
             jit.PARALLEL_MIN = threshold
@@ -473,4 +490,5 @@ def _warm_up(sim: Simulation) -> float:
         jit.PARALLEL_MIN = parallel_min
         notice.cancel()
     _WARMED.add(key)
+    jit.mark_compiled(key)
     return time.perf_counter() - start

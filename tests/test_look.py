@@ -10,7 +10,8 @@ from click.testing import CliRunner
 from PIL import Image
 
 from flamecli.cli import main
-from flamecli.look import dominant_frequency, look_of_folder, metrics_from_masks, particle_masks
+from flamecli.look import (dominant_frequency, look_of_folder, look_of_particle_images, metrics_from_masks,
+                           particle_images)
 from flamecli.render.camera import Camera
 
 W, H = 64, 96
@@ -128,18 +129,24 @@ def test_particle_silhouette_matches_the_known_projection():
     cam = Camera(distance=10.0, elevation=0.0, azimuth=0.0, fov=30.0, target=(0.0, 0.0, 0.0))
     view = cam.view((W, H))
     h = 0.5
-    (mask,) = particle_masks([np.array([[0.0, 0.0, 0.0]])], view, h)
+    (mask,) = particle_images([np.array([[0.0, 0.0, 0.0]])], view, h)
     rad = h / (10.0 * math.tan(math.radians(15))) * H / 2
     assert abs(mask.sum() - math.pi * rad ** 2) < 2 * math.pi * rad, "area of the disc"
     rows, cols = np.nonzero(mask)
     assert abs(rows.mean() - (H / 2 - 0.5)) < 0.5 and abs(cols.mean() - (W / 2 - 0.5)) < 0.5
     # a particle 1 m to the right moves right by 1 / (d tan_x) * W/2 pixels
-    (m2,) = particle_masks([np.array([[1.0, 0.0, 0.0]])], view, h)
+    (m2,) = particle_images([np.array([[1.0, 0.0, 0.0]])], view, h)
     shift = 1.0 / (10.0 * view.tan_x) * W / 2
     assert abs(np.nonzero(m2)[1].mean() - cols.mean() - shift) < 0.5
     # and one 1 m up moves up (to smaller rows)
-    (m3,) = particle_masks([np.array([[0.0, 1.0, 0.0]])], view, h)
+    (m3,) = particle_images([np.array([[0.0, 1.0, 0.0]])], view, h)
     assert np.nonzero(m3)[0].mean() < rows.mean() - 5
+    # overlapping discs count; a lone disc beside a dense cloud falls under the threshold
+    cloud = np.vstack([np.zeros((30, 3)), [[2.0, 0.0, 0.0]]])
+    (img,) = particle_images([cloud], view, h)
+    assert img.max() == 30
+    r = look_of_particle_images([img], [0.0])
+    assert r["pieces"] == 1.0, "the lone particle's disc (count 1 of 30) is under 10%"
 
 
 def test_look_command_prints_one_json_object_and_refuses_a_folder_without_manifest(tmp_path):

@@ -31,10 +31,15 @@ def test_height_eqs_2_52_2_53_and_turbulence_2_54():
 
 
 def test_rates_are_per_second(registry):
-    res = Scene().with_changes(plugins={"mapper": "thesis"}).resolve(registry)
+    thesis_time = {"time_scale": 1.0}
+    res = Scene().with_changes(plugins={"mapper": "thesis"}, overrides=thesis_time).resolve(registry)
     m = ThesisMapper()
     assert res["emission_rate"] == pytest.approx(30 / 0.001)
     assert res["cooling_rate"] == pytest.approx(m.delta_t(0.5, m.beta(0.0)) / 0.001)
+    # at the default time scale (10) the same flame runs 10 times slower: rates / 10
+    slow = Scene().with_changes(plugins={"mapper": "thesis"}).resolve(registry)
+    assert slow["emission_rate"] == pytest.approx(res["emission_rate"] / 10)
+    assert slow["buoyancy"] == pytest.approx(res["buoyancy"] / 100)
     # a different dt keeps the rates: the flame's look does not depend on dt
-    res2 = Scene().with_changes(overrides={"dt": 0.0005}, plugins={"mapper": "thesis"}).resolve(registry)
+    res2 = Scene().with_changes(overrides={"dt": 0.0005, **thesis_time}, plugins={"mapper": "thesis"}).resolve(registry)
     assert res2["emission_rate"] == res["emission_rate"] and res2["cooling_rate"] == res["cooling_rate"]

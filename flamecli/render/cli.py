@@ -216,7 +216,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     ``step_callback(sim)`` after every step, ``on_frame(rgba8, frame)`` after every frame
     (``frame`` is the manifest's entry: file, step, time, particles).
     """
-    from ..look import PARTICLES_FILE, look_of_frames, metrics_from_masks, particle_masks, save_particles
+    from ..look import PARTICLES_FILE, look_of_frames, look_of_particle_images, particle_images, save_particles
 
     t_start = time.perf_counter()
     preroll = _positive_int("--preroll", preroll, 0)
@@ -240,6 +240,8 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     values = {**dict(getattr(sim, "params", {}) or {}), **dict(settings or {})}
     rs = resolve_settings(values, sim.params, float(sim.h))
     transfer = Transfer(colour_ramp, rs.opacity)
+    # the temperature the picture makes visible (the look meter's particle silhouette)
+    t_vis = rs.visible_temperature or rs.t_cool + transfer.ramp.visible_fraction() * (rs.t_hot - rs.t_cool)
     engine, engine_info = select_renderer(renderer, values, say=say)
     stage = {"preroll": 0.0, "simulate": 0.0, "splat": 0.0, "render": 0.0, "encode": 0.0,
              "preview": 0.0, "flipbook": 0.0}
@@ -278,7 +280,10 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
                 progress.update(1)
         finally:
             progress.close()
-        nonempty = [x for x in snaps_x if len(x)]
+        # the grid and the camera hold the gas that glows (hotter than the visible
+        # temperature): a cold particle flung far away must not shrink the flame in the picture
+        visible = [x[t > t_vis] for x, t in zip(snaps_x, snaps_T)]
+        nonempty = [x for x in visible if len(x)] or [x for x in snaps_x if len(x)]
         if not nonempty:
             raise BadInput("the flame has no particles in any frame: nothing to render")
         grid = VolumeGrid.fit(np.concatenate(nonempty), float(sim.h), rs.voxel_size, rs.margin)
@@ -330,14 +335,12 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     radius = float(sim.params.get("emitter_radius", 0.0)) or None
     t0 = time.perf_counter()
     look = look_of_frames(images, times, radius)
-    t_vis = rs.visible_temperature
     view = cam.view((width, height))
-    look_particles = metrics_from_masks(
-        particle_masks([x[t > t_vis] for x, t in zip(snaps_x, snaps_T)], view, float(sim.h)), times, radius)
+    look_particles = look_of_particle_images(particle_images(visible, view, float(sim.h)), times, radius)
     look_particles["visible_temperature"] = t_vis
     save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, float(sim.h))
     stage["look"] = time.perf_counter() - t0
-    del images, snaps_x, snaps_T
+    del images, snaps_x, snaps_T, visible
     preview_name = None
     if preview_kind:
         t0 = time.perf_counter()

@@ -32,9 +32,16 @@ LUT_SIZE = 256
 #: Black-body colour temperatures the ``blackbody`` ramp spans: the flame's own 650-1000 K
 #: are almost invisible deep red, so t in [0, 1] is mapped onto this visible range.
 BLACKBODY_RANGE_K = (1000.0, 4500.0)
-#: Brightness of the ramp's cool end relative to its hot end (the colour is normalised to a
-#: maximum channel of 1, then scaled by ``BLACKBODY_FLOOR + (1 - BLACKBODY_FLOOR) t``).
-BLACKBODY_FLOOR = 0.6
+#: The blackbody ramp's colour is the black body's chromaticity (largest channel 1: the eye
+#: adapts to the flame's own white, Nguyen, Fedkiw & Jensen 2002) and its opacity multiplier
+#: the gas's net radiance against the ambient, ``(T^4 - T_amb^4) / (T_hot^4 - T_amb^4)``
+#: (Stefan-Boltzmann, FIRE.md: the hot core dominates the picture); emission
+#: and absorption in proportion (Kirchhoff), so thin gas glows in proportion to its radiance
+#: and thick gas shows the black body's colour.  Decision: cool gas is transparent, not a
+#: dark smoke.
+#: The gas temperatures (K) the ramp's t spans (the default T_min and T0), and the ambient.
+GAS_RANGE_K = (650.0, 1000.0)
+GAS_AMBIENT_K = 300.0
 
 #: The thesis's ramp (section 2.6, fig. 2.22, whose exact colours are not in the text):
 #: red when cooler, through orange and yellow-white, towards blue when hotter. sRGB stops.
@@ -149,6 +156,15 @@ class Ramp:
     lut: np.ndarray = field(repr=False)
     source: dict = field(default_factory=dict)
 
+    def visible_fraction(self, threshold: float = 0.1) -> float:
+        """The lowest ``t`` at which thin gas glows with at least ``threshold`` of the
+        brightest luminance along the ramp (opacity multiplier times luminance): the
+        temperature the picture makes visible, for the look meter's particle silhouette."""
+        y = self.lut[:, 3] * (self.lut[:, :3] @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32))
+        if not y.max() > 0:
+            return 0.0
+        return float(np.argmax(y >= threshold * y.max()) / (len(self.lut) - 1))
+
     def at(self, t) -> np.ndarray:
         """The ramp at ``t`` (linear RGBA), interpolated as both renderers do."""
         u = np.clip(np.asarray(t, dtype=np.float64), 0.0, 1.0) * (len(self.lut) - 1)
@@ -166,10 +182,14 @@ class Ramp:
 def blackbody_ramp() -> Ramp:
     t = np.linspace(0.0, 1.0, LUT_SIZE)
     k_lo, k_hi = BLACKBODY_RANGE_K
-    rgb = blackbody_rgb(k_lo + t * (k_hi - k_lo)) * (BLACKBODY_FLOOR + (1 - BLACKBODY_FLOOR) * t)[:, None]
-    lut = np.concatenate([rgb, np.ones((LUT_SIZE, 1))], axis=1).astype(np.float32)
+    kelvin = k_lo + t * (k_hi - k_lo)
+    rgb = blackbody_rgb(kelvin)
+    gas = GAS_RANGE_K[0] + t * (GAS_RANGE_K[1] - GAS_RANGE_K[0])
+    radiance = (gas ** 4 - GAS_AMBIENT_K ** 4) / (GAS_RANGE_K[1] ** 4 - GAS_AMBIENT_K ** 4)
+    lut = np.concatenate([rgb, radiance[:, None]], axis=1).astype(np.float32)
     return Ramp("blackbody", lut, {"kind": "builtin", "kelvin": list(BLACKBODY_RANGE_K),
-                                   "cool_brightness": BLACKBODY_FLOOR})
+                                   "opacity": "gas net radiance (T^4 - T_amb^4) / (T_hot^4 - T_amb^4)",
+                                   "gas_kelvin": list(GAS_RANGE_K)})
 
 
 def ramp_from_stops(stops: Sequence[Sequence[float]], name: str = "stops") -> Ramp:

@@ -22,7 +22,7 @@ RENDER_PARAMS: tuple[Param, ...] = (
     Param("margin", 0.1, "empty border added on every side of the render grid, as a fraction "
           "of the flame's extent after the pre-roll (the grid is fixed for the whole sequence)",
           "", 0.0, 4.0, group="render"),
-    Param("opacity", 3.0, "extinction per metre of flame gas at rest density: a path of length L "
+    Param("opacity", 8.0, "extinction per metre of flame gas at rest density: a path of length L "
           "through gas at density rho has alpha 1 - exp(-opacity (rho/rho0) L)", "1/m", 0.0, 1e4,
           group="render"),
     Param("t_cool", 0.0, "temperature at the ramp's cool end; 0: the burnout temperature T_min",
@@ -66,6 +66,6 @@ def resolve_settings(values: Mapping[str, Any], sim_params: Mapping[str, Any],
     if not t_hot > t_cool:
         raise BadInput(f"render temperature range is empty: render.t_hot = {t_hot:g} K must be above "
                        f"render.t_cool = {t_cool:g} K")
-    t_vis = merged["render.visible_temperature"] or t_cool
+    t_vis = merged["render.visible_temperature"]  # 0: the render derives it from the ramp
     return RenderSettings(float(voxel), float(merged["render.margin"]), float(merged["render.opacity"]),
                           float(t_cool), float(t_hot), float(t_vis))

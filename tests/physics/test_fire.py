@@ -36,22 +36,23 @@ def densities(x):
 
 def test_exposure_is_zero_in_the_bulk_and_near_one_for_an_isolated_particle():
     x = blob_and_stray()
-    rho, _ = densities(x)
-    e = fire.exposure(rho)
+    rho, nbrs = densities(x)
+    e = fire.exposure(rho, nbrs.offsets, nbrs.indices)
     centre = np.argmin(np.linalg.norm(x[:-1] - x[:-1].mean(axis=0), axis=1))
     assert e[centre] == pytest.approx(0.0, abs=1e-12)
-    # an isolated particle sees only itself: rho = m W(0); the bulk's 90th percentile is
-    # about rho0 (the lattice is at the rest spacing)
+    # an isolated particle sees only itself: rho = m W(0), against half the bulk's 90th
+    # percentile (the lattice is at the rest spacing: about rho0)
     w0 = 315.0 / (64.0 * math.pi * H ** 9) * H ** 6
-    ref = np.percentile(rho, 90)
+    ref = 0.5 * np.percentile(rho, 90)
     assert e[-1] == pytest.approx(1.0 - M * w0 / ref)
-    assert e[-1] > 0.7 and 0.2 < e[0] < 0.8, "a corner of the cube is half exposed"
+    assert e[-1] > 0.5, "an isolated particle is exposed"
+    assert 0.3 < e[0] < 0.9, "a corner of the cube is exposed, against the gas beside it"
 
 
 def test_surface_cooling_cools_an_isolated_particle_faster_than_one_in_the_bulk_exactly():
     x = blob_and_stray()
-    rho, _ = densities(x)
-    e = fire.exposure(rho)
+    rho, nbrs = densities(x)
+    e = fire.exposure(rho, nbrs.offsets, nbrs.indices)
     T = np.full(len(x), 1000.0)
     rate, T_amb, dt = 5.0, 300.0, 0.02
     fire.surface_cooling(T, e, rate, T_amb, dt)
@@ -73,7 +74,7 @@ def test_entrainment_points_inwards_at_alpha_times_the_rise_speed():
     ring = np.stack([0.25 * np.cos(phi), np.full(16, 1.0), 0.25 * np.sin(phi)], axis=1)
     x = np.vstack([core, ring])
     rho, nbrs = densities(x)
-    e = fire.exposure(rho)
+    e = fire.exposure(rho, nbrs.offsets, nbrs.indices)
     normals = np.empty((len(x), 3))
     fire.inward_normals(x, len(x), nbrs.offsets, nbrs.indices, H, normals)
     radial = ring[:, [0, 2]] / np.linalg.norm(ring[:, [0, 2]], axis=1, keepdims=True)
