@@ -21,13 +21,37 @@ def parallel_map(fn: Callable, jobs: Iterable[Any], workers: int, progress: Call
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        results = []
-        for r in pool.map(fn, jobs):
-            results.append(r)
-            if progress:
-                progress()
-        return results
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=ignore_interrupts) as pool:
+        try:
+            results = []
+            for r in pool.map(fn, jobs):
+                results.append(r)
+                if progress:
+                    progress()
+            return results
+        except BaseException:
+            stop(pool)
+            raise
+
+
+def ignore_interrupts() -> None:
+    """Worker initializer: Ctrl-C reaches the whole process group, but only the parent
+    answers it (one message, no traceback from each worker); the parent then stops them."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def stop(pool) -> None:
+    """After Ctrl-C or a failed job: end the workers now instead of waiting for their jobs to
+    finish (a calibration's jobs take minutes)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # shutdown forgets them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        try:
+            proc.terminate()
+        except Exception:  # already gone
+            pass
 
 
 def job_threads(workers) -> int | None:

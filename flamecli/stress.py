@@ -264,7 +264,10 @@ def _expected(implicit: bool, dt_lambda_max: float | None) -> bool | None:
 
 # --------------------------------------------------------------------------- many cases
 def _init_worker() -> None:
+    from .parallel import ignore_interrupts
+
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+    ignore_interrupts()
 
 
 def run_stress(cases: list[dict[str, Any]], *, workers: int | None = None,
@@ -300,12 +303,18 @@ def run_stress(cases: list[dict[str, Any]], *, workers: int | None = None,
         ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
         with cf.ProcessPoolExecutor(max_workers=min(workers, len(cases)), mp_context=ctx,
                                     initializer=_init_worker) as pool:
-            futures = {pool.submit(run_case, cases[i], 1): i for i in order}
-            for fut in cf.as_completed(futures):
-                i = futures[fut]
-                results[i] = fut.result()
-                if on_done:
-                    on_done(results[i])
+            try:
+                futures = {pool.submit(run_case, cases[i], 1): i for i in order}
+                for fut in cf.as_completed(futures):
+                    i = futures[fut]
+                    results[i] = fut.result()
+                    if on_done:
+                        on_done(results[i])
+            except BaseException:  # Ctrl-C: end the workers now, not after their cases
+                from .parallel import stop
+
+                stop(pool)
+                raise
     done = [r for r in results if r is not None]
     return {"cases": done, "summary": summarise(done, time.perf_counter() - start, workers)}
 
