@@ -253,3 +253,24 @@ def test_save_preset_describes_its_changes_and_loads_back(tmp_path):
     scene = load_preset(out)
     assert scene.name == "mine" and "--height 0.7" in scene.description and "cg.rtol=1e-6" in scene.description
     assert scene.overrides["cg.rtol"] == 1e-6  # the value, not the text typed
+
+
+def test_interrupted_parallel_map_ends_its_workers_at_once():
+    """Ctrl-C during a sweep or calibration: the workers are ended (SIGTERM), not waited for
+    until their jobs finish (then they would exit normally, code 0)."""
+    import multiprocessing as mp
+
+    from flamecli.parallel import parallel_map
+
+    workers = []
+
+    def interrupt():
+        workers.extend(mp.active_children())
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        parallel_map(time.sleep, [0, 60, 60], 2, progress=interrupt)  # the first result interrupts
+    assert workers
+    for proc in workers:
+        proc.join(30)
+        assert proc.exitcode == -signal.SIGTERM
