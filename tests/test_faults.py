@@ -274,3 +274,14 @@ def test_interrupted_parallel_map_ends_its_workers_at_once():
     for proc in workers:
         proc.join(30)
         assert proc.exitcode == -signal.SIGTERM
+
+
+def test_a_heat_solve_that_stops_above_its_tolerance_says_so_once():
+    res = CliRunner().invoke(main, ["simulate", "--steps", "4", "--set", "cg.maxiter=1", "--set", "cg.rtol=1e-14",
+                                    "--json"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    heat = json.loads(res.stdout)["heat"]
+    assert heat["converged"] is False and heat["unconverged_solves"] >= 2
+    assert res.stderr.count("heat solve stopped at maxiter = 1") == 1
+    res = CliRunner().invoke(main, ["simulate", "--steps", "4", "--json"], catch_exceptions=False)
+    assert json.loads(res.stdout)["heat"]["converged"] is True and "maxiter" not in res.stderr
