@@ -52,20 +52,32 @@ def _first_frame(folder: Path, t0: float, timeout: float = 300.0) -> float:
     raise TimeoutError(f"no frame in {folder}")
 
 
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a process so far (Linux), a measure the machine's other
+    load does not inflate the way it inflates wall time."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def bench_start(root: Path, repeats: int) -> dict:
-    times = []
+    times, cpu = [], []
     for i in range(repeats):
         server = ServerProcess(root / f"start{i}", workers=2).start()
         times.append(server.started_s)
+        cpu.append(_cpu_seconds(server.pid))
         server.stop()
-    return {"seconds": times, "median_s": statistics.median(times)}
+    return {"seconds": times, "median_s": statistics.median(times), "server_cpu_seconds": cpu}
 
 
 def bench_overhead(root: Path, repeats: int) -> dict:
     from flamecli.jobs import job_argv, validate_job
 
-    direct, served = [], []
-    server = ServerProcess(root / "overhead", workers=1, extra=("--threads-per-job", "1")).start()
+    direct, served, dispatch = [], [], []
+    # the job's process at the direct run's niceness, so that only the service's own work differs
+    server = ServerProcess(root / "overhead", workers=1, extra=("--threads-per-job", "1", "--job-nice", "0")).start()
     try:
         # one job first: the worker and the numba cache are warm for both kinds of run
         first = server.call("POST", "/jobs", RENDER)[1]["id"]
@@ -79,13 +91,17 @@ def bench_overhead(root: Path, repeats: int) -> dict:
             proc.wait()
             t0 = time.perf_counter()
             job_id = server.call("POST", "/jobs", RENDER)[1]["id"]
+            # the worker opens the run's stdout just before it starts the job's process
+            wait_for(lambda: (server.data / "runs" / job_id / "stdout.json").exists(), 300, 0.002)
+            dispatch.append(time.perf_counter() - t0)
             served.append(_first_frame(server.data / "jobs" / job_id, t0))
             wait_for(lambda: server.call("GET", f"/jobs/{job_id}")[1]["state"] in ("done", "failed"), 300, 0.1)
     finally:
         server.stop()
     over = [s - d for s, d in zip(served, direct)]
     return {"direct_first_frame_s": direct, "served_first_frame_s": served, "overhead_s": over,
-            "median_overhead_s": statistics.median(over)}
+            "median_overhead_s": statistics.median(over), "submit_to_process_start_s": dispatch,
+            "median_submit_to_process_start_s": statistics.median(dispatch)}
 
 
 def bench_health_under_load(root: Path, clients: int, seconds: float) -> dict:

@@ -353,7 +353,11 @@ def create_app(data_dir: str | os.PathLike, config: ServeConfig | None = None, *
     @asynccontextmanager
     async def lifespan(app):
         svc.pool.start()
-        threading.Thread(target=_warm, name="flame-serve-warm", daemon=True).start()
+        # warm the validators once the server answers (the imports would hold the GIL
+        # while it starts)
+        warm = threading.Timer(1.0, _warm)
+        warm.daemon = True
+        warm.start()
         try:
             yield
         finally:
