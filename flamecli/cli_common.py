@@ -304,7 +304,21 @@ def clean_json(value: Any) -> Any:
 
 
 def print_json(obj: Any) -> None:
-    click.echo(json.dumps(clean_json(obj), indent=2, allow_nan=False))
+    text = json.dumps(clean_json(obj), indent=2, allow_nan=False)
+    try:
+        click.echo(text)
+    except OSError as exc:  # stdout on a full disk, or closed
+        exc.flame_path = "standard output"
+        _silence_stdout()
+        raise
+
+
+def _silence_stdout() -> None:
+    """After stdout failed, later writes (and the flush at exit) must not fail again."""
+    try:
+        sys.stdout = open(os.devnull, "w")
+    except OSError:
+        pass
 
 
 def warn(message: str) -> None:
@@ -336,7 +350,10 @@ def handle_errors(fn: Callable) -> Callable:
             _fail(as_json, _error("interrupted", what), EXIT_INTERRUPTED)
         except OSError as exc:
             if exc.errno == errno.EPIPE:  # stdout closed by the reader (| head): nothing to say
+                _silence_stdout()
                 sys.exit(EXIT_FAILED)
+            if exc.filename is None and getattr(exc, "flame_path", None) is None:
+                _silence_stdout()  # most likely stdout itself (a full disk, a closed terminal)
             _fail(as_json, _error("io", io_message(exc)), EXIT_FAILED)
         except MemoryError:
             _fail(as_json, _error("memory", "out of memory (see --max-memory and the estimate "
@@ -354,7 +371,7 @@ def handle_errors(fn: Callable) -> Callable:
 
 
 def io_message(exc: OSError) -> str:
-    path = exc.filename if exc.filename is not None else getattr(exc, "flame_path", None)
+    path = getattr(exc, "flame_path", None) or exc.filename
     reason = exc.strerror or str(exc)
     return f"cannot write {path}: {reason}" if path is not None else f"input/output error: {reason}"
 
@@ -370,7 +387,10 @@ def _ignore_interrupts() -> None:
 
 def _fail(as_json: bool, error: dict, code: int, exit: bool = True) -> None:
     if as_json:
-        print_json({"error": error})
+        try:
+            print_json({"error": error})
+        except OSError:  # stdout itself failed: stderr still says what happened
+            pass
     label = {EXIT_BAD_INPUT: "error", EXIT_INTERRUPTED: "interrupted"}.get(code, "failed")
     where = ""
     if error.get("stage"):

@@ -65,7 +65,10 @@ def _warm_marker(key) -> "Path":
     import numba
 
     here = Path(__file__).resolve().parent
-    sources = sorted(here.glob("*.py")) + sorted((here.parent / "plugins").glob("*.py"))
+    sources = []
+    for package in (here, here.parent / "plugins"):
+        cached = {p.name.split(".")[0] for p in (package / "__pycache__").glob("*.nbi")}  # modules with kernels
+        sources += sorted(p for p in package.glob("*.py") if p.stem in cached or numba.config.CACHE_DIR)
     stamp = repr((key, [(p.name, p.stat().st_mtime_ns) for p in sources]))
     folder = Path(numba.config.CACHE_DIR) if numba.config.CACHE_DIR else here / "__pycache__"
     name = f".flamecli-warm-{hashlib.sha1(stamp.encode()).hexdigest()[:16]}"

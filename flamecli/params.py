@@ -47,6 +47,8 @@ class Param:
         ``where`` names the value in messages (default ``parameter 'NAME'``; an option's
         ``--NAME``)."""
         shown = value if (where is not None and isinstance(value, str)) else repr(value)  # as typed
+        if len(shown) > 60:
+            shown = shown[:40] + f"... ({len(shown)} characters)"
         where = where or f"parameter '{self.name}'"
         if self.kind is str and self.choices is None:
             if not isinstance(value, str):

@@ -285,3 +285,26 @@ def test_a_heat_solve_that_stops_above_its_tolerance_says_so_once():
     assert res.stderr.count("heat solve stopped at maxiter = 1") == 1
     res = CliRunner().invoke(main, ["simulate", "--steps", "4", "--json"], catch_exceptions=False)
     assert json.loads(res.stdout)["heat"]["converged"] is True and "maxiter" not in res.stderr
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_stdout_on_a_full_disk_is_kind_io_without_traceback():
+    with open("/dev/full", "w") as full:
+        proc = subprocess.run([sys.executable, "-m", "flamecli", "params", "--json"], stdout=full,
+                              stderr=subprocess.PIPE, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert "cannot write standard output: No space left on device" in proc.stderr
+    assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr
+
+
+def test_compile_notice_is_quiet_once_the_kernels_are_cached():
+    from flamecli import jit
+
+    key = ("test-only", os.getpid(), time.time_ns())
+    marker = jit._warm_marker(key)
+    try:
+        assert not jit.compiled_before(key)
+        jit.mark_compiled(key)
+        assert jit.compiled_before(key)
+    finally:
+        marker.unlink(missing_ok=True)
