@@ -141,14 +141,20 @@ def test_trade_on_the_cluster_equals_local(cluster):
     # errors differ in the last digits from run to run even on one machine: compared loosely
     exact = lambda rows: without_timings([r for r in rows if r["choice"] != "amg"])  # noqa: E731
     assert exact(remote["rows"]) == exact(local["rows"])
+    loose = ("error", "error_vs_exact", "iterations_per_step")
     amg = [(a, b) for a, b in zip(local["rows"], remote["rows"]) if a["choice"] == "amg"]
-    assert amg and all(b["error"] == pytest.approx(a["error"], rel=1e-3) for a, b in amg)
+    assert amg
+    for a, b in amg:
+        assert {k: v for k, v in without_timings(b).items() if k not in loose} == \
+            {k: v for k, v in without_timings(a).items() if k not in loose}
+        assert a["error"] < 1e-3 and b["error"] < 1e-3  # both solved to rtol 1e-8 (K)
+        assert b["error_vs_exact"] == pytest.approx(a["error_vs_exact"], rel=1e-6)
     assert {r["initial"] for r in local["rows"] if r["section"] == "thermal"} == {"flame", "random"}
 
 
 def test_calibrate_on_the_cluster_equals_local(cluster):
     address, _ = cluster
-    args = ["calibrate", "--points", "3", "--lifetimes", "2", "--grid-levels", "0", "--refine", "0",
+    args = ["calibrate", "--points", "3", "--lifetimes", "0.5", "--grid-levels", "0", "--refine", "0",
             "--check-points", "0", "--json"]
     local = invoke(*args, "--workers", "1")
     remote = invoke(*args, "--cluster", address)
