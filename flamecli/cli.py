@@ -238,12 +238,22 @@ def _num(x) -> str:
 @click.option("--preview", default=None, metavar="gif|apng", help="Also write an animated preview.")
 @click.option("--flipbook", default=None, metavar="COLSxROWS",
               help="Also write a sprite sheet (flipbook.png + flipbook.json) of the last COLS*ROWS frames.")
+@click.option("--format", "formats", default="png", show_default=True, metavar="png|exr|png,exr",
+              help="Frame files: png (8-bit sRGB, straight alpha), exr (linear light, half float, "
+                   "premultiplied alpha, for compositors; needs flamecli[exr]) or both.")
+@click.option("--export", "exports", default=None, metavar="vdb,ply",
+              help="Also write, per frame: vdb (OpenVDB volume: grids density, temperature, flame, "
+                   "velocity) and/or ply (the particles: x y z vx vy vz temperature density; needs "
+                   "flamecli[ply]).")
+@click.option("--motion-vectors", is_flag=True,
+              help="With --flipbook: also write flipbook_motion.png, each pixel's screen-space motion to "
+                   "the next frame, in the flipbook's layout (encoding in flipbook.json).")
 @click.option("--overwrite", is_flag=True, help="Allow writing into a non-empty folder this command did not make.")
 @click.option("--json", "as_json", is_flag=True, help="Print the manifest as one JSON object on stdout.")
 @click.option("--quiet", is_flag=True, help="No progress bar and no renderer notice.")
 @handle_errors
 def render(out_dir, duration, fps, steps, every, preroll, size, renderer, ramp, camera, preview, flipbook,
-           overwrite, as_json, quiet, **kwargs) -> None:
+           formats, exports, motion_vectors, overwrite, as_json, quiet, **kwargs) -> None:
     """Simulate a flame and render it to PNG frames (RGBA, sRGB, straight alpha, transparent).
 
     By default 4 simulated seconds at 30 frames per second (--duration, --fps), after a
@@ -251,7 +261,8 @@ def render(out_dir, duration, fps, steps, every, preroll, size, renderer, ramp, 
     voxel grid and the camera frame the flame's extent over all of it. Every file is
     written under a temporary name and renamed; manifest.json (the resolved scene, loadable
     as a preset, plugins and versions, timings, each frame's step and time, and the look
-    metrics of `flame look`) is written last.
+    metrics of `flame look`) is written last. --format exr, --export vdb,ply and
+    --motion-vectors add files for compositors, renderers and game engines (docs/exports.md).
     """
     import math
 
@@ -275,7 +286,7 @@ def render(out_dir, duration, fps, steps, every, preroll, size, renderer, ramp, 
             out_dir=out_dir, size=size,
             renderer=renderer or scene.plugins.get("renderer") or "auto", ramp=ramp or scene.ramp or "blackbody",
             camera=camera, fps=fps, preview=preview, flipbook=flipbook, overwrite=overwrite, quiet=quiet,
-            settings=dict(resolved.params),
+            settings=dict(resolved.params), formats=formats, exports=exports, motion_vectors=motion_vectors,
             on_start=None if rec is None else rec.begin,
             step_callback=rec,
             on_frame=None if rec is None else (lambda img, frame: rec.log_frame(img, frame["step"], sim_time=frame["sim_time"])))
@@ -291,6 +302,11 @@ def render(out_dir, duration, fps, steps, every, preroll, size, renderer, ramp, 
                f"encode {ms['encode']:.1f}")
     click.echo(f"playback: {manifest['fps']:g} fps shows {manifest['simulated_seconds_per_playback_second']:.4g} "
                f"simulated seconds per second")
+    exported = manifest.get("exports") or {}
+    extra = [f for f in exported.get("formats", []) if f != "png"] + exported.get("exports", []) \
+        + (["motion vectors"] if exported.get("motion_vectors") else [])
+    if extra:
+        click.echo(f"exports: {', '.join(extra)} (listed in manifest.json; docs/exports.md)")
 
 
 # --------------------------------------------------------------------------- measure

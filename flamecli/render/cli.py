@@ -23,6 +23,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from .. import __version__
+from ..export.session import ExportSession
 from ..params import BadInput
 from . import output
 from .camera import Camera, box_corners, fit_camera
@@ -198,7 +199,9 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
                fps: float = DEFAULT_FPS, preview: Any = None, flipbook: Any = None, overwrite: bool = False,
                quiet: bool = False, settings: Mapping[str, Any] | None = None,
                ramp_base_dir: str | Path | None = None, on_start: Callable | None = None,
-               step_callback: Callable | None = None, on_frame: Callable | None = None) -> dict:
+               step_callback: Callable | None = None, on_frame: Callable | None = None,
+               formats: Any = None, exports: Any = None, motion_vectors: bool = False,
+               vdb_compression: str = "zip", vdb_velocity: bool = True) -> dict:
     """Simulate and render a sequence into ``out_dir``; returns the manifest (also written
     to ``out_dir/manifest.json``, last).
 
@@ -215,6 +218,12 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     Hooks (for recording the run): ``on_start(sim)`` once the simulation exists,
     ``step_callback(sim)`` after every step, ``on_frame(rgba8, frame)`` after every frame
     (``frame`` is the manifest's entry: file, step, time, particles).
+
+    Exports (:mod:`flamecli.export`, docs/exports.md): ``formats`` ``png`` (default), ``exr``
+    or both; ``exports`` ``vdb``, ``ply`` or both; ``motion_vectors`` (with ``flipbook``); each
+    file is listed in its frame's ``files`` with format and channels (``vdb_compression``
+    ``zip`` or ``none``; ``vdb_velocity`` adds a velocity grid).  A missing library is a
+    ``BadInput`` naming the extra to install, raised before the simulation starts.
     """
     from ..look import PARTICLES_FILE, look_of_frames, look_of_particle_images, particle_images, save_particles
 
@@ -225,6 +234,9 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     cam_spec = parse_camera(camera)
     sheet = parse_flipbook(flipbook)
     preview_kind = parse_preview(preview)
+    session = ExportSession.from_options(formats, exports, motion_vectors, flipbook=sheet, preview=preview_kind,
+                                         vdb_compression=vdb_compression,
+                                         vdb_velocity=vdb_velocity)  # libraries checked here
     fps = _number_in("--fps", fps, *FPS_RANGE, "frames per second")
     colour_ramp = parse_ramp(ramp, base_dir=ramp_base_dir)
     say = output.stderr_say(quiet)
@@ -235,6 +247,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     if sheet is not None:
         output.flipbook_frames(n_frames, *sheet)  # too few frames fails now, not after the run
     out = output.prepare_out_dir(out_dir, overwrite)
+    session.start(out, n_frames, sheet)
     if on_start is not None:
         on_start(sim)
     values = {**dict(getattr(sim, "params", {}) or {}), **dict(settings or {})}
@@ -244,7 +257,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     t_vis = rs.visible_temperature or rs.t_cool + transfer.ramp.visible_fraction() * (rs.t_hot - rs.t_cool)
     engine, engine_info = select_renderer(renderer, values, say=say)
     stage = {"preroll": 0.0, "simulate": 0.0, "splat": 0.0, "render": 0.0, "encode": 0.0,
-             "preview": 0.0, "flipbook": 0.0}
+             "export": 0.0, "preview": 0.0, "flipbook": 0.0}
     frames: list[dict] = []
     clip_warned = False
     from ..cli_common import Progress
@@ -277,6 +290,9 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
                 frames.append({"file": output.FRAME_PATTERN.format(len(frames)), "step": int(sim.step_index),
                                "time": float(sim.time) - time_after_preroll, "sim_time": float(sim.time),
                                "particles": int(sim.state.n)})
+                t0 = time.perf_counter()
+                session.particles(len(frames) - 1, frames[-1], sim)  # PLY files; motion keeps velocities
+                stage["export"] += time.perf_counter() - t0
                 progress.update(1)
         finally:
             progress.close()
@@ -294,6 +310,8 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         splat_args = dict(support_radius=float(sim.h), particle_mass=float(sim.params["particle_mass"]),
                           rest_density=float(sim.params["rest_density"]), t_cool=rs.t_cool, t_hot=rs.t_hot)
 
+        session.begin(grid=grid, camera=cam, size=(width, height), settings=rs, transfer=transfer,
+                      engine=engine, frames=frames)
         # pass 2: render every frame with the one grid, camera and transfer
         progress = Progress(n_frames, "rendering", quiet=quiet)
         images: list[np.ndarray] = []
@@ -307,9 +325,12 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
                 image = engine.render(volume, cam, transfer, (width, height))
                 t3 = time.perf_counter()
                 rgba8 = to_srgb8(image)
-                output.write_png(out / frame["file"], rgba8)
+                if session.png:
+                    output.write_png(out / frame["file"], rgba8)
                 images.append(rgba8)
                 t4 = time.perf_counter()
+                session.frame(i, frame, image, volume)  # EXR from the float image, VDB from the voxels
+                stage["export"] += time.perf_counter() - t4
                 if on_frame is not None:
                     on_frame(rgba8, frame)
                 stage["splat"] += t2 - t1
@@ -324,6 +345,9 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         finally:
             progress.close()
         runtime_info = dict(getattr(engine, "info", {}) or {})
+        t0 = time.perf_counter()
+        exports_meta = session.end()  # the motion-vector sheet
+        stage["export"] += time.perf_counter() - t0
     finally:
         close = getattr(engine, "close", None)
         if close is not None:
@@ -351,7 +375,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         t0 = time.perf_counter()
         sheet_meta = output.write_flipbook(out, frames, *sheet, fps=fps,
                                            simulated_seconds_per_frame=seconds_per_frame,
-                                           warn=output.stderr_warn)
+                                           warn=output.stderr_warn, motion_vectors=exports_meta.get("motion"))
         stage["flipbook"] = time.perf_counter() - t0
     stage["total"] = time.perf_counter() - t_start
 
@@ -386,6 +410,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         "particles_file": PARTICLES_FILE,
         "look": {**look, "particles": look_particles},
         "preview": preview_name,
+        "exports": exports_meta,
         "flipbook": None if sheet_meta is None else {"image": output.FLIPBOOK_IMAGE,
                                                      "sidecar": output.FLIPBOOK_JSON,
                                                      "cols": sheet[0], "rows": sheet[1]},
