@@ -355,6 +355,8 @@ def handle_errors(fn: Callable) -> Callable:
             if exc.filename is None and getattr(exc, "flame_path", None) is None:
                 _silence_stdout()  # most likely stdout itself (a full disk, a closed terminal)
             _fail(as_json, _error("io", io_message(exc)), EXIT_FAILED)
+        except (click.exceptions.Exit, click.ClickException, click.Abort):
+            raise  # click's own control flow: FlameGroup answers these
         except MemoryError:
             _fail(as_json, _error("memory", "out of memory (see --max-memory and the estimate "
                                             "the run is checked against)"), EXIT_FAILED)
