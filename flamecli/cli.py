@@ -367,6 +367,8 @@ def measure(window, seeds, sweep, points, value_range, workers, cluster, as_json
             result = m.measure(scene, window=win, seeds=seeds, threads=opts.get("threads"),
                                callback=record if rec is not None else None)
         result.pop("per_seed")
+        if len(result["seeds"]) < 2:  # one seed has no standard error: null, not 0
+            result["stderr"] = {k: None for k in result["stderr"]}
         if as_json:
             print_json(result)
         else:
