@@ -143,9 +143,10 @@ def test_viscosity_laplacian_is_the_laplacian_of_the_viscosity_kernel(h):
 
 def test_kernel_gradients_sum_to_zero_over_a_symmetric_neighbourhood():
     """Over a point-symmetric neighbourhood sum_j grad W(x_i - x_j) = 0, and the first moment
-    sum_j (x_j - x_i) (x) grad_i W = -(1/3) sum_j |s_j| ... is isotropic: both with the code's
-    kernel, through the solver's own PBF correction (a particle at the centre of a symmetric
-    block does not move) and through its vorticity (a uniform flow has none)."""
+    sum_j (x_i - x_j) (x) grad W(x_i - x_j) is a multiple of the identity (on a cubic
+    lattice): with the code's kernel, through the solver's own PBF correction (a particle at
+    the centre of a symmetric block does not move) and through its vorticity (a uniform flow
+    has none)."""
     pts = lattice(5, 0.8 * A)
     c = centre_index(pts)
     d = pts[c] - np.delete(pts, c, axis=0)
@@ -384,7 +385,7 @@ def test_simulation_density_constraint_stage_moves_by_the_thesis_correction():
 
 
 # --------------------------------------------------------------------------- XSPH, eq. 2.13
-@pytest.mark.parametrize("r", [0.3 * H, 0.8 * H])
+@pytest.mark.parametrize("r", [0.3 * H, 0.8 * H], ids=["0.3h", "0.8h"])
 def test_xsph_two_particles_move_towards_each_other_by_the_stated_fraction(r):
     """eq. 2.13, thesis-literal (no m/rho): v_i += eps sum_j (v_j - v_i) W.  Two particles:
     their velocity difference shrinks by the factor 1 - 2 eps W(r), their mean is kept."""
@@ -568,6 +569,26 @@ def test_heat_flows_from_hot_to_cold_at_the_rate_of_eq_2_39():
     assert T.sum() == pytest.approx(1400.0, rel=1e-13)
     assert T[0] - T[1] == pytest.approx(400.0 / (1 + 2 * a), rel=1e-9)
     assert 0.0 < a < 1.0 and T[0] - T[1] < 400.0 - 1.0
+
+
+def test_explicit_heat_step_is_forward_euler_eq_2_40():
+    """The prior work's scheme, T^{n+1} = T^n + dt f(T^n): for the same pair as above the
+    difference shrinks by (1 - 2 a) instead of 1 / (1 + 2 a)."""
+    sim = Simulation(load_preset("thesis").with_changes(plugins={"thermal": "explicit"},
+                                                        overrides={"emission_rate": 0.0, "floor": False}),
+                     warmup=False)
+    x = np.array([[0.0, 2.0, 0.0], [0.12, 2.0, 0.0]])
+    place(sim, x)
+    sim.state.T[:] = [900.0, 500.0]
+    find_neighbours_at_positions(sim)
+    sim._density()
+    sim._heat()
+    rho = M * (float(W(0.0)) + float(W(0.12 ** 2)))
+    k = sim.params["conductivity"]
+    a = sim.dt / rho * (4 * k * k / (2 * k)) * M / rho * 45.0 / (math.pi * H ** 6) * (H - 0.12)
+    T = sim.state.T
+    assert T.sum() == pytest.approx(1400.0, rel=1e-13)
+    assert T[0] - T[1] == pytest.approx(400.0 * (1 - 2 * a), rel=1e-9)
 
 
 def test_deletion_removes_only_cooled_and_escaped_particles():
