@@ -26,7 +26,7 @@ Usage (from the repository root, in the project's virtual environment)::
     python scripts/mutation.py --list           # the mutants, nothing run
     python scripts/mutation.py --jit --tests "-m 'not slow'"   # the whole fast suite, compiled
 
-Run it by hand, not in CI: all mutants take about 20 minutes on two cores without the JIT.
+Run it by hand, not in CI: all mutants take about 35 minutes on two (busy) cores without the JIT.
 """
 from __future__ import annotations
 
@@ -48,6 +48,7 @@ BASE_TESTS = ("tests/physics", "tests/test_kernels.py", "tests/test_pbf.py")
 HEAT_TESTS = ("tests/test_heat.py",)
 #: Results of every run, merged by mutant id, so that ``--only`` reruns update the report.
 RESULTS = Path(__file__).with_suffix(".results.json")
+DEFAULT_REPORT = ROOT / "docs" / "mutation.md"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -300,6 +301,11 @@ def write_report(path: Path, rows: list[dict], args, baseline: dict | None) -> N
         m = by_id[r["id"]]
         result = f"{r['status']} ({r['seconds']:.0f} s, {r['rev']})"
         lines.append(f"| `{m.id}` | {m.path} | {m.equation} | {m.what} | {result} | {r['detail'] or '-'} |")
+    earlier = [r for r in rows if r.get("history")]
+    if earlier:
+        lines += ["", "## Survivors of earlier runs, killed by tests added since", ""]
+        for r in earlier:
+            lines.append(f"- `{r['id']}`: {'; '.join(r['history'])}; killed at {r['rev']} by {r['detail']}")
     lines += ["", "## Survivors", ""]
     if not survived:
         lines.append("None.")
@@ -318,7 +324,7 @@ def main(argv=None) -> int:
                                                         "NUMBA_DISABLE_JIT=1")
     ap.add_argument("--tests", default=None, help="pytest arguments instead of the per-mutant physics tests")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per mutant before it counts as killed")
-    ap.add_argument("--report", default=str(ROOT / "docs" / "mutation.md"), help="where to write the report")
+    ap.add_argument("--report", default=str(DEFAULT_REPORT), help="where to write the report")
     ap.add_argument("--scratch", default=None, help="directory for the copies (default: a new one under /tmp)")
     ap.add_argument("--keep", action="store_true", help="keep the copies")
     ap.add_argument("--skip-baseline", action="store_true", help="do not rerun the unmutated copy's tests")
@@ -370,11 +376,19 @@ def main(argv=None) -> int:
     finally:
         if not args.keep:
             shutil.rmtree(scratch, ignore_errors=True)
-    merged = json.loads(RESULTS.read_text()) if RESULTS.exists() and not args.fresh else {}
-    merged.update({r["id"]: r for r in rows})
+    results = RESULTS if Path(args.report) == DEFAULT_REPORT else Path(args.report).with_suffix(".results.json")
+    merged = json.loads(results.read_text()) if results.exists() and not args.fresh else {}
+    for r in rows:  # remember a survivor that a later run (with a new test) kills
+        prev = merged.get(r["id"])
+        history = list(prev.get("history", [])) if prev else []
+        if prev and prev["status"] == "survived" and r["status"] != "survived":
+            history.append(f"survived at {prev['rev']}")
+        if history:
+            r["history"] = history
+        merged[r["id"]] = r
     if baseline is not None:
         merged["_baseline"] = baseline
-    RESULTS.write_text(json.dumps(merged, indent=1) + "\n")
+    results.write_text(json.dumps(merged, indent=1) + "\n")
     rows = [merged[m.id] for m in MUTANTS if m.id in merged]
     write_report(Path(args.report), rows, args, merged.get("_baseline"))
     unexplained = [r["id"] for r in rows if r["status"] == "survived" and r["id"] not in EQUIVALENT]
