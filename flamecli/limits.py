@@ -83,11 +83,16 @@ def estimate(particles: float, neighbours_each: float) -> int:
 
 
 def check(particles: float, neighbours_each: float, driver: str, max_memory: int | None = None) -> dict:
-    """Refuse (:class:`BadInput`) a run whose estimate exceeds ``max_memory`` (default: what
-    the machine has available); ``driver`` names the parameter that sets the count."""
+    """Refuse (:class:`BadInput`) a run whose estimate exceeds ``max_memory`` or what the
+    machine has available, whichever is less; ``driver`` names the parameter that sets the
+    count."""
     need = estimate(particles, neighbours_each)
-    limit = available_memory() if max_memory is None else int(max_memory)
-    where = "--max-memory" if max_memory is not None else "the memory available on this machine"
+    available = available_memory()
+    limit = available if max_memory is None else min(int(max_memory), available)  # never above the machine's
+    where = "--max-memory" if limit != available else "the memory available on this machine"
+    if BASE_BYTES > limit:
+        raise BadInput(f"{where} ({_size(limit)}) is below what flamecli itself needs (about "
+                       f"{_size(BASE_BYTES)} before any particle)")
     if need > limit:
         raise BadInput(f"{driver}: about {particles:,.0f} live particles with about "
                        f"{min(neighbours_each, max(particles, 1.0)):,.0f} neighbours each need an estimated "
