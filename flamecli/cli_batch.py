@@ -33,7 +33,7 @@ from typing import Any, Mapping
 
 import click
 
-from .cli_common import EXIT_FAILED, Progress, atomic_path, handle_errors, print_json, warn
+from .cli_common import EXIT_FAILED, Progress, atomic_path, declared_option, handle_errors, print_json, warn
 from .distributed import cluster_option, for_command
 from .params import BadInput
 
@@ -224,8 +224,8 @@ def format_batch(result: Mapping[str, Any]) -> str:
 @click.argument("file", type=click.Path(dir_okay=False))
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
               help="Folder for the jobs' folders (default: the file's name without its suffix, here).")
-@click.option("--workers", type=int, default=1, show_default=True,
-              help="Local processes running jobs at once (each job gets its share of the cores).")
+@declared_option("--workers", kind=int, default=1, low=1, high=1024, show_default=True,
+                 help="Local processes running jobs at once (each job gets its share of the cores).")
 @cluster_option
 @click.option("--overwrite", is_flag=True, help="Let renders replace files in existing folders.")
 @click.option("--json", "as_json", is_flag=True, help='Print one JSON object {"jobs": [...], "summary": {...}}.')

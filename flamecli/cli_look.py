@@ -12,7 +12,7 @@ from pathlib import Path
 
 import click
 
-from .cli_common import handle_errors, print_json
+from .cli_common import declared_option, handle_errors, print_json
 from .look import KEYS
 
 #: The standard measuring set-up (`flame render --preset P --duration 4 --fps 30 --size
@@ -88,7 +88,8 @@ def render_case(preset: str, knobs: dict, out: Path, seed: int, quiet: bool = Tr
 @click.command("look")
 @click.option("--preset", "presets", multiple=True, metavar="NAME",
               help="Preset(s) to measure (repeatable; default: every preset and a few knob combinations).")
-@click.option("--seed", type=int, default=3, show_default=True, help="Seed of every case.")
+@declared_option("--seed", kind=int, default=3, low=0, high=2 ** 63 - 1, show_default=True, show_range=False,
+                 help="Seed of every case (0 or more).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
               help="Keep each case's frames under DIR/<case> (default: a temporary folder).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
