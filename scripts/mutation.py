@@ -164,6 +164,10 @@ MUTANTS: tuple[Mutant, ...] = (
            "self._emit_carry -= count", "self._emit_carry = 0.0"),
     Mutant("solver-cooling-per-step", S, "2.53 / METHOD 9.7", "cooling per step, not per second",
            'self.state.T[:] -= self.params["cooling_rate"] * self.dt', 'self.state.T[:] -= self.params["cooling_rate"]'),
+    Mutant("solver-delete-no-top-wall", S, "deletion", "particles above the domain's top are kept",
+           "| (x[:, 1] > self.domain_high[1]))", ")"),
+    Mutant("solver-delete-walls-count", S, "deletion", "a cooled particle outside counted as a wall deletion too",
+           "walls = outside & ~cooled", "walls = outside"),
 )
 
 #: Survivors that cannot change results, with the reason.  Empty: every mutant must be killed.
@@ -293,6 +297,14 @@ def write_report(path: Path, rows: list[dict], args, baseline: dict | None) -> N
         + " The result column gives each"
         " mutant's run time and the commit it was made from.",
         "",
+        "Scope: the mutants cover the PBF and velocity stages (`flamecli/pbf.py`), the SPH kernels",
+        "(`flamecli/kernels.py`), the heat operator's assembly (`flamecli/heat.py`), the explicit",
+        "scheme (`plugins/thermal.py`) and the solver's own stages (`flamecli/solver.py`: emission,",
+        "the external force's call, the floor, cooling, deletion). Not mutated here: the CG/AMG",
+        "solvers' internals (guarded by tests/test_heat.py's agreement with a dense solve), the",
+        "neighbour searches (guarded by their bit-for-bit agreement with brute force), measurement,",
+        "control, mappers and rendering.",
+        "",
         "| mutant | file | eq. | the error | result | killed by |",
         "|---|---|---|---|---|---|",
     ]
@@ -331,7 +343,14 @@ def main(argv=None) -> int:
     ap.add_argument("--fresh", action="store_true", help="forget earlier results (else --only runs merge into them)")
     ap.add_argument("--source", default="HEAD", help="the commit to mutate (default HEAD), or 'worktree' for the "
                                                      "files as they are now")
+    ap.add_argument("--report-only", action="store_true", help="rewrite the report from the stored results")
     args = ap.parse_args(argv)
+    if args.report_only:
+        results = RESULTS if Path(args.report) == DEFAULT_REPORT else Path(args.report).with_suffix(".results.json")
+        merged = json.loads(results.read_text())
+        write_report(Path(args.report), [merged[m.id] for m in MUTANTS if m.id in merged], args,
+                     merged.get("_baseline"))
+        return 0
     mutants = [m for m in MUTANTS if not args.only or any(m.id.startswith(p) for p in args.only)]
     if args.list:
         for m in mutants:

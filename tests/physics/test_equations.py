@@ -595,10 +595,11 @@ def test_deletion_removes_only_cooled_and_escaped_particles():
     sim = tiny_sim(floor=False)
     half = sim.params["domain_size"] / 2
     x = [[0.0, 1.0, 0.0], [half + 0.01, 1.0, 0.0], [0.0, 1.0, -half - 0.01], [0.0, 2 * half + 0.01, 0.0],
-         [1.0, 1.0, 1.0], [2.0, 1.0, 2.0]]
+         [1.0, 1.0, 1.0], [2.0, 1.0, 2.0], [-half - 0.01, 1.0, 0.0]]
     place(sim, x)
-    sim.state.T[:] = [700.0, 700.0, 700.0, 700.0, 649.0, 650.0]
+    sim.state.T[:] = [700.0, 700.0, 700.0, 700.0, 649.0, 650.0, 640.0]
     sim._deletion()
     assert sim.state.n == 2
     np.testing.assert_array_equal(sim.state.x, [[0.0, 1.0, 0.0], [2.0, 1.0, 2.0]])
-    assert sim.stats.deleted_cooled == 1 and sim.stats.deleted_walls == 3
+    # a particle both cooled and outside counts once, as cooled
+    assert sim.stats.deleted_cooled == 2 and sim.stats.deleted_walls == 3
