@@ -12,13 +12,13 @@ pytest.importorskip("uvicorn")
 from flamecli.serve.process import ServerProcess, wait_for  # noqa: E402
 
 CLIENTS = 50
-POLL_FOR_S = 15.0
+POLL_FOR_S = 10.0
 JOB = {"kind": "render", "threads": 1,
        "options": {"duration": 0.1, "fps": 30, "preroll": 0.05, "size": "16x24", "renderer": "raymarch"}}
 
 
 def test_fifty_clients_lose_no_job_and_health_answers_while_workers_are_busy(tmp_path):
-    server = ServerProcess(tmp_path / "data", workers=2, extra=("--threads-per-job", "1"),
+    server = ServerProcess(tmp_path / "data", workers=2, extra=("--threads-per-job", "1", "--job-nice", "0"),
                            log=tmp_path / "server.log").start()
     statuses: list[int] = []
     ids: list[str] = []

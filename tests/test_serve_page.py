@@ -56,7 +56,7 @@ def test_the_page_submits_a_render_and_shows_its_preview(tmp_path):
     from selenium.webdriver.support.ui import WebDriverWait
 
     browser, profile = _browser()
-    server = ServerProcess(tmp_path / "data", workers=1, extra=("--threads-per-job", "1"),
+    server = ServerProcess(tmp_path / "data", workers=1, extra=("--threads-per-job", "1", "--job-nice", "0"),
                            log=tmp_path / "server.log").start()
     try:
         browser.get(f"http://127.0.0.1:{server.port}/")

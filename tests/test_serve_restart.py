@@ -51,7 +51,7 @@ def _check_served(server, data, job_id):
 
 def test_sigkill_mid_run_loses_no_job(tmp_path):
     data = tmp_path / "data"
-    extra = ("--lease", LEASE, "--threads-per-job", "1")
+    extra = ("--lease", LEASE, "--threads-per-job", "1", "--job-nice", "0")
     a = ServerProcess(data, workers=2, extra=extra, log=tmp_path / "a.log").start()
     try:
         ids = [a.call("POST", "/jobs", JOB)[1]["id"] for _ in range(2)]
