@@ -10,7 +10,6 @@ manifest does not list).
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import secrets
@@ -23,7 +22,7 @@ import threading
 import time
 import zipfile
 from contextlib import asynccontextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Optional
 
