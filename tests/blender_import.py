@@ -6,7 +6,8 @@ so the comparisons happen on the test's side).
 Arguments after ``--``: ``report.json`` then any of ``vdb=PATH``, ``exr=PATH``, ``ply=PATH``
 (repeatable), and ``render=PNG`` to render the first imported volume with Cycles (the
 picture in docs/images/blender_vdb.png), through the camera of ``manifest=PATH`` (a
-``flame render`` manifest.json) where one is given before it.
+``flame render`` manifest.json) and with the colour ramp of ``lut=PATH`` (a JSON list of the
+ramp's lookup-table rows ``[r, g, b, a]``) where they are given before it.
 """
 import json
 import math
@@ -76,61 +77,57 @@ def render_volume(obj, path, manifest=None):
     def to_blender(p):
         return (p[0], -p[2], p[1])
 
-    # flamecli's own model: extinction render.opacity * density per metre, emission of the
-    # same strength with the blackbody ramp's colour at the flame grid's t (1000 K..4500 K),
-    # no scattering
+    # flamecli's own model (flamecli/render/colour.py): at a sample, t = the flame grid and
+    # (colour, a) = the ramp's lookup table at t; extinction sigma = render.opacity * density * a
+    # per metre, emission sigma * colour, no scattering.  The table comes from the test side
+    # (lut=PATH, a JSON list of [r, g, b, a] rows, linear), so any ramp renders as ours does.
+    lut = (manifest or {}).get("lut") or [[i / 255.0] * 3 + [1.0] for i in range(256)]
+    table = bpy.data.images.new("ramp", width=len(lut), height=1, alpha=True, float_buffer=True)
+    table.colorspace_settings.name = "Non-Color"
+    table.alpha_mode = "CHANNEL_PACKED"  # colour and opacity are separate numbers, not premultiplied
+    table.pixels[:] = [c for row in lut for c in row]
     material = bpy.data.materials.new("flame")
     material.use_nodes = True
     tree = material.node_tree
     nodes, links = tree.nodes, tree.links
     nodes.clear()
     out = nodes.new("ShaderNodeOutputMaterial")
-    shader = nodes.new("ShaderNodeVolumePrincipled")
-    shader.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-    shader.inputs["Density"].default_value = opacity
-    shader.inputs["Density Attribute"].default_value = "density"
     density = nodes.new("ShaderNodeAttribute")
     density.attribute_name = "density"
     flame = nodes.new("ShaderNodeAttribute")
     flame.attribute_name = "flame"
-    strength = nodes.new("ShaderNodeMath")
-    strength.operation = "MULTIPLY"
-    strength.inputs[1].default_value = opacity
-    links.new(density.outputs["Fac"], strength.inputs[0])
-    kelvin = nodes.new("ShaderNodeMapRange")
-    kelvin.inputs["To Min"].default_value = 1000.0
-    kelvin.inputs["To Max"].default_value = 4500.0
-    links.new(flame.outputs["Fac"], kelvin.inputs["Value"])
-    blackbody = nodes.new("ShaderNodeBlackbody")
-    links.new(kelvin.outputs["Result"], blackbody.inputs["Temperature"])
-    # flamecli's ramp: the black-body colour normalised to a largest channel of 1, times a
-    # brightness of 0.6 + 0.4 t (flamecli/render/colour.py)
-    rgb = nodes.new("ShaderNodeSeparateColor")
-    links.new(blackbody.outputs["Color"], rgb.inputs["Color"])
-    peak = nodes.new("ShaderNodeMath")
-    peak.operation = "MAXIMUM"
-    links.new(rgb.outputs[0], peak.inputs[0])
-    links.new(rgb.outputs[1], peak.inputs[1])
-    peak2 = nodes.new("ShaderNodeMath")
-    peak2.operation = "MAXIMUM"
-    links.new(peak.outputs["Value"], peak2.inputs[0])
-    links.new(rgb.outputs[2], peak2.inputs[1])
-    brightness = nodes.new("ShaderNodeMath")
-    brightness.operation = "MULTIPLY_ADD"
-    brightness.inputs[1].default_value = 0.4
-    brightness.inputs[2].default_value = 0.6
-    links.new(flame.outputs["Fac"], brightness.inputs[0])
-    factor = nodes.new("ShaderNodeMath")
-    factor.operation = "DIVIDE"
-    links.new(brightness.outputs["Value"], factor.inputs[0])
-    links.new(peak2.outputs["Value"], factor.inputs[1])
-    colour = nodes.new("ShaderNodeVectorMath")
-    colour.operation = "SCALE"
-    links.new(blackbody.outputs["Color"], colour.inputs[0])
-    links.new(factor.outputs["Value"], colour.inputs["Scale"])
-    links.new(colour.outputs["Vector"], shader.inputs["Emission Color"])
-    links.new(strength.outputs["Value"], shader.inputs["Emission Strength"])
-    links.new(shader.outputs["Volume"], out.inputs["Volume"])
+    # texel centres: t = 0 at the first texel's centre, 1 at the last one's
+    u = nodes.new("ShaderNodeMath")
+    u.operation = "MULTIPLY_ADD"
+    u.inputs[1].default_value = (len(lut) - 1) / len(lut)
+    u.inputs[2].default_value = 0.5 / len(lut)
+    links.new(flame.outputs["Fac"], u.inputs[0])
+    uv = nodes.new("ShaderNodeCombineXYZ")
+    uv.inputs["Y"].default_value = 0.5
+    links.new(u.outputs["Value"], uv.inputs["X"])
+    ramp = nodes.new("ShaderNodeTexImage")
+    ramp.image = table
+    ramp.interpolation = "Linear"
+    ramp.extension = "EXTEND"
+    links.new(uv.outputs["Vector"], ramp.inputs["Vector"])
+    sigma = nodes.new("ShaderNodeMath")
+    sigma.operation = "MULTIPLY"
+    sigma.inputs[1].default_value = opacity
+    links.new(density.outputs["Fac"], sigma.inputs[0])
+    sigma_a = nodes.new("ShaderNodeMath")
+    sigma_a.operation = "MULTIPLY"
+    links.new(sigma.outputs["Value"], sigma_a.inputs[0])
+    links.new(ramp.outputs["Alpha"], sigma_a.inputs[1])
+    absorb = nodes.new("ShaderNodeVolumeAbsorption")
+    absorb.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)  # absorbs all colours alike
+    links.new(sigma_a.outputs["Value"], absorb.inputs["Density"])
+    emit = nodes.new("ShaderNodeEmission")
+    links.new(ramp.outputs["Color"], emit.inputs["Color"])
+    links.new(sigma_a.outputs["Value"], emit.inputs["Strength"])
+    both = nodes.new("ShaderNodeAddShader")
+    links.new(absorb.outputs["Volume"], both.inputs[0])
+    links.new(emit.outputs["Emission"], both.inputs[1])
+    links.new(both.outputs["Shader"], out.inputs["Volume"])
     obj.data.materials.append(material)
 
     camera_data = bpy.data.cameras.new("camera")
@@ -178,7 +175,10 @@ def main():
                 report["ply"].append(import_ply(path))
             elif kind == "manifest":
                 with open(path) as fh:
-                    manifest = json.load(fh)
+                    manifest = {**(manifest or {}), **json.load(fh)}
+            elif kind == "lut":
+                with open(path) as fh:
+                    manifest = {**(manifest or {}), "lut": json.load(fh)}
             elif kind == "render":
                 report["render"] = render_volume(first_volume, path, manifest)
         except Exception:
