@@ -323,3 +323,14 @@ def test_a_port_in_use_is_exit_1(tmp_path):
         r = CliRunner().invoke(main, ["serve", "--port", str(port), "--workers", "0", "--data", str(tmp_path / "d")])
     assert r.exit_code == 1, r.output
     assert "could not start" in r.output
+
+
+def test_a_job_over_the_wall_time_limit_is_stopped_and_failed(tmp_path):
+    with TestClient(create_app(tmp_path / "d", workers=1, wall_seconds=0.5, threads_per_job=1)) as c:
+        r = c.post("/jobs", json={"kind": "render", "options": {**TINY, "duration": 10}})
+        assert r.status_code == 201, r.text
+        job_id = r.json()["id"]
+        job = _wait(c, job_id)
+        assert job["state"] == "failed"
+        assert job["error"]["kind"] == "limit" and "0.5 s" in job["error"]["message"]
+        assert c.get(f"/jobs/{job_id}/result").status_code == 404
