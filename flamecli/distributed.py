@@ -62,11 +62,15 @@ def for_command(cluster: str | None, workers: int | None, *, scenes: Iterable[An
     ``warm``) are warmed on every worker, and a cluster says on stderr where the work goes."""
     pairs = list(warm or ())
     pairs += [(s.plugins["neighbours"], s.plugins["thermal"]) for s in scenes]
+    import time
+
+    start = time.perf_counter()
     executor = executor_from_option(cluster, workers, warm=list(dict.fromkeys(pairs)) or None)
     if executor.remote and not quiet:
         import sys
 
-        print(f"flame: running on {executor.describe()}", file=sys.stderr, flush=True)
+        print(f"flame: running on {executor.describe()} (connected, workers set up and warmed in "
+              f"{time.perf_counter() - start:.1f} s)", file=sys.stderr, flush=True)
     return executor
 
 
