@@ -30,7 +30,7 @@ from .camera import Camera, box_corners, fit_camera
 from .colour import Transfer, parse_ramp, to_srgb8
 from .select import select_renderer
 from .settings import resolve_settings
-from .volume import VolumeGrid, splat_particles
+from .volume import VISIBLE_REACH, VolumeGrid, splat_particles
 
 MANIFEST_FORMAT = "flamecli.render/1"
 SIZE_LIMITS = (8, 8192)
@@ -141,6 +141,9 @@ DURATION_RANGE_S = (0.0, 600.0)  # (exclusive, inclusive]
 FPS_RANGE = (0.0, 240.0)  # (exclusive, inclusive]
 #: ``--size auto``: the longer side in pixels; the other follows the flame's aspect.
 AUTO_LONG_SIDE = 512
+#: The grid and the camera frame the box of this percentile (and 100 minus it) of the
+#: glowing gas's positions over the whole sequence.
+FRAME_PERCENTILE = 99.9
 #: A render keeps every frame's particles (float32 positions and temperatures) so that the
 #: grid and the camera frame the whole sequence; refuse a render that would need more.
 SNAPSHOT_BYTES_LIMIT = 4 * 2 ** 30
@@ -302,11 +305,17 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         nonempty = [x for x in visible if len(x)] or [x for x in snaps_x if len(x)]
         if not nonempty:
             raise BadInput("the flame has no particles in any frame: nothing to render")
-        grid = VolumeGrid.fit(np.concatenate(nonempty), float(sim.h), rs.voxel_size, rs.margin)
+        # the grid and the camera frame the flame's extent over the whole sequence (fitted
+        # once), less the rarest outliers: the box of the 0.1 to 99.9th percentile of the
+        # glowing gas (a stray outside it is cut off, and warned about below)
+        gas = np.concatenate(nonempty)
+        box = np.percentile(gas, [100 - FRAME_PERCENTILE, FRAME_PERCENTILE], axis=0)
+        grid = VolumeGrid.fit(box, float(sim.h), rs.voxel_size, rs.margin)
+        reach = VISIBLE_REACH * float(sim.h)
+        view_lo, view_hi = box[0] - reach, box[1] + reach
         if auto:
-            width, height = auto_size(grid.content_lo, grid.content_hi, cam_spec)
-        # the camera frames the flame's extent over the whole sequence (fitted once)
-        cam = fit_camera(cam_spec, grid.content_lo, grid.content_hi, (width, height))
+            width, height = auto_size(view_lo, view_hi, cam_spec)
+        cam = fit_camera(cam_spec, view_lo, view_hi, (width, height))
         splat_args = dict(support_radius=float(sim.h), particle_mass=float(sim.params["particle_mass"]),
                           rest_density=float(sim.params["rest_density"]), t_cool=rs.t_cool, t_hot=rs.t_hot)
 
@@ -336,10 +345,12 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
                 stage["splat"] += t2 - t1
                 stage["render"] += t3 - t2
                 stage["encode"] += t4 - t3
-                if not clip_warned and len(x) and volume.clipped > CLIP_WARN_FRACTION * len(x):
+                xv = visible[i]
+                cut = int(np.any((xv < grid.lo) | (xv > grid.hi), axis=1).sum()) if len(xv) else 0
+                if not clip_warned and len(xv) and cut > CLIP_WARN_FRACTION * len(xv) + 1:
                     clip_warned = True
                     output.stderr_warn(
-                        f"flame render: frame {i} (step {frame['step']}): {volume.clipped} of {len(x)} "
+                        f"flame render: frame {i} (step {frame['step']}): {cut} of {len(xv)} visible "
                         f"particles are outside the render grid and are cut off; raise render.margin")
                 progress.update(1)
         finally:
