@@ -71,6 +71,14 @@ def test_a_missing_library_names_the_extra(monkeypatch, name, module, extra):
         make_exporters([name])
 
 
+def test_every_registered_exporter_implements_the_interface():
+    from flamecli.export import EXPORTERS, FrameExporter
+
+    for name, exporter in zip(EXPORTERS, make_exporters(list(EXPORTERS))):
+        assert isinstance(exporter, FrameExporter) and exporter.name == name
+        assert EXPORTERS[name].extra is None or EXPORTERS[name].option in ("--format", "--export")
+
+
 # --------------------------------------------------------------------------- VDB
 def test_vdb_small_volume_reads_back_voxel_for_voxel(tmp_path):
     # a small ball: fewer than 64 leaves per internal node, where every tinyvdb accessor works

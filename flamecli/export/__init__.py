@@ -20,7 +20,7 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Protocol, Sequence, runtime_checkable
 
 from ..params import BadInput
 
@@ -74,7 +74,8 @@ class ExportContext:
     frames: list[dict] | None = None  # the manifest's frame entries (step, time, sim_time, ...)
 
     def frame_interval(self, index: int) -> float:
-        """Simulated seconds from frame ``index`` to the next (the last: from the one before)."""
+        """Simulated seconds from frame ``index`` to the next (the last: from the one before;
+        a single frame: 0, no motion)."""
         times = [float(f.get("sim_time", f["time"])) for f in self.frames or []]
         if len(times) < 2:
             return 0.0
@@ -82,6 +83,7 @@ class ExportContext:
         return times[i + 1] - times[i]
 
 
+@runtime_checkable
 class FrameExporter(Protocol):
     """``particles`` runs in the simulation pass, right after frame ``index`` was simulated
     (``sim`` holds that frame's particles); ``begin`` once the grid and camera are fitted;
@@ -176,7 +178,10 @@ def make_exporters(names: Sequence[str], **settings: Any) -> list[FrameExporter]
     for name in names:
         info = EXPORTERS[name]
         cls = getattr(importlib.import_module(info.module), info.cls)
-        out.append(cls.from_settings(settings) if hasattr(cls, "from_settings") else cls())
+        exporter = cls.from_settings(settings) if hasattr(cls, "from_settings") else cls()
+        if not isinstance(exporter, FrameExporter) or exporter.name != name:
+            raise TypeError(f"{info.module}.{info.cls} does not implement FrameExporter as {name!r}")
+        out.append(exporter)
     return out
 
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..params import BadInput
+from . import Exporter
 
 MOTION_IMAGE = "flipbook_motion.png"
 #: a pixel whose alpha rounds to 0 in the 8-bit frame (transparent there) gets no motion
@@ -147,7 +148,7 @@ def decode(rgba: np.ndarray, scale_px: float) -> np.ndarray:
     return (np.asarray(rgba, dtype=np.float64)[..., :2] - 128.0) / 127.0 * scale_px
 
 
-class MotionVectorExporter:
+class MotionVectorExporter(Exporter):
     """``--motion-vectors`` (with ``--flipbook``): ``flipbook_motion.png``, whose encoding the
     flipbook's sidecar describes (:meth:`end`'s dictionary goes to ``flipbook.json``)."""
 

@@ -43,6 +43,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from . import Exporter
+
 MAGIC = 0x56444220
 FILE_VERSION = 224  # OPENVDB_FILE_VERSION_MULTIPASS_IO and earlier features
 LIBRARY_VERSION = (10, 0)  # the library version the stream claims; readers only check the file version
@@ -294,7 +296,7 @@ def volume_grids(volume, t_cool: float, t_hot: float) -> list[FloatGrid]:
             FloatGrid("flame", t, active, UNKNOWN_CLASS, {"flamecli_units": units["flame"]})]
 
 
-class VdbExporter:
+class VdbExporter(Exporter):
     """``--export vdb``: one ``volume_NNNNN.vdb`` per frame, the renderer's own voxels."""
 
     name = "vdb"
