@@ -277,7 +277,7 @@ def test_motion_vectors_of_a_translated_volume(delta, ramp):
     # the 8-bit encoding keeps it within a pixel
     scale = max(1.0, float(np.abs(motion).max()))
     back = decode(encode(motion, scale), scale)
-    assert np.abs(back - motion).max() <= 0.5 * scale / 127 + 1e-9
+    assert np.abs(back - motion).max() <= 0.5 * scale / 127 * (1 + 1e-5)  # half an 8-bit step
 
 
 def test_motion_vectors_agree_between_the_renderers():
@@ -311,3 +311,40 @@ def test_motion_vectors_agree_between_the_renderers():
     covered = (a_gl > 0.5) & (a_rm > 0.5)
     assert covered.sum() > 200
     assert np.abs(mv_gl[covered] - mv_rm[covered]).max() < 0.5
+
+
+def test_exr_extra_channels_temperature_and_depth(tmp_path):
+    OpenEXR = pytest.importorskip("OpenEXR")
+    from flamecli.export import ExportContext
+    from flamecli.export.exr import FAR, ExrExporter
+    from types import SimpleNamespace
+
+    from flamecli.render.synthetic import column
+
+    # an upright column, hot (t = 1) at the top and cool at the bottom, seen from the front
+    vol = column(radius=0.25, height=2.0, voxel=0.05)
+    size = (48, 96)
+    cam = fit_camera(Camera(elevation=0.0), vol.grid.content_lo, vol.grid.content_hi, size)
+    transfer = Transfer(OPAQUE_RAMP, 3.0)
+    engine = RaymarchRenderer()
+    image = engine.render(vol, cam, transfer, size)
+    ctx = ExportContext(out=tmp_path, n_frames=1, grid=vol.grid, camera=cam, size=size, engine=engine,
+                        settings=SimpleNamespace(t_cool=650.0, t_hot=1000.0), transfer=transfer)
+    (entry,) = ExrExporter(("temperature", "Z")).frame(0, {}, image, vol, ctx)
+    assert entry["channels"] == ["R", "G", "B", "A", "temperature", "Z"]
+    with OpenEXR.File(str(tmp_path / entry["file"]), separate_channels=True) as f:
+        ch = f.channels()
+        temperature, depth = ch["temperature"].pixels, ch["Z"].pixels
+        assert temperature.dtype == depth.dtype == np.float32 and ch["R"].pixels.dtype == np.float16
+    alpha = image[..., 3]
+    shown = alpha > 0.5
+    rows = np.nonzero(shown.any(axis=1))[0]
+    top, bottom = rows[: len(rows) // 4], rows[-len(rows) // 4:]
+    t_top = temperature[top][shown[top]].mean()
+    t_bottom = temperature[bottom][shown[bottom]].mean()
+    assert 650.0 <= t_bottom < 750.0 < 900.0 < t_top <= 1000.0
+    # the depth lies between the column's front and its axis (the front is weighted most)
+    distance = cam.distance  # the camera looks at the column's axis from the front, level
+    assert np.all((depth[shown] > distance - 0.25 - 0.05) & (depth[shown] < distance + 0.05))
+    transparent = alpha < 0.5 / 255
+    assert np.all(depth[transparent] == FAR) and np.all(temperature[transparent] == 0)

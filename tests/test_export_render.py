@@ -123,6 +123,13 @@ def test_exr_only_writes_no_png_and_needs_png_for_a_flipbook(tmp_path):
         _render(tmp_path / "x", formats="exr", flipbook="1x2")
     with pytest.raises(BadInput, match="--motion-vectors needs --flipbook"):
         _render(tmp_path / "y", motion_vectors=True)
+    with pytest.raises(BadInput, match="need exr frames"):
+        _render(tmp_path / "z", exr_channels="Z")
+    # the extra channels, through run_render
+    m = _render(tmp_path / "extra", formats="exr", exr_channels="temperature,Z")
+    (entry,) = m["frames"][0]["files"]
+    assert entry["channels"] == ["R", "G", "B", "A", "temperature", "Z"]
+    assert entry["pixel_type"]["Z"] == "float" and "K" in entry["units"]["temperature"]
 
 
 @pytest.mark.parametrize("option, module, extra", [("--format=exr", "OpenEXR", "exr"),

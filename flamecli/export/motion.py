@@ -13,9 +13,9 @@ as the picture does:
 2. each voxel's motion to the next frame is the screen-space difference, in pixels, between
    the projections of its centre ``p`` and of ``p + v dt`` (``dt``: simulated seconds between
    frames; the exact perspective projection of the camera, not a linearisation);
-3. a motion component ``m`` is mapped to ``u = 1/2 + m / (2 M)`` (``M``: the largest motion
-   in the frame) and rendered as if it were the temperature, through a ramp whose colour is
-   ``u`` itself, with the picture's density and opacity.  The renderer then returns
+3. a motion component ``m`` is mapped onto ``u`` in [0, 1] (its range over the gas) and
+   rendered as if it were the temperature, through a ramp whose colour is ``u`` itself, with
+   the picture's density and opacity.  The renderer then returns
    ``R = sum_i w_i u_i`` and ``A = sum_i w_i`` with ``w_i`` the compositing weight of every
    sample along the ray, so ``R / A`` is the opacity-weighted mean ``u`` and so the
    opacity-weighted mean motion of what the pixel shows.
@@ -102,34 +102,52 @@ def _identity_transfer(transfer):
     return Transfer(Ramp("motion-identity", lut), transfer.opacity)
 
 
-def render_motion(engine, volume, camera, transfer, size, motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel opacity-weighted mean motion ``(H, W, 2)`` pixels and the alpha ``(H, W)``,
-    rendering each motion component through ``engine`` (see the module docstring)."""
-    from ..render.volume import Volume
-
+def picture_weight(volume, transfer) -> np.ndarray:
+    """The density the picture's extinction follows, ``[z, y, x]``: the volume's density,
+    times the ramp's opacity multiplier at each voxel's ``t`` where the ramp has one."""
     rho = volume.data[..., 0].astype(np.float64)
-    alpha_lut = transfer.lut[:, 3]
-    if not np.all(alpha_lut == 1.0):
-        # the picture's ramp scales extinction by its opacity column: weigh the gas the same way
+    if not np.all(transfer.lut[:, 3] == 1.0):
         with np.errstate(divide="ignore", invalid="ignore"):
             t = np.where(rho > 0, volume.data[..., 1] / np.where(rho > 0, rho, 1.0), 0.0)
         rho = rho * transfer.ramp.at(t)[..., 3]
-    identity = _identity_transfer(transfer)
+    return rho
+
+
+def render_weighted_mean(engine, volume, camera, transfer, size, field: np.ndarray, empty: float = 0.0,
+                         weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, the opacity-weighted mean of a voxel ``field`` ``[z, y, x]`` along the ray,
+    ``(H, W)`` (``empty`` where the 8-bit frame is transparent), and the alpha ``(H, W)``:
+    ``field`` is mapped onto [0, 1] and rendered through ``engine`` as if it were the
+    temperature, with the picture's density and opacity and a ramp whose colour is that value
+    (see the module docstring)."""
+    from ..render.volume import Volume
+
+    rho = picture_weight(volume, transfer) if weight is None else weight
+    gas = rho > 0
+    lo = float(field[gas].min()) if gas.any() else 0.0
+    hi = float(field[gas].max()) if gas.any() else 1.0
+    span = hi - lo if hi > lo else 1.0
+    u = np.clip((field - lo) / span, 0.0, 1.0)
+    data = np.stack([rho, rho * u], axis=-1).astype(np.float32)
+    image = np.asarray(engine.render(Volume(volume.grid, data), camera, _identity_transfer(transfer), size),
+                       dtype=np.float64)
+    a = image[..., 3]
+    shown = a > MIN_ALPHA
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mean = np.where(shown, lo + image[..., 0] / np.where(shown, a, 1.0) * span, empty)
+    return mean.astype(np.float32), a.astype(np.float32)
+
+
+def render_motion(engine, volume, camera, transfer, size, motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel opacity-weighted mean motion ``(H, W, 2)`` pixels and the alpha ``(H, W)``,
+    rendering each motion component through ``engine`` (see the module docstring)."""
+    weight = picture_weight(volume, transfer)
     width, height = size
     result = np.zeros((height, width, 2), dtype=np.float32)
     alpha = np.zeros((height, width), dtype=np.float32)
     for c in range(2):
-        comp = motion[..., c]
-        scale = float(np.abs(comp[rho > 0]).max()) if np.any(rho > 0) else 0.0
-        scale = max(scale, 1e-6)
-        u = 0.5 + comp / (2.0 * scale)
-        data = np.stack([rho, rho * u], axis=-1).astype(np.float32)
-        image = np.asarray(engine.render(Volume(volume.grid, data), camera, identity, size), dtype=np.float64)
-        a = image[..., 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            mean_u = np.where(a > MIN_ALPHA, image[..., 0] / np.where(a > MIN_ALPHA, a, 1.0), 0.5)
-        result[..., c] = (mean_u - 0.5) * 2.0 * scale
-        alpha = a.astype(np.float32)
+        result[..., c], alpha = render_weighted_mean(engine, volume, camera, transfer, size, motion[..., c],
+                                                     empty=0.0, weight=weight)
     return result, alpha
 
 

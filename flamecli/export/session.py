@@ -14,6 +14,13 @@ from ..params import BadInput
 from . import EXPORTERS, ExportContext, FrameExporter, frame_name, make_exporters, parse_exports, parse_formats
 
 
+def _channels(value: Any) -> tuple[str, ...]:
+    if value is None or value == "":
+        return ()
+    items = value.split(",") if isinstance(value, str) else value
+    return tuple(str(v).strip() for v in items if str(v).strip())
+
+
 @dataclass
 class ExportSession:
     formats: list[str]
@@ -24,7 +31,7 @@ class ExportSession:
     @classmethod
     def from_options(cls, formats: Any = None, exports: Any = None, motion_vectors: bool = False, *,
                      flipbook: Any = None, preview: Any = None, vdb_compression: str = "zip",
-                     vdb_velocity: bool = True) -> "ExportSession":
+                     vdb_velocity: bool = True, exr_channels: Any = ()) -> "ExportSession":
         fmts = parse_formats(formats)
         exps = parse_exports(exports)
         if motion_vectors and not flipbook:
@@ -34,9 +41,13 @@ class ExportSession:
             what = " and ".join(o for o, v in (("--flipbook", flipbook), ("--preview", preview)) if v)
             raise BadInput(f"{what} are made from the PNG frames: add png to --format "
                            f"(e.g. --format png,exr)")
+        if _channels(exr_channels) and "exr" not in fmts:
+            raise BadInput(f"EXR channels {', '.join(_channels(exr_channels))} need exr frames: "
+                           f"--format exr (or png,exr)")
         names = [n for n in fmts if n != "png"] + exps + (["motion"] if motion_vectors else [])
         return cls(fmts, exps, bool(motion_vectors),
-                   make_exporters(names, vdb_compression=vdb_compression, vdb_velocity=vdb_velocity))
+                   make_exporters(names, vdb_compression=vdb_compression, vdb_velocity=vdb_velocity,
+                                  exr_channels=_channels(exr_channels)))
 
     @property
     def png(self) -> bool:

@@ -204,7 +204,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
                ramp_base_dir: str | Path | None = None, on_start: Callable | None = None,
                step_callback: Callable | None = None, on_frame: Callable | None = None,
                formats: Any = None, exports: Any = None, motion_vectors: bool = False,
-               vdb_compression: str = "zip", vdb_velocity: bool = True) -> dict:
+               vdb_compression: str = "zip", vdb_velocity: bool = True, exr_channels: Any = ()) -> dict:
     """Simulate and render a sequence into ``out_dir``; returns the manifest (also written
     to ``out_dir/manifest.json``, last).
 
@@ -225,7 +225,8 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     Exports (:mod:`flamecli.export`, docs/exports.md): ``formats`` ``png`` (default), ``exr``
     or both; ``exports`` ``vdb``, ``ply`` or both; ``motion_vectors`` (with ``flipbook``); each
     file is listed in its frame's ``files`` with format and channels (``vdb_compression``
-    ``zip`` or ``none``; ``vdb_velocity`` adds a velocity grid).  A missing library is a
+    ``zip`` or ``none``; ``vdb_velocity`` adds a velocity grid; ``exr_channels``: extra EXR
+    channels ``temperature``, ``Z``).  A missing library is a
     ``BadInput`` naming the extra to install, raised before the simulation starts.
     """
     from ..look import PARTICLES_FILE, look_of_frames, look_of_particle_images, particle_images, save_particles
@@ -237,9 +238,10 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     cam_spec = parse_camera(camera)
     sheet = parse_flipbook(flipbook)
     preview_kind = parse_preview(preview)
+    # the exporters' libraries are checked here, before anything is simulated
     session = ExportSession.from_options(formats, exports, motion_vectors, flipbook=sheet, preview=preview_kind,
-                                         vdb_compression=vdb_compression,
-                                         vdb_velocity=vdb_velocity)  # libraries checked here
+                                         vdb_compression=vdb_compression, vdb_velocity=vdb_velocity,
+                                         exr_channels=exr_channels)
     fps = _number_in("--fps", fps, *FPS_RANGE, "frames per second")
     colour_ramp = parse_ramp(ramp, base_dir=ramp_base_dir)
     say = output.stderr_say(quiet)
