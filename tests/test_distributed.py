@@ -109,6 +109,7 @@ def test_a_worker_killed_mid_sweep_changes_nothing(cluster):
         thread.join(180)
         assert not thread.is_alive()
         assert pids[victim] not in client.run(os.getpid).values()  # the worker did die
+    client.wait_for_workers(2, timeout=120)  # its nanny starts a new one: the next tests see 2
     assert without_timings(out["r"]) == without_timings(local)
 
 
