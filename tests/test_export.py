@@ -256,7 +256,8 @@ def test_motion_vectors_of_a_translated_volume(delta, ramp):
     vol1 = _flame_volume(x + delta, T, grid)
     dt = 0.04
     velocity = voxel_velocity(grid, x, np.tile(np.asarray(delta) / dt, (len(x), 1)), SPLAT)
-    motion, alpha = render_motion(engine, vol0, cam, transfer, size, voxel_motion(grid, cam.view(size), velocity, dt))
+    motion, alpha = render_motion(engine, vol0, cam, transfer, size,
+                                  voxel_motion(grid, cam.view(size), velocity, dt))
     covered = alpha > 0.5
     assert covered.sum() > 200
     mean = motion[covered].mean(axis=0)
@@ -301,7 +302,8 @@ def test_motion_vectors_agree_between_the_renderers():
     cam = fit_camera(Camera(), grid.lo, grid.hi, size)
     transfer = Transfer(FADING_RAMP, 3.0)
     vol = _flame_volume(x, T, grid)
-    motion = voxel_motion(grid, cam.view(size), voxel_velocity(grid, x, np.tile(delta / 0.04, (len(x), 1)), SPLAT), 0.04)
+    velocity = voxel_velocity(grid, x, np.tile(delta / 0.04, (len(x), 1)), SPLAT)
+    motion = voxel_motion(grid, cam.view(size), velocity, 0.04)
     gl = GLRenderer(platform=probe.platform)
     try:
         mv_gl, a_gl = render_motion(gl, vol, cam, transfer, size, motion)

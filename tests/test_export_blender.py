@@ -1,8 +1,9 @@
 """A real client: Blender (Debian's 3.4.1, headless) opens what ``flame render`` exports.
 
 It imports each VDB with ``bpy.ops.object.volume_import`` (the grids density, temperature,
-flame and the vector grid velocity load without error, on our transform), loads the EXR with ``bpy.data.images.load``
-(same size, same pixels) and imports the PLY (every particle where we put it).  Skipped with
+flame and the vector grid velocity load without error, on our transform), loads the EXR with
+``bpy.data.images.load`` (same size, same pixels) and imports the PLY (every particle where we
+put it).  Skipped with
 a reason where ``blender`` is not installed, unless FLAMECLI_REQUIRE_BLENDER=1 (CI), where
 it fails instead.
 """
@@ -33,7 +34,8 @@ def blender():
 def run_blender(blender, report: Path, *items: str, timeout: float = 300) -> dict:
     proc = subprocess.run([blender, "-b", "--factory-startup", "--python", str(SCRIPT), "--",
                            str(report), *items], capture_output=True, text=True, timeout=timeout)
-    assert report.exists(), f"blender wrote no report (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    assert report.exists(), (f"blender wrote no report (exit {proc.returncode}):\n"
+                             f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
     result = json.loads(report.read_text())
     assert result["errors"] == [], result["errors"]
     return result
@@ -91,7 +93,8 @@ def test_blender_opens_vdb_exr_and_ply(blender, tmp_path):
         assert sorted(grids) == ["density", "flame", "temperature", "velocity"]
         for name, g in grids.items():
             assert g["loaded"]
-            assert (g["data_type"], g["channels"]) == (("VECTOR_FLOAT", 3) if name == "velocity" else ("FLOAT", 1))
+            expected = ("VECTOR_FLOAT", 3) if name == "velocity" else ("FLOAT", 1)
+            assert (g["data_type"], g["channels"]) == expected
             m = np.array(g["matrix"])
             np.testing.assert_allclose(np.diag(m)[:3], grid.voxel, rtol=1e-6)
             np.testing.assert_allclose(m[:3, 3], translation, rtol=1e-6, atol=1e-6)

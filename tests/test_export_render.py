@@ -95,7 +95,8 @@ def test_exr_vdb_ply_beside_the_frames_listed_in_the_manifest(tmp_path):
         assert grids["density"].transform["voxel_size"] == pytest.approx((m["render"]["grid"]["voxel_m"],) * 3)
         tree = grids["density"].tree
         leaves = [tree.node(k) for k in range(tree.num_nodes) if tree.node(k).type == "leaf"]
-        assert sum(leaf.active_voxel_count for leaf in leaves) == int((rho > 0).sum()) == files["vdb"]["active_voxels"]
+        active = sum(leaf.active_voxel_count for leaf in leaves)
+        assert active == int((rho > 0).sum()) == files["vdb"]["active_voxels"]
         stored = np.concatenate([np.frombuffer(leaf.data, dtype=np.float32) for leaf in leaves])
         np.testing.assert_array_equal(np.sort(stored[stored > 0]), np.sort(rho[rho > 0]))
 
@@ -134,7 +135,8 @@ def test_exr_only_writes_no_png_and_needs_png_for_a_flipbook(tmp_path):
 
 @pytest.mark.parametrize("option, module, extra", [("--format=exr", "OpenEXR", "exr"),
                                                    ("--export=ply", "plyfile", "ply")])
-def test_missing_library_exits_2_naming_the_extra_before_simulating(tmp_path, monkeypatch, option, module, extra):
+def test_missing_library_exits_2_naming_the_extra_before_simulating(tmp_path, monkeypatch, option, module,
+                                                                    extra):
     from flamecli.cli import main
 
     monkeypatch.setitem(sys.modules, module, None)  # as if not installed: import raises ImportError
@@ -213,7 +215,8 @@ def test_flame_render_cli_with_every_export(tmp_path):
     manifest = json.loads(result.stdout)
     names = {p.name for p in out.iterdir()}
     for i in range(3):
-        assert {f"frame_{i:05d}.png", f"frame_{i:05d}.exr", f"volume_{i:05d}.vdb", f"particles_{i:05d}.ply"} <= names
+        expected = {f"frame_{i:05d}.png", f"frame_{i:05d}.exr", f"volume_{i:05d}.vdb", f"particles_{i:05d}.ply"}
+        assert expected <= names
     assert {"flipbook.png", "flipbook.json", "flipbook_motion.png", "manifest.json"} <= names
     assert not [n for n in names if n.endswith(".part")]
     assert manifest["exports"]["motion"]["scale_px"] >= 1.0
