@@ -23,7 +23,7 @@ import logging
 import os
 import tempfile
 import time
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
@@ -55,9 +55,10 @@ def cores() -> int:
         return os.cpu_count() or 1
 
 
-def warm(pairs: Iterable[tuple[str, str]] = DEFAULT_WARM) -> float:
+def warm(pairs: Iterable[tuple[str, str]] = DEFAULT_WARM, calls: Iterable[Callable[[], Any]] = ()) -> float:
     """Compile (or load from the cache) every kernel a run with each (neighbours, thermal)
-    pair uses, holding the node's warm-up lock; returns the seconds it took."""
+    pair uses, then run ``calls`` (more warm-ups, e.g. a tiny render), holding the node's
+    warm-up lock; returns the seconds it took."""
     import fcntl
 
     from .presets import load_preset
@@ -71,6 +72,8 @@ def warm(pairs: Iterable[tuple[str, str]] = DEFAULT_WARM) -> float:
             for neighbours, thermal in pairs:
                 sim = Simulation(base.with_changes(plugins={"neighbours": neighbours, "thermal": thermal}))
                 sim.fluid_neighbour_counts()  # flame measure's stray filter
+            for call in calls:
+                call()
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
     return time.perf_counter() - start
@@ -88,10 +91,11 @@ class WorkerSetup(WorkerPlugin):
     idempotent = False  # a new registration replaces the old one and sets the worker up again
 
     def __init__(self, workers_per_host: Mapping[str, int], node_cache: bool,
-                 warm_pairs: Iterable[tuple[str, str]] = DEFAULT_WARM):
+                 warm_pairs: Iterable[tuple[str, str]] = DEFAULT_WARM, warm_calls: Iterable[Callable] = ()):
         self.workers_per_host = dict(workers_per_host)
         self.node_cache = node_cache
         self.warm_pairs = tuple(tuple(p) for p in warm_pairs)
+        self.warm_calls = tuple(warm_calls)  # module-level functions: pickled by name
         self.report: dict[str, Any] = {}
 
     def setup(self, worker) -> None:
@@ -114,7 +118,7 @@ class WorkerSetup(WorkerPlugin):
                        "cache": os.environ.get("NUMBA_CACHE_DIR"), "pid": os.getpid(),
                        "warm_seconds": None, "warm_error": None}
         try:
-            self.report["warm_seconds"] = warm(self.warm_pairs)
+            self.report["warm_seconds"] = warm(self.warm_pairs, self.warm_calls)
         except Exception as exc:  # the jobs will meet (and report) the same problem themselves
             self.report["warm_error"] = f"{type(exc).__name__}: {exc}"
             logger.warning("flamecli: warm-up failed: %s", self.report["warm_error"])

@@ -57,7 +57,8 @@ def cluster_option(fn: Callable) -> Callable:
 
 
 def for_command(cluster: str | None, workers: int | None, *, scenes: Iterable[Any] = (),
-                warm: Iterable[tuple[str, str]] | None = None, quiet: bool = False):
+                warm: Iterable[tuple[str, str]] | None = None, warm_calls: Iterable[Callable] = (),
+                quiet: bool = False):
     """:func:`executor_from_option` for a command: the kernels of ``scenes``' plugins (or
     ``warm``) are warmed on every worker, and a cluster says on stderr where the work goes."""
     pairs = list(warm or ())
@@ -65,7 +66,8 @@ def for_command(cluster: str | None, workers: int | None, *, scenes: Iterable[An
     import time
 
     start = time.perf_counter()
-    executor = executor_from_option(cluster, workers, warm=list(dict.fromkeys(pairs)) or None)
+    executor = executor_from_option(cluster, workers, warm=list(dict.fromkeys(pairs)) or None,
+                                    warm_calls=warm_calls)
     if executor.remote and not quiet:
         import sys
 
@@ -252,12 +254,13 @@ def parse_cluster(text: str) -> tuple[str, int | None]:
 
 
 def executor_from_option(cluster: str | None, workers: int | None, *,
-                         warm: Iterable[tuple[str, str]] | None = None):
+                         warm: Iterable[tuple[str, str]] | None = None, warm_calls: Iterable[Callable] = ()):
     """The executor for ``--cluster`` (``None``: ``$FLAMECLI_CLUSTER``, else local processes)
     and ``--workers`` (local processes, default the cores; ``local`` without ``:N`` starts
     one worker per core).  ``warm``: (neighbours, thermal) plugin pairs whose kernels each Dask
     worker compiles or loads before work arrives (default: every thermal solver with the
-    grid search)."""
+    grid search); ``warm_calls``: module-level functions each worker also runs then.
+    """
     if cluster is None:
         cluster = os.environ.get(ENV_CLUSTER) or None
     if workers is not None and workers < 1:
@@ -301,7 +304,8 @@ def executor_from_option(cluster: str | None, workers: int | None, *,
         for info in client.scheduler_info(n_workers=-1)["workers"].values():
             hosts[info["host"]] = hosts.get(info["host"], 0) + info["nthreads"]
         # set every worker up (threads, cache, warm-up) before any work is sent
-        client.register_plugin(WorkerSetup(hosts, node_cache=local_cluster is None, warm_pairs=pairs))
+        client.register_plugin(WorkerSetup(hosts, node_cache=local_cluster is None, warm_pairs=pairs,
+                                           warm_calls=warm_calls))
     except BaseException:
         executor.close()
         raise
