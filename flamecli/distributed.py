@@ -31,6 +31,8 @@ What holds on a cluster:
 from __future__ import annotations
 
 import os
+import sys
+import time
 import uuid
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
@@ -63,14 +65,10 @@ def for_command(cluster: str | None, workers: int | None, *, scenes: Iterable[An
     ``warm``) are warmed on every worker, and a cluster says on stderr where the work goes."""
     pairs = list(warm or ())
     pairs += [(s.plugins["neighbours"], s.plugins["thermal"]) for s in scenes]
-    import time
-
     start = time.perf_counter()
     executor = executor_from_option(cluster, workers, warm=list(dict.fromkeys(pairs)) or None,
                                     warm_calls=warm_calls)
     if executor.remote and not quiet:
-        import sys
-
         print(f"flame: running on {executor.describe()} (connected, workers set up and warmed in "
               f"{time.perf_counter() - start:.1f} s)", file=sys.stderr, flush=True)
     return executor
@@ -85,9 +83,9 @@ def scratch_dir(executor) -> str | None:
     """Where to put files the workers must read: ``$FLAMECLI_SHARED_DIR``, else the system's
     temporary folder (None), which a scheduler on another machine cannot see: a warning."""
     shared = os.environ.get(ENV_SHARED_DIR) or None
+    if shared is not None and not os.path.isdir(shared):
+        raise BadInput(f"{ENV_SHARED_DIR}={shared}: not a folder")
     if shared is None and executor.remote and getattr(executor, "cluster", None) is None:
-        import sys
-
         print(f"flame: warning: files for the workers go to this machine's temporary folder; set "
               f"{ENV_SHARED_DIR} to a folder on shared storage unless every worker runs here",
               file=sys.stderr, flush=True)

@@ -208,3 +208,19 @@ def test_without_a_cluster_work_stays_on_local_processes(monkeypatch):
     assert fd.executor_from_option(None, 1).job_threads is None
     assert ex.map(abs, [-1, 2, -3]) == [1, 2, 3]
     assert sorted(fd.LocalProcesses(1).as_completed(abs, [-4, 5])) == [(0, 4), (1, 5)]
+
+
+def test_scratch_dir_for_files_the_workers_read(monkeypatch, tmp_path, capsys):
+    class Remote:
+        remote, cluster = True, None
+
+    monkeypatch.delenv("FLAMECLI_SHARED_DIR", raising=False)
+    assert fd.scratch_dir(Remote()) is None
+    assert "FLAMECLI_SHARED_DIR" in capsys.readouterr().err  # a remote scheduler: warned
+    assert fd.scratch_dir(fd.LocalProcesses(1)) is None
+    assert capsys.readouterr().err == ""
+    monkeypatch.setenv("FLAMECLI_SHARED_DIR", str(tmp_path))
+    assert fd.scratch_dir(Remote()) == str(tmp_path)
+    monkeypatch.setenv("FLAMECLI_SHARED_DIR", str(tmp_path / "missing"))
+    with pytest.raises(fd.BadInput, match="not a folder"):
+        fd.scratch_dir(Remote())
