@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 
 def _interrupted_while_starting(signum, frame):
@@ -39,6 +40,7 @@ from .cli_common import (
     declared_option,
     handle_errors,
     parse_memory,
+    probe_folder,
     probe_writable,
     pop_scene_options,
     print_json,
@@ -207,23 +209,48 @@ def _num(x) -> str:
     return "-" if x is None else f"{x:.2f}"
 
 
+class _no_marker_only_folder:
+    """A render that fails leaves no folder holding only the hidden ``.flamecli-render``
+    marker: the marker goes, and so does the folder when this run made it."""
+
+    def __init__(self, out_dir, existed: bool):
+        self.out, self.existed = Path(out_dir), existed
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        from .render.output import MARKER
+
+        if exc_type is None or not self.out.is_dir():
+            return False
+        try:
+            if [p.name for p in self.out.iterdir()] == [MARKER]:
+                (self.out / MARKER).unlink()
+                if not self.existed:
+                    self.out.rmdir()
+        except OSError:
+            pass
+        return False
+
+
 # --------------------------------------------------------------------------- render
 @main.command()
 @scene_options
 @rerun_options
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), metavar="DIR",
               help="Folder for frame_00000.png ..., manifest.json and the optional preview and flipbook.")
-@click.option("--duration", type=float, default=None, metavar="SECONDS",
-              help="Simulated seconds to render, in (0, 600]  [default: 4].")
-@click.option("--fps", type=float, default=30.0, show_default=True,
-              help="Frames per simulated second, in (0, 240]: frame k is the flame k/fps seconds after "
-                   "the pre-roll, so playing the frames at this rate shows it at its real speed.")
-@click.option("--steps", type=int, default=None, metavar="N",
-              help="Expert override: simulate N steps after the pre-roll (instead of --duration).")
-@click.option("--every", type=int, default=None, metavar="K",
-              help="Expert override: render a frame every K steps (instead of 1/fps seconds).")
-@click.option("--preroll", type=float, default=None, metavar="SECONDS",
-              help="Simulated seconds before the first frame (default: 4 particle lifetimes, a settled flame).")
+@declared_option("--duration", low=0.0, open_low=True, high=600.0, metavar="SECONDS", show_range=False,
+                 help="Simulated seconds to render, in (0, 600]  [default: 4].")
+@declared_option("--fps", default=30.0, low=0.0, open_low=True, high=240.0, show_default=True, show_range=False,
+                 help="Frames per simulated second, in (0, 240]: frame k is the flame k/fps seconds after "
+                      "the pre-roll, so playing the frames at this rate shows it at its real speed.")
+@declared_option("--steps", kind=int, low=1, high=10_000_000, metavar="N",
+                 help="Expert override: simulate N steps after the pre-roll (instead of --duration).")
+@declared_option("--every", kind=int, low=1, high=10_000_000, metavar="K",
+                 help="Expert override: render a frame every K steps (instead of 1/fps seconds).")
+@declared_option("--preroll", low=0.0, high=600.0, unit="s", metavar="SECONDS",
+                 help="Simulated seconds before the first frame (default: 4 particle lifetimes, a settled flame).")
 @click.option("--size", default="auto", show_default=True, metavar="WxH|auto",
               help="Frame size in pixels; auto: the longer side 512, the other following the flame's aspect.")
 @click.option("--renderer", default=None, metavar="NAME",
@@ -271,15 +298,18 @@ def render(out_dir, duration, fps, steps, every, preroll, size, renderer, ramp, 
     from .solver import Simulation
 
     opts = pop_scene_options(kwargs)
+    rerun_opts = pop_rerun_options(kwargs)
+    check_rerun_options(rerun_opts)
+    folder_existed = Path(out_dir).exists()
+    probe_folder(out_dir, "--out")  # before the run, not after it
     scene = scene_from_options(opts)
     resolved = scene.resolve()
     dt = resolved["dt"]
     if preroll is None:
         tau = lifetime(resolved.params)
-        preroll = 4.0 * (tau if math.isfinite(tau) else 0.05)
-    if preroll < 0:
-        raise BadInput(f"--preroll {preroll}: must be zero or more seconds")
-    with _recording(pop_rerun_options(kwargs)) as rec:
+        preroll = min(4.0 * (tau if math.isfinite(tau) else 0.05), MAX_SIM_SECONDS)
+    check_memory(resolved.params, preroll + (steps * dt if steps is not None else duration or 4.0), opts)
+    with _recording(rerun_opts) as rec, _no_marker_only_folder(out_dir, folder_existed):
         manifest = run_render(
             lambda: Simulation(resolved, threads=opts.get("threads")),
             duration=duration, steps=steps, every=every, preroll=int(math.ceil(preroll / dt - 1e-9)),

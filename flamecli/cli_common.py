@@ -353,7 +353,11 @@ def handle_errors(fn: Callable) -> Callable:
                 _silence_stdout()
                 sys.exit(EXIT_FAILED)
             if exc.filename is None and getattr(exc, "flame_path", None) is None:
-                _silence_stdout()  # most likely stdout itself (a full disk, a closed terminal)
+                try:  # was it stdout itself (a table on a full disk, a closed terminal)?
+                    sys.stdout.flush()
+                except OSError:
+                    exc.flame_path = "standard output"
+                    _silence_stdout()
             _fail(as_json, _error("io", io_message(exc)), EXIT_FAILED)
         except (click.exceptions.Exit, click.ClickException, click.Abort):
             raise  # click's own control flow: FlameGroup answers these

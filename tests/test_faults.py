@@ -38,7 +38,7 @@ def files(tmp_path: Path) -> dict[str, str]:
     (tmp_path / "folder.toml").mkdir()
     (tmp_path / "a_file").write_text("not a folder")
     return {k: str(tmp_path / k) for k in ("utf16.toml", "binary.json", "empty.toml", "name5.toml",
-                                             "dt_text.toml", "folder.toml", "a_file")}
+                                             "dt_text.toml", "folder.toml", "a_file", "frames")}
 
 
 # one row per class of issue 15: (command line, what stderr and the JSON error must name)
@@ -84,6 +84,14 @@ BAD_INPUT = [
     (["bench", "speed", "--case", "dambreak", "--particles", "40000000", "--max-memory", "8G"],
      "lower --particles"),
     (["simulate", "--max-memory", "lots"], "--max-memory 'lots'"),
+    # render's own options, through the same path
+    (["render", "--out", "{frames}", "--preroll", "nan"], "--preroll = nan is NaN"),
+    (["render", "--out", "{frames}", "--preroll", "1e9"], "--preroll = 1e9 is out of range: allowed [0, 600] s"),
+    (["render", "--out", "{frames}", "--duration", "1e9"], "--duration = 1e9 is out of range: allowed (0, 600]"),
+    (["render", "--out", "{frames}", "--fps", "0"], "--fps = 0 is out of range: allowed (0, 240]"),
+    (["render", "--out", "{frames}", "--every", "0"], "--every = 0 is out of range"),
+    (["render", "--out", "/proc/flamecli-frames"], "cannot write --out '/proc/flamecli-frames'"),
+    (["render", "--out", "{frames}", "--set", "emission_rate=1e8"], "emission_rate = 1e+08 1/s: about"),
 ]
 
 
@@ -164,12 +172,25 @@ def test_rerun_close_is_bounded_and_keeps_the_partial_file(tmp_path, monkeypatch
 
 
 # --------------------------------------------------------------------------- Ctrl-C
+def _catches_sigterm(pid: int) -> bool:
+    """Whether the process has a SIGTERM handler yet (flamecli.cli installs one first thing;
+    before that, Python itself is still starting, which no program can answer for)."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            caught = next(int(line.split()[1], 16) for line in fh if line.startswith("SigCgt:"))
+    except (OSError, StopIteration):
+        return True
+    return bool(caught & (1 << (signal.SIGTERM - 1)))
+
+
 def _interrupt(args, ready, sig=signal.SIGINT):
     """Start ``flame ARGS`` as a user would, wait until ``ready()`` and interrupt it."""
     proc = subprocess.Popen([sys.executable, "-m", "flamecli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
+        while not _catches_sigterm(proc.pid) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
         while not ready() and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.05)
         proc.send_signal(sig)
@@ -193,7 +214,7 @@ def test_interrupt_at_any_moment_is_exit_130_without_traceback(moment, tmp_path)
         return time.monotonic() - recording.get("at", math.inf) > 1.0
 
     ready = {
-        "starting": lambda: time.monotonic() - started > 0.3,  # Python loads the command's modules
+        "starting": lambda: True,  # Python loads the command's modules
         "warm-up SIGTERM": lambda: time.monotonic() - started > 2.5,  # resolving, loading kernels
         "mid-run": running,
     }[moment]
@@ -308,3 +329,32 @@ def test_compile_notice_is_quiet_once_the_kernels_are_cached():
         assert jit.compiled_before(key)
     finally:
         marker.unlink(missing_ok=True)
+
+
+RENDER = ["render", "--steps", "2", "--every", "1", "--preroll", "0.02", "--size", "32x32", "--renderer", "raymarch",
+          "--quiet"]
+
+
+def test_a_failed_render_leaves_no_folder_holding_only_its_marker(tmp_path):
+    out = tmp_path / "new"
+    res = CliRunner().invoke(main, [*RENDER, "--out", str(out), "--set", "emission_rate=0", "--json"],
+                             catch_exceptions=False)
+    assert res.exit_code == 2 and "no particles" in json.loads(res.stdout)["error"]["message"]
+    assert not out.exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    res = CliRunner().invoke(main, [*RENDER, "--out", str(kept), "--set", "emission_rate=0"], catch_exceptions=False)
+    assert res.exit_code == 2 and kept.is_dir() and list(kept.iterdir()) == []  # the user's folder stays
+
+
+def test_render_on_a_full_disk_is_kind_io_and_no_final_frame(tmp_path, monkeypatch):
+    from PIL import Image
+
+    monkeypatch.setattr(Image.Image, "save", _enospc)  # the PNG encoder's write fails
+    out = tmp_path / "frames"
+    res = CliRunner().invoke(main, [*RENDER, "--out", str(out), "--json"], catch_exceptions=False)
+    assert res.exit_code == 1, res.output
+    error = json.loads(res.stdout)["error"]
+    assert error["kind"] == "io" and str(out / "frame_00000.png") in error["message"]
+    assert "Traceback" not in res.stderr
+    assert not list(out.glob("frame_*.png")) and not list(out.glob(".*.part")) and not (out / "manifest.json").exists()

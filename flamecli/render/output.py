@@ -93,11 +93,13 @@ def atomic_write(final: str | os.PathLike, write: Callable[[io.BufferedWriter], 
         with open(tmp, "wb") as fh:
             write(fh)
         os.replace(tmp, final)
-    except BaseException:
+    except BaseException as exc:
         try:
             tmp.unlink()
         except FileNotFoundError:
             pass
+        if isinstance(exc, OSError) and exc.filename in (None, str(tmp)):
+            exc.filename = str(final)  # a full disk names the file the user asked for
         raise
     return final
 
