@@ -464,8 +464,9 @@ def test_run_render_with_the_real_simulation(tmp_path):
     m = run_render(lambda: Simulation(load_preset("default")), steps=4, every=2, preroll=230,
                    out_dir=tmp_path / "real", size=(48, 64), renderer="raymarch", quiet=True)
     assert [f["step"] for f in m["frames"]] == [232, 234]
-    assert m["frames"][1]["sim_time"] == pytest.approx(234 * 0.001)
-    assert m["frames"][1]["time"] == pytest.approx(4 * 0.001)
+    dt = m["sequence"]["dt"]  # 10 ms at the default time scale
+    assert m["frames"][1]["sim_time"] == pytest.approx(234 * dt)
+    assert m["frames"][1]["time"] == pytest.approx(4 * dt)
     scene = preset_from_dict(m["scene"])  # the manifest's scene loads back as a preset
     assert scene.plugins["renderer"] == "raymarch" and scene.name == "default"
     assert m["plugins"]["thermal"]["name"] and m["plugins"]["thermal"]["version"]
