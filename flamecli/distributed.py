@@ -280,7 +280,7 @@ def executor_from_option(cluster: str | None, workers: int | None, *,
         n = where or cores()
         share = max(1, cores() // n)
         local_cluster = distributed.LocalCluster(
-            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",  # no clash on 8787
             silence_logs=logging.ERROR, env={"NUMBA_NUM_THREADS": str(share), "OPENBLAS_NUM_THREADS": "1"})
         address = local_cluster.scheduler_address
         client = distributed.Client(local_cluster)

@@ -77,7 +77,7 @@ def test_batch_runs_each_job_into_its_folder_and_reports_failures(batch_file, tm
 
 def test_batch_on_a_cluster_equals_local(batch_file, tmp_path):
     distributed = pytest.importorskip("distributed")
-    lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                                   silence_logs=40)
     try:
         local, remote = tmp_path / "local", tmp_path / "remote"
