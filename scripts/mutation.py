@@ -335,7 +335,8 @@ def main(argv=None) -> int:
     ap.add_argument("--jit", action="store_true", help="compile the kernels (a numba cache per copy) instead of "
                                                         "NUMBA_DISABLE_JIT=1")
     ap.add_argument("--tests", default=None, help="pytest arguments instead of the per-mutant physics tests")
-    ap.add_argument("--timeout", type=float, default=900.0, help="seconds per mutant before it counts as killed")
+    ap.add_argument("--timeout", type=float, default=2400.0, help="seconds per run before a mutant counts as killed "
+                    "(the unmutated run must finish within it too; the machine may be busy)")
     ap.add_argument("--report", default=str(DEFAULT_REPORT), help="where to write the report")
     ap.add_argument("--scratch", default=None, help="directory for the copies (default: a new one under /tmp)")
     ap.add_argument("--keep", action="store_true", help="keep the copies")
