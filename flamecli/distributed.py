@@ -286,7 +286,11 @@ def executor_from_option(cluster: str | None, workers: int | None, *,
         client = distributed.Client(local_cluster)
     else:
         address = where
-        timeout = float(os.environ.get("FLAMECLI_CLUSTER_TIMEOUT") or CONNECT_TIMEOUT)
+        try:
+            timeout = float(os.environ.get("FLAMECLI_CLUSTER_TIMEOUT") or CONNECT_TIMEOUT)
+        except ValueError:
+            raise BadInput(f"FLAMECLI_CLUSTER_TIMEOUT={os.environ['FLAMECLI_CLUSTER_TIMEOUT']!r}: "
+                           f"expected seconds") from None
         try:
             client = distributed.Client(address, timeout=timeout)
         except (OSError, TimeoutError) as exc:
