@@ -48,19 +48,34 @@ AVERAGE_FRACTION = 0.4  # ... and the parameters are averaged over the last 40% 
 #: settings a calibration depends on: every core parameter the mapper does not set, except
 #: time-step-like numerics that the rates already make irrelevant and drawing-only ones
 _NOT_FINGERPRINTED = {"dt", "particle_radius", "temperature_tolerance", "reorder_every", "emitter_radius", "emission_rate",
-                      "buoyancy", "cooling_rate", "vorticity"}
+                      "buoyancy", "cooling_rate", "vorticity", "time_scale", "puffing", "curl_noise"}
 FINGERPRINT_KEYS = tuple(p.name for p in CORE_PARAMS if p.name not in _NOT_FINGERPRINTED)
 
 
 def fingerprint(params: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: params[k] for k in FINGERPRINT_KEYS}
+    """The settings a calibration depends on, in the thesis's time (resolved ``params`` are
+    in seconds at their ``time_scale``; the mapper works in the thesis's time)."""
+    from .scene import to_time_scale
+
+    thesis_time = to_time_scale(params, float(params.get("time_scale", 1.0)), inverse=True)
+    return {k: thesis_time[k] for k in FINGERPRINT_KEYS if k in thesis_time}
 
 
 def mismatches(recorded: Mapping[str, Any], params: Mapping[str, Any]) -> list[str]:
+    """The fingerprinted settings where ``params`` (in the thesis's time, as the mapper sees
+    them) differ from the calibration's; named in seconds at the scene's time scale."""
+    from .scene import to_time_scale
+
+    scale = float(params.get("time_scale", 1.0))
     out = []
     for k, v in recorded.items():
-        if k in params and params[k] != v:
-            out.append(f"{k}: calibrated for {v!r}, scene has {params[k]!r}")
+        if k not in params or params[k] == v:
+            continue
+        if isinstance(v, float) and isinstance(params[k], (int, float)) and math.isclose(v, params[k], rel_tol=1e-9):
+            continue  # the same value through the time scale's conversion and back
+        was, now = (to_time_scale({k: x}, scale)[k] for x in (v, params[k]))
+        show = (lambda x: f"{x:.6g}") if isinstance(v, float) and not isinstance(v, bool) else repr
+        out.append(f"{k}: calibrated for {show(was)}, scene has {show(now)}")
     return out
 
 

@@ -75,7 +75,8 @@ def test_stale_calibration_is_reported(tmp_path, capsys, registry):
     stale = scene.with_changes(overrides={"conductivity": 3.0})
     res = stale.resolve(registry)
     err = capsys.readouterr().err
-    assert "conductivity: calibrated for 0.5, scene has 3.0" in err
+    # named in seconds, as the user set it (the default 0.1 in the thesis's time is 0.01 W/(m K))
+    assert "conductivity: calibrated for 0.01, scene has 3" in err
     assert any("conductivity" in w for w in res.warnings)
     with pytest.raises(BadInput, match="conductivity"):
         stale.with_changes(overrides={"calibrated.strict": True}).resolve(registry)

@@ -114,7 +114,7 @@ def test_render_command_writes_frames_and_manifest(tmp_path):
     from flamecli.presets import preset_from_dict
 
     out = tmp_path / "frames"
-    res = invoke("render", "--preset", "default", "--steps", "4", "--every", "2", "--preroll", "0.03",
+    res = invoke("render", "--preset", "default", "--steps", "4", "--every", "2", "--preroll", "0.3",
                  "--size", "48x64", "--renderer", "raymarch", "--out", str(out), "--json", "--quiet")
     assert res.exit_code == 0, res.output
     manifest = json.loads(res.stdout)
@@ -184,7 +184,7 @@ def test_calibrate_start_from_a_calibration_for_other_settings_is_bad_input(tmp_
 
 
 def test_measure_with_control_reports_each_seeds_loops():
-    res = invoke("measure", "--control", "--height", "0.7", "--seeds", "2", "--window", "0.05:0.15", "--json")
+    res = invoke("measure", "--control", "--height", "0.7", "--seeds", "2", "--window", "0.5:1.5", "--json")
     assert res.exit_code == 0, res.output
     data = json.loads(res.stdout)
     assert len(data["control"]) == 2  # one report per seed

@@ -234,7 +234,7 @@ def test_chain_and_colours():
 
 @pytest.mark.parametrize("command", [
     ["simulate", "--steps", "12"],
-    ["measure", "--window", "0.005:0.012", "--seeds", "2"],
+    ["measure", "--window", "0.05:0.12", "--seeds", "2"],
     ["render", "--steps", "4", "--every", "2", "--preroll", "0.01", "--size", "32x32", "--renderer", "raymarch",
      "--quiet"],
 ])

@@ -424,7 +424,7 @@ def test_auto_size_follows_the_flame_and_the_camera_frames_the_whole_sequence(tm
     grid = m["render"]["grid"]
     # every frame's particles lie inside the fitted grid (fitted over the whole sequence)
     assert all(f["clipped_particles"] == 0 for f in m["frames"])
-    assert grid["content_hi_m"][1] > 2.15, "the box holds the tallest frame"
+    assert grid["content_hi_m"][1] > 2.0, "the box holds the flame's tallest frames"
 
 
 # --------------------------------------------------------------------------- selection

@@ -30,7 +30,7 @@ from .camera import Camera, box_corners, fit_camera
 from .colour import Transfer, parse_ramp, to_srgb8
 from .select import select_renderer
 from .settings import resolve_settings
-from .volume import VISIBLE_REACH, VolumeGrid, splat_particles
+from .volume import VolumeGrid, splat_particles
 
 MANIFEST_FORMAT = "flamecli.render/1"
 SIZE_LIMITS = (8, 8192)
@@ -313,7 +313,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         gas = np.concatenate(nonempty)
         box = np.percentile(gas, [100 - FRAME_PERCENTILE, FRAME_PERCENTILE], axis=0)
         grid = VolumeGrid.fit(box, float(sim.h), rs.voxel_size, rs.margin)
-        reach = VISIBLE_REACH * float(sim.h)
+        reach = float(sim.h)  # the splat ends at the support radius
         view_lo, view_hi = box[0] - reach, box[1] + reach
         if auto:
             width, height = auto_size(view_lo, view_hi, cam_spec)
