@@ -478,13 +478,22 @@ def _probe_folder(directory: Path, what: str) -> None:
                        f"({exc.strerror or exc})") from None
 
 
+#: The largest preset or calibration read (the shipped calibration is under 1 MB).
+MAX_TEXT_BYTES = 64 * 2 ** 20
+
+
 def read_text(path: str | os.PathLike, what: str) -> str:
     """A text file's contents, or :class:`BadInput` naming the file and what was wrong: a
     folder, missing, unreadable, not UTF-8 text (binary, UTF-16) or empty."""
     p = Path(path)
     if p.is_dir():
         raise BadInput(f"{what} {str(path)!r} is a folder, not a file")
+    if p.exists() and not p.is_file():  # /dev/zero or a pipe would be read forever
+        raise BadInput(f"{what} {str(path)!r} is not a regular file")
     try:
+        if p.exists() and p.stat().st_size > MAX_TEXT_BYTES:
+            raise BadInput(f"{what} {str(path)!r} is {p.stat().st_size / 2 ** 20:.0f} MB: too large for a "
+                           f"text file of settings (at most {MAX_TEXT_BYTES // 2 ** 20} MB)")
         data = p.read_bytes()
     except FileNotFoundError:
         raise BadInput(f"{what} {str(path)!r} does not exist") from None

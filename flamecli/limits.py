@@ -22,6 +22,7 @@ from .params import BadInput
 BASE_BYTES = 400 * 2 ** 20  # the interpreter, numba, numpy, scipy and compiled kernels
 PARTICLE_BYTES = 600
 NEIGHBOUR_BYTES = 24
+BOUNDARY_BYTES = 100  # a floor particle: its position twice (the lattice, the predicted points), psi, the grid
 
 
 def available_memory() -> int:
@@ -77,22 +78,42 @@ def neighbours(params: Mapping[str, Any]) -> float:
     return float(params["n_max"]) * max(1.0, math.sqrt(packed / at_rest))
 
 
-def estimate(particles: float, neighbours_each: float) -> int:
+def floor_particles(params: Mapping[str, Any]) -> float:
+    """The floor's boundary particles (solver ``_build_floor``): a square lattice at the rest
+    spacing over the emitter and a margin of 4 h."""
+    if not params.get("floor", True):
+        return 0.0
+    from .kernels import rest_spacing, support_radius
+
+    h = support_radius(params["particle_mass"], params["rest_density"], params["n_max"])
+    spacing = rest_spacing(params["particle_mass"], params["rest_density"])
+    side = 2.0 * math.ceil((params["emitter_radius"] + 4.0 * h) / spacing) + 1.0
+    return side * side
+
+
+def estimate(particles: float, neighbours_each: float, boundary: float = 0.0) -> int:
     per = PARTICLE_BYTES + NEIGHBOUR_BYTES * min(neighbours_each, max(particles, 1.0))
-    return int(BASE_BYTES + particles * per)
+    return int(BASE_BYTES + particles * per + boundary * BOUNDARY_BYTES)
 
 
-def check(particles: float, neighbours_each: float, driver: str, max_memory: int | None = None) -> dict:
+def check(particles: float, neighbours_each: float, driver: str, max_memory: int | None = None,
+          boundary: float = 0.0) -> dict:
     """Refuse (:class:`BadInput`) a run whose estimate exceeds ``max_memory`` or what the
     machine has available, whichever is less; ``driver`` names the parameter that sets the
     count."""
-    need = estimate(particles, neighbours_each)
+    need = estimate(particles, neighbours_each, boundary)
     available = available_memory()
     limit = available if max_memory is None else min(int(max_memory), available)  # never above the machine's
     where = "--max-memory" if limit != available else "the memory available on this machine"
     if BASE_BYTES > limit:
         raise BadInput(f"{where} ({_size(limit)}) is below what flamecli itself needs (about "
                        f"{_size(BASE_BYTES)} before any particle)")
+    if boundary * BOUNDARY_BYTES > limit / 2:
+        raise BadInput(f"the floor: {boundary:,.0f} boundary particles (emitter_radius and margin over the "
+                       f"rest spacing particle_mass / rest_density) need an estimated "
+                       f"{_size(boundary * BOUNDARY_BYTES)}, more than half of {where} ({_size(limit)}); "
+                       "lower emitter_radius (or domain_size, which scales it), raise particle_mass, "
+                       "or set floor=false")
     if need > limit:
         raise BadInput(f"{driver}: about {particles:,.0f} live particles with about "
                        f"{min(neighbours_each, max(particles, 1.0)):,.0f} neighbours each need an estimated "
@@ -108,7 +129,7 @@ def check_flame(params: Mapping[str, Any], seconds: float, max_memory: int | Non
         driver = f"emission_rate = {params['emission_rate']:g} 1/s"
         if params["cooling_rate"] <= 0:
             driver += " with cooling_rate = 0 (particles never burn out)"
-    return check(n, neighbours(params), driver, max_memory)
+    return check(n, neighbours(params), driver, max_memory, floor_particles(params))
 
 
 def _size(n: float) -> str:

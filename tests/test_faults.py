@@ -84,6 +84,9 @@ BAD_INPUT = [
     (["bench", "speed", "--case", "dambreak", "--particles", "40000000", "--max-memory", "8G"],
      "lower --particles"),
     (["simulate", "--max-memory", "lots"], "--max-memory 'lots'"),
+    (["simulate", "--set", "particle_mass=1e-6", "--set", "rest_density=1000", "--set", "domain_size=1000"],
+     "the floor: "),  # found by fuzzing: 3e9 boundary particles, 23 GiB in one meshgrid
+    (["simulate", "--preset", "/dev/zero"], "is not a regular file"),  # found by fuzzing: read forever
     # render's own options, through the same path
     (["render", "--out", "{frames}", "--preroll", "nan"], "--preroll = nan is NaN"),
     (["render", "--out", "{frames}", "--preroll", "1e9"], "--preroll = 1e9 is out of range: allowed [0, 600] s"),
