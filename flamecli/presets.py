@@ -113,8 +113,8 @@ def preset_from_dict(data: Mapping[str, Any], where: str = "<preset>") -> Scene:
             raise BadInput(f"preset {where}: plugins: '{kind}' must be a plugin name (text), got {plugin!r}")
     _check_param_types(data.get("params", {}), where)
     seed = data.get("seed", 0)
-    if not isinstance(seed, int) or seed < 0:
-        raise BadInput(f"preset {where}: 'seed' must be a non-negative integer, got {seed!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2 ** 63:
+        raise BadInput(f"preset {where}: 'seed' must be an integer in [0, 2^63 - 1] (as --seed), got {seed!r}")
     control = data.get("control", False)
     if not isinstance(control, bool):
         raise BadInput(f"preset {where}: 'control' must be true or false, got {control!r}")
