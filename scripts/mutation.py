@@ -297,6 +297,9 @@ def write_report(path: Path, rows: list[dict], args, baseline: dict | None) -> N
         + " The result column gives each"
         " mutant's run time and the commit it was made from.",
         "",
+        *[f"Rows from {', '.join(sorted({r['rev'] for r in rows if r.get('baseline') == note}))}: "
+          f"unmutated copy {note}." for note in sorted({r["baseline"] for r in rows if r.get("baseline")})],
+        "",
         "Scope: the mutants cover the PBF and velocity stages (`flamecli/pbf.py`), the SPH kernels",
         "(`flamecli/kernels.py`), the heat operator's assembly (`flamecli/heat.py`), the explicit",
         "scheme (`plugins/thermal.py`) and the solver's own stages (`flamecli/solver.py`: emission,",
