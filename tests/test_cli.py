@@ -180,7 +180,8 @@ def test_calibrate_start_from_a_calibration_for_other_settings_is_bad_input(tmp_
     path.write_text(json.dumps(data))
     res = CliRunner().invoke(main, ["calibrate", "--start-from", str(path), "--check-points", "0"])
     assert res.exit_code == 2, res.output
-    assert "conductivity: calibrated for 3.0" in res.stderr and "--start-from" in res.stderr
+    # the fingerprint is in the thesis's time; the message in seconds (time scale 10)
+    assert "conductivity: calibrated for 0.3," in res.stderr and "--start-from" in res.stderr
 
 
 def test_measure_with_control_reports_each_seeds_loops():
