@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from ..cli_common import handle_errors
+from ..cli_common import declared_option, handle_errors, probe_folder
 from ..params import BadInput
 
 DEFAULT_PORT = 8750
@@ -51,25 +51,30 @@ def _positive(name: str, value, low=1):
 @click.option("--port", type=click.IntRange(0, 65535), default=DEFAULT_PORT, show_default=True, help="TCP port.")
 @click.option("--data", "data_dir", default="flame-data", show_default=True, metavar="DIR",
               type=click.Path(file_okay=False), help="Job database (jobs.sqlite) and outputs (DIR/jobs/<id>/).")
-@click.option("--workers", type=int, default=2, show_default=True, help="Worker processes running jobs.")
+@declared_option("--workers", default=2, low=0, high=256, kind=int, show_default=True, help="Worker processes running jobs.")
 @click.option("--token-file", default=None, metavar="FILE", type=click.Path(dir_okay=False),
               help="File holding a bearer token; every request then needs 'Authorization: Bearer TOKEN'.")
-@click.option("--threads-per-job", type=int, default=None, metavar="N",
-              help="Threads of each job's process (default: the job's own, else all cores).")
-@click.option("--max-side", type=int, default=1024, show_default=True, help="Largest frame width or height (pixels).")
-@click.option("--max-frames", type=int, default=600, show_default=True, help="Most frames of one render.")
-@click.option("--max-duration", type=float, default=20.0, show_default=True,
-              help="Most simulated seconds of one job (render duration, pre-roll, simulate steps, measure window).")
-@click.option("--max-particles", type=int, default=200_000, show_default=True,
-              help="Most live particles (estimated: emission rate x lifetime, from volume and the parameters).")
-@click.option("--max-seeds", type=int, default=10, show_default=True, help="Most seeds of a measure job.")
-@click.option("--max-wall", type=float, default=600.0, show_default=True,
-              help="Wall-clock seconds one job may run before it is stopped and failed.")
-@click.option("--max-queued", type=int, default=1000, show_default=True,
-              help="Jobs waiting at once; more are refused (429).")
-@click.option("--max-body", type=int, default=64 * 1024, show_default=True, help="Largest request body (bytes; 413).")
-@click.option("--lease", type=float, default=10.0, show_default=True, metavar="SECONDS",
-              help="A worker's claim on a job; a job whose worker died runs again once its lease ran out.")
+@declared_option("--threads-per-job", default=None, low=1, high=1024, kind=int, metavar="N",
+                 help="Threads of each job's process (default: the job's own, else all cores).")
+@declared_option("--max-side", default=1024, low=8, high=8192, kind=int, show_default=True,
+                 help="Largest frame width or height (pixels).")
+@declared_option("--max-frames", default=600, low=1, high=1_000_000, kind=int, show_default=True,
+                 help="Most frames of one render.")
+@declared_option("--max-duration", default=20.0, low=0.0, high=600.0, open_low=True, unit="s", show_default=True,
+                 help="Most simulated seconds of one job (render duration, pre-roll, simulate steps, measure window).")
+@declared_option("--max-particles", default=200_000, low=1, high=100_000_000, kind=int, show_default=True,
+                 help="Most live particles (estimated: emission rate x lifetime, from volume and the parameters).")
+@declared_option("--max-seeds", default=10, low=1, high=1000, kind=int, show_default=True,
+                 help="Most seeds of a measure job.")
+@declared_option("--max-wall", default=600.0, low=0.0, high=86400.0, open_low=True, unit="s", show_default=True,
+                 help="Wall-clock seconds one job may run before it is stopped and failed.")
+@declared_option("--max-queued", default=1000, low=1, high=1_000_000, kind=int, show_default=True,
+                 help="Jobs waiting at once; more are refused (429).")
+@declared_option("--max-body", default=64 * 1024, low=64, high=100_000_000, kind=int, show_default=True,
+                 help="Largest request body (bytes; 413).")
+@declared_option("--lease", default=10.0, low=0.0, high=3600.0, open_low=True, unit="s", show_default=True,
+                 metavar="SECONDS",
+                 help="A worker's claim on a job; a job whose worker died runs again once its lease ran out.")
 @click.option("--job-nice", type=click.IntRange(0, 19), default=5, show_default=True, metavar="N",
               help="Niceness added to each job's process, so the API and the leases come first.")
 @handle_errors
@@ -82,6 +87,7 @@ def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, 
     none (queued jobs run, an interrupted one runs again from the start). The API:
     GET /openapi.json; the page: http://HOST:PORT/ . See docs/serve.md.
     """
+    probe_folder(data_dir, "--data")  # a folder that cannot be written is refused before anything starts
     token = read_token(token_file)
     if token is None and not is_loopback(host):
         raise BadInput(f"--host {host}: binding an address outside loopback (127.0.0.0/8, ::1, localhost) "
