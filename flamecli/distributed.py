@@ -123,10 +123,17 @@ class LocalProcesses:
         import concurrent.futures as cf
         import multiprocessing as mp
 
-        with cf.ProcessPoolExecutor(min(self.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
-            for fut in cf.as_completed(futures):
-                yield futures[fut], fut.result()
+        from .parallel import ignore_interrupts, stop
+
+        with cf.ProcessPoolExecutor(min(self.workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                                    initializer=ignore_interrupts) as pool:
+            try:
+                futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
+                for fut in cf.as_completed(futures):
+                    yield futures[fut], fut.result()
+            except BaseException:  # Ctrl-C, a failed job, or the caller stopped early
+                stop(pool)  # end the workers now, as parallel_map does
+                raise
 
     def describe(self) -> str:
         return f"{self.workers} local process{'es' if self.workers != 1 else ''}"
