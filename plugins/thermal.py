@@ -159,7 +159,7 @@ class AMGThermal:
         S, b = problem.symmetric_system()  # eq. 2.45, scaled by the masses: SPD
         x0 = np.array(problem.T_old, dtype=np.float64, copy=True)
         residuals: list[float] = []
-        with self._threadpools.limit(limits=1, user_api="blas"):
+        with self._threadpools.limit(limits=1, user_api="blas"), _seeded_global_random():
             ml = self._pyamg.smoothed_aggregation_solver(S, symmetry="hermitian")
             T = ml.solve(b, x0=x0, tol=self.rtol, maxiter=self.maxiter, accel="cg",
                          residuals=residuals)
@@ -170,3 +170,17 @@ class AMGThermal:
             residual = float(np.linalg.norm(b - S @ T)) / norm_b
         return HeatResult(T=np.asarray(T, dtype=np.float64), iterations=max(len(residuals) - 1, 0),
                           residual=residual)
+
+
+class _seeded_global_random:
+    """pyamg's set-up starts its spectral-radius estimate from ``np.random.rand`` (numpy's
+    global state): seeded here for the set-up alone, so an AMG solve is reproducible run to
+    run; the caller's global state is put back afterwards."""
+
+    def __enter__(self):
+        self._state = np.random.get_state()
+        np.random.seed(0)
+
+    def __exit__(self, *exc) -> bool:
+        np.random.set_state(self._state)
+        return False

@@ -375,3 +375,19 @@ def test_explicit_matches_backward_euler_at_small_dt():
     ratios = np.array(differences[:-1]) / np.array(differences[1:])
     assert np.all((ratios > 1.7) & (ratios < 2.3)), ratios  # observed 2.006, 2.001
     assert differences[-1] < 0.05 * np.max(np.abs(T_imp - T0))
+
+
+def test_amg_is_reproducible_whatever_numpy_global_random_state():
+    """pyamg seeds its set-up from numpy's global random state; the plugin pins it for the
+    set-up, so the same problem gives the same temperatures bit for bit, and the caller's
+    global state is left as it was."""
+    n = 600
+    x, nbrs, rho = random_cloud(n, seed=7, n_floor=50)
+    T = np.random.default_rng(7).uniform(300.0, 1000.0, n)
+    problem = heat.assemble(x, rho, np.full(n, 3.0), MASS, C, H, 0.01, nbrs, n, T)
+    results = []
+    for seed in (1, 2):
+        np.random.seed(seed)
+        results.append(solver("amg", rtol=1e-6).solve(problem).T)
+        assert np.random.get_state()[1][0] == np.random.RandomState(seed).get_state()[1][0]
+    assert np.array_equal(results[0], results[1])
