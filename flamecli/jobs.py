@@ -11,7 +11,7 @@ A job is a JSON-like mapping; every field but ``kind`` is optional::
 
 ``preset`` is a built-in preset name or, inline, the same object a preset file holds.
 ``options`` take the command's own option names (render: duration, fps, size, renderer,
-ramp, camera, preview, flipbook, preroll, steps, every; simulate: steps; measure: window,
+ramp, camera, preview, flipbook, preroll, steps, every, format, export, motion_vectors; simulate: steps; measure: window,
 seeds).  One source of truth: knobs and ``set`` keys are checked by the scene's
 :class:`~flamecli.params.ParamSpace` declarations, presets by :mod:`flamecli.presets`,
 render options by the parse functions of :mod:`flamecli.render.cli`; the messages are
@@ -37,7 +37,7 @@ KINDS = ("render", "simulate", "measure")
 TOP_KEYS = ("kind", "preset", "knobs", "set", "seed", "control", "threads", "options")
 OPTION_KEYS = {
     "render": ("duration", "fps", "size", "renderer", "ramp", "camera", "preview", "flipbook",
-               "preroll", "steps", "every"),
+               "preroll", "steps", "every", "format", "export", "motion_vectors"),
     "simulate": ("steps",),
     "measure": ("window", "seeds"),
 }
@@ -394,7 +394,40 @@ def _render_options(opts: dict, params, limits: Limits, allow_paths: bool, reg):
                 raise JobError("options.flipbook", f"{sheet[0]}x{sheet[1]} needs {sheet[0] * sheet[1]} frames; "
                                                    f"the render has {frames}")
             out["flipbook"] = f"{sheet[0]}x{sheet[1]}"
+    out.update(_export_options(opts, out))
     return out, frames, seconds + preroll
+
+
+def _export_options(opts: dict, render_opts: dict) -> dict:
+    """``format`` (png, exr or both), ``export`` (vdb, ply or both), ``motion_vectors`` (with a
+    flipbook): checked as ``flame render`` checks them (docs/exports.md), libraries included."""
+    from .export import check_available, parse_exports, parse_formats
+
+    out: dict = {}
+    for key, parse in (("format", parse_formats), ("export", parse_exports)):
+        if key not in opts:
+            continue
+        if not isinstance(opts[key], (str, list)):
+            raise JobError(f"options.{key}", f"{opts[key]!r} has the wrong type: expected a comma-separated text")
+        try:
+            names = parse(",".join(opts[key]) if isinstance(opts[key], list) else opts[key])
+            for name in names:
+                if name != "png":
+                    check_available(name)
+        except BadInput as exc:
+            raise JobError(f"options.{key}", str(exc)) from None
+        if names:
+            out[key] = ",".join(names)
+    if "motion_vectors" in opts:
+        if not isinstance(opts["motion_vectors"], bool):
+            raise JobError("options.motion_vectors", f"{opts['motion_vectors']!r} has the wrong type: expected "
+                                                     f"true or false")
+        if opts["motion_vectors"] and "flipbook" not in render_opts:
+            raise JobError("options.motion_vectors", "motion vectors are a sheet beside the flipbook: give "
+                                                     "options.flipbook too")
+        if opts["motion_vectors"]:
+            out["motion_vectors"] = True
+    return out
 
 
 def _simulate_options(opts: dict, params, limits: Limits, allow_paths: bool, reg):
@@ -478,7 +511,9 @@ def job_args(job: Job, out_dir: str | os.PathLike, *, preset_file: str | os.Path
     if job.kind == "render":
         args += ["--out", os.fspath(out_dir)]
         for key in OPTION_KEYS["render"]:
-            if key in opts:
+            if key == "motion_vectors":
+                args += ["--motion-vectors"] if opts.get(key) else []
+            elif key in opts:
                 args += [f"--{key}", _text(opts[key])]
     else:
         for key in OPTION_KEYS[job.kind]:

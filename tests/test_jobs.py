@@ -97,3 +97,24 @@ def test_a_job_round_trips_through_its_spec():
     assert again == job
     args = job_args(job, "unused")
     assert "--control" in args and args[args.index("--window") + 1] == "0.2:0.3"
+
+
+def test_render_jobs_take_the_export_options_and_the_server_lists_their_files():
+    job = validate_job({"kind": "render", "options": {"duration": 1, "format": "png,exr", "export": ["vdb", "ply"],
+                                                      "flipbook": "2x2", "motion_vectors": True}})
+    args = job_args(job, "out")
+    assert args[args.index("--format") + 1] == "png,exr" and args[args.index("--export") + 1] == "vdb,ply"
+    assert "--motion-vectors" in args
+    assert "--motion-vectors" not in job_args(validate_job({"kind": "render", "options": {"motion_vectors": False}}),
+                                              "out")
+    for options, field in (({"motion_vectors": True}, "options.motion_vectors"),
+                           ({"format": "tiff"}, "options.format"), ({"export": "obj"}, "options.export"),
+                           ({"motion_vectors": "yes"}, "options.motion_vectors")):
+        assert _error({"kind": "render", "options": options}).field == field
+    from flamecli.serve.app import _Service
+
+    manifest = {"frames": [{"file": "frame_00000.png", "files": [{"file": "frame_00000.exr", "format": "exr"},
+                                                                 {"file": "volume_00000.vdb", "format": "vdb"}]}],
+                "exports": {"motion": {"image": "flipbook_motion.png"}}, "preview": None}
+    names = _Service.listed_files(None, manifest)
+    assert {"frame_00000.png", "frame_00000.exr", "volume_00000.vdb", "flipbook_motion.png"} <= set(names)

@@ -138,6 +138,11 @@ def job_body_schema(limits) -> dict:
         "every": {"type": "integer", "minimum": 1},
         "window": {"type": "string", "examples": ["auto", "thesis", "0.2:0.4"]},
         "seeds": {"type": "integer", "minimum": 1, "maximum": limits.max_seeds},
+        "format": {"anyOf": [{"type": "string", "examples": ["png", "exr", "png,exr"]},
+                             {"type": "array", "items": {"type": "string", "enum": ["png", "exr"]}}]},
+        "export": {"anyOf": [{"type": "string", "examples": ["vdb", "ply", "vdb,ply"]},
+                             {"type": "array", "items": {"type": "string", "enum": ["vdb", "ply"]}}]},
+        "motion_vectors": {"type": "boolean", "description": "with a flipbook: its motion-vector sheet"},
     }
     all_options = [k for kind in KINDS for k in OPTION_KEYS[kind]]
     return {
@@ -290,13 +295,19 @@ class _Service:
             raise HTTPException(404, f"job {row['id']}: no manifest") from None
 
     def listed_files(self, manifest: dict) -> list[str]:
-        """Every file name the manifest lists: frames, the preview, the flipbook."""
-        names = [f.get("file") for f in manifest.get("frames") or [] if isinstance(f, dict)]
+        """Every file name the manifest lists: frames and their exports (EXR, VDB, PLY), the
+        preview, the flipbook and its motion-vector sheet."""
+        frames = [f for f in manifest.get("frames") or [] if isinstance(f, dict)]
+        names = [f.get("file") for f in frames]
+        names += [g.get("file") for f in frames for g in (f.get("files") or []) if isinstance(g, dict)]
         names.append(manifest.get("preview"))
         book = manifest.get("flipbook")
         if isinstance(book, dict):
             names += [book.get("image"), book.get("sidecar")]
-        return [n for n in names if isinstance(n, str) and _SAFE_NAME.match(n)]
+        motion = (manifest.get("exports") or {}).get("motion") if isinstance(manifest.get("exports"), dict) else None
+        if isinstance(motion, dict):
+            names.append(motion.get("image"))
+        return list(dict.fromkeys(n for n in names if isinstance(n, str) and _SAFE_NAME.match(n)))
 
     def file_path(self, row: dict, name: str) -> Path:
         manifest = self.manifest(row)
