@@ -293,7 +293,7 @@ def render(out_dir, duration, fps, steps, every, preroll, size, renderer, ramp, 
     """
     import math
 
-    from .measure import lifetime
+    from .measure import default_preroll
     from .render.cli import run_render
     from .solver import Simulation
 
@@ -306,8 +306,7 @@ def render(out_dir, duration, fps, steps, every, preroll, size, renderer, ramp, 
     resolved = scene.resolve()
     dt = resolved["dt"]
     if preroll is None:
-        tau = lifetime(resolved.params)
-        preroll = min(4.0 * (tau if math.isfinite(tau) else 0.05), MAX_SIM_SECONDS)
+        preroll = min(default_preroll(resolved.params), MAX_SIM_SECONDS)
     check_memory(resolved.params, preroll + (steps * dt if steps is not None else duration or 4.0), opts)
     with _recording(rerun_opts) as rec, _no_marker_only_folder(out_dir, folder_existed):
         manifest = run_render(

@@ -68,19 +68,16 @@ def look(folder: str, particles: bool, as_json: bool) -> None:
 
 def render_case(preset: str, knobs: dict, out: Path, seed: int, quiet: bool = True) -> dict:
     """Render one case with the standard set-up and return its manifest."""
-    import math as _m
-
-    from .measure import lifetime
+    from .measure import default_preroll
     from .presets import load_preset
     from .render.cli import run_render
     from .solver import Simulation
 
     scene = load_preset(preset).with_changes(knobs=knobs, seed=seed)
     resolved = scene.resolve()
-    tau = lifetime(resolved.params)
-    preroll = 4.0 * (tau if _m.isfinite(tau) else 0.05)
+    preroll = default_preroll(resolved.params)
     return run_render(lambda: Simulation(resolved, threads=None), duration=STANDARD["duration"],
-                      fps=STANDARD["fps"], preroll=int(_m.ceil(preroll / resolved["dt"] - 1e-9)),
+                      fps=STANDARD["fps"], preroll=int(math.ceil(preroll / resolved["dt"] - 1e-9)),
                       out_dir=out, size=STANDARD["size"], renderer=STANDARD["renderer"],
                       ramp=scene.ramp or "blackbody", quiet=quiet, settings=dict(resolved.params))
 

@@ -274,13 +274,6 @@ def validate_job(data: Any, limits: Limits | None = None, *, allow_paths: bool =
                estimate={"simulated_seconds": seconds, "particles": round(particles)})
 
 
-def _default_preroll(params) -> float:
-    from .measure import lifetime
-
-    tau = lifetime(params)
-    return 4.0 * (tau if math.isfinite(tau) else 0.05)
-
-
 def _render_options(opts: dict, params, limits: Limits, allow_paths: bool, reg):
     from .render import cli as render_cli
     from .render.cli import parse_camera, parse_flipbook, parse_preview, parse_size
@@ -335,7 +328,9 @@ def _render_options(opts: dict, params, limits: Limits, allow_paths: bool, reg):
     if "preroll" in opts:
         out["preroll"] = _float("options.preroll", opts["preroll"], 0.0, limits.max_duration,
                                 unit="simulated seconds")
-    preroll = out.get("preroll", _default_preroll(params))
+    from .measure import default_preroll
+
+    preroll = out.get("preroll", default_preroll(params))
     if preroll > limits.max_duration:
         raise JobError("options.preroll", f"the default pre-roll of {preroll:g} s (4 lifetimes) is over the "
                                           f"limit of {limits.max_duration:g} s: give a shorter preroll")

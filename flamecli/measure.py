@@ -79,6 +79,13 @@ def lifetime(params: Mapping[str, Any]) -> float:
     return (params["emit_temperature"] - params["burnout_temperature"]) / rate
 
 
+def default_preroll(params: Mapping[str, Any]) -> float:
+    """Simulated seconds a render lets the flame settle before its first frame:
+    ``SETTLE_LIFETIMES`` particle lifetimes (of 0.05 s when nothing cools)."""
+    tau = lifetime(params)
+    return SETTLE_LIFETIMES * (tau if math.isfinite(tau) else 0.05)
+
+
 def default_window(params: Mapping[str, Any]) -> tuple[float, float]:
     """(start, end) in simulated seconds: after the flame has settled, long enough to be steady."""
     tau = lifetime(params)
