@@ -287,15 +287,22 @@ def particle_images(snapshots: Sequence[np.ndarray], view, radius: float) -> lis
     return images
 
 
-def look_of_particle_images(images: Sequence[np.ndarray], times: Sequence[float],
-                            emitter_radius: float | None = None) -> dict[str, Any]:
-    """The look metrics of disc images (:func:`particle_images`), thresholded as frames are."""
-    return metrics_from_luminance(images, times, emitter_radius)
+def look_of_particle_snapshots(positions: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
+                               visible_temperature: float, view, support_radius: float,
+                               times: Sequence[float], emitter_radius: float | None = None) -> dict[str, Any]:
+    """The look metrics of the particles behind each frame: those hotter than
+    ``visible_temperature``, drawn as discs (:func:`particle_images`) and thresholded as frames
+    are (what ``flame render`` reports as ``look.particles`` and ``flame look --particles``)."""
+    visible = [np.asarray(x)[np.asarray(t) > visible_temperature] for x, t in zip(positions, temperatures)]
+    images = particle_images(visible, view, support_radius)
+    out = metrics_from_luminance(images, list(times)[:len(images)], emitter_radius)
+    out["visible_temperature"] = float(visible_temperature)
+    return out
 
 
 @nb.njit(cache=True)
-def _draw_discs(mask, row, col, rad):  # pragma: no cover - compiled
-    H, W = mask.shape
+def _draw_discs(image, row, col, rad):  # pragma: no cover - compiled
+    H, W = image.shape
     for p in range(len(row)):
         r0, c0, rp = row[p], col[p], rad[p]
         i0, i1 = max(int(math.floor(r0 - rp)), 0), min(int(math.ceil(r0 + rp)), H - 1)
@@ -303,7 +310,7 @@ def _draw_discs(mask, row, col, rad):  # pragma: no cover - compiled
         for i in range(i0, i1 + 1):
             for j in range(j0, j1 + 1):
                 if (i - r0) ** 2 + (j - c0) ** 2 <= rp * rp:
-                    mask[i, j] += 1.0
+                    image[i, j] += 1.0
 
 
 def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
@@ -347,16 +354,10 @@ def look_of_particles(folder: str | Path) -> dict[str, Any]:
     except (KeyError, TypeError) as exc:
         raise BadInput(f"{str(folder / 'manifest.json')!r} has no render camera and size: {exc}") from None
     x, T, off = data["x"], data["T"], data["offsets"]
-    t_vis = float(data["visible_temperature"])
-    snaps = []
-    for i in range(len(off) - 1):
-        xs, ts = x[off[i]:off[i + 1]], T[off[i]:off[i + 1]]
-        snaps.append(xs[ts > t_vis])
-    images = particle_images(snaps, view, float(data["support_radius"]))
-    times = [float(f["time"]) for f in manifest["frames"]]
-    out = look_of_particle_images(images, times[:len(images)], emitter_radius_of(manifest))
-    out["visible_temperature"] = t_vis
-    return out
+    frames = range(len(off) - 1)
+    return look_of_particle_snapshots([x[off[i]:off[i + 1]] for i in frames], [T[off[i]:off[i + 1]] for i in frames],
+                                      float(data["visible_temperature"]), view, float(data["support_radius"]),
+                                      [float(f["time"]) for f in manifest["frames"]], emitter_radius_of(manifest))
 
 
 def agreement(pixels: Mapping[str, Any], particles: Mapping[str, Any]) -> dict[str, Any]:

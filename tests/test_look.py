@@ -10,7 +10,7 @@ from click.testing import CliRunner
 from PIL import Image
 
 from flamecli.cli import main
-from flamecli.look import (dominant_frequency, look_of_folder, look_of_particle_images, metrics_from_masks,
+from flamecli.look import (dominant_frequency, look_of_folder, metrics_from_luminance, metrics_from_masks,
                            particle_images)
 from flamecli.render.camera import Camera
 
@@ -145,7 +145,7 @@ def test_particle_silhouette_matches_the_known_projection():
     cloud = np.vstack([np.zeros((30, 3)), [[2.0, 0.0, 0.0]]])
     (img,) = particle_images([cloud], view, h)
     assert img.max() == 30
-    r = look_of_particle_images([img], [0.0])
+    r = metrics_from_luminance([img], [0.0])
     assert r["pieces"] == 1.0, "the lone particle's disc (count 1 of 30) is under 10%"
 
 

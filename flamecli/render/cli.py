@@ -229,7 +229,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     channels ``temperature``, ``Z``).  A missing library is a
     ``BadInput`` naming the extra to install, raised before the simulation starts.
     """
-    from ..look import PARTICLES_FILE, look_of_frames, look_of_particle_images, particle_images, save_particles
+    from ..look import PARTICLES_FILE, look_of_frames, look_of_particle_snapshots, save_particles
 
     t_start = time.perf_counter()
     preroll = _positive_int("--preroll", preroll, 0)
@@ -312,12 +312,11 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         # glowing gas (a stray outside it is cut off, and warned about below)
         gas = np.concatenate(nonempty)
         box = np.percentile(gas, [100 - FRAME_PERCENTILE, FRAME_PERCENTILE], axis=0)
-        grid = VolumeGrid.fit(box, float(sim.h), rs.voxel_size, rs.margin)
-        reach = float(sim.h)  # the splat ends at the support radius
-        view_lo, view_hi = box[0] - reach, box[1] + reach
+        # the camera frames the box out to the support radius, where the splat ends
+        grid = VolumeGrid.fit(box, float(sim.h), rs.voxel_size, rs.margin, reach=1.0)
         if auto:
-            width, height = auto_size(view_lo, view_hi, cam_spec)
-        cam = fit_camera(cam_spec, view_lo, view_hi, (width, height))
+            width, height = auto_size(grid.content_lo, grid.content_hi, cam_spec)
+        cam = fit_camera(cam_spec, grid.content_lo, grid.content_hi, (width, height))
         splat_args = dict(support_radius=float(sim.h), particle_mass=float(sim.params["particle_mass"]),
                           rest_density=float(sim.params["rest_density"]), t_cool=rs.t_cool, t_hot=rs.t_hot)
 
@@ -372,9 +371,8 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     radius = float(sim.params.get("emitter_radius", 0.0)) or None
     t0 = time.perf_counter()
     look = look_of_frames(images, times, radius)
-    view = cam.view((width, height))
-    look_particles = look_of_particle_images(particle_images(visible, view, float(sim.h)), times, radius)
-    look_particles["visible_temperature"] = t_vis
+    look_particles = look_of_particle_snapshots(snaps_x, snaps_T, t_vis, cam.view((width, height)), float(sim.h),
+                                                times, radius)
     save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, float(sim.h))
     stage["look"] = time.perf_counter() - t0
     del images, snaps_x, snaps_T, visible

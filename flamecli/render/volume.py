@@ -54,9 +54,10 @@ class VolumeGrid:
 
     @classmethod
     def fit(cls, positions: np.ndarray, support_radius: float, voxel: float,
-            margin: float = 0.1, max_voxels: int = 16_000_000) -> "VolumeGrid":
+            margin: float = 0.1, max_voxels: int = 16_000_000, reach: float = VISIBLE_REACH) -> "VolumeGrid":
         """Cover the particles' box grown by the support radius (where the splat is non-zero)
-        and by ``margin`` times its size on every side."""
+        and by ``margin`` times its size on every side; the content box (what the default
+        camera frames) is the particles' box grown by ``reach`` support radii."""
         x = np.asarray(positions, dtype=float)
         if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
             raise BadInput("cannot fit a render grid: there are no particles (run a longer pre-roll)")
@@ -68,8 +69,8 @@ class VolumeGrid:
         lo, hi = support_lo - pad, support_hi + pad
         # what the camera frames: the gas fades out well inside the support (the Poly6
         # kernel is down to 42% of its peak at h/2 and 2% at 0.85 h)
-        content_lo = x.min(axis=0) - VISIBLE_REACH * support_radius
-        content_hi = x.max(axis=0) + VISIBLE_REACH * support_radius
+        content_lo = x.min(axis=0) - reach * support_radius
+        content_hi = x.max(axis=0) + reach * support_radius
         shape = np.maximum(np.ceil((hi - lo) / voxel).astype(int), 2)
         n = int(np.prod(shape))
         if n > max_voxels:
