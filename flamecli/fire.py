@@ -218,9 +218,3 @@ class CurlNoise:
         shifted = x - np.array([0.0, self.rise_speed * t, 0.0])
         arg = shifted @ self.k.T + self.omega * t + self.phase  # (n, modes)
         return np.cos(arg) @ self.ka
-
-    def divergence(self, x: np.ndarray, t: float) -> np.ndarray:
-        """Analytic divergence (zero up to rounding): ``-sum_m (k_m . (k_m x a_m)) sin(...)``."""
-        shifted = x - np.array([0.0, self.rise_speed * t, 0.0])
-        arg = shifted @ self.k.T + self.omega * t + self.phase
-        return -np.sin(arg) @ (self.k * self.ka).sum(axis=1)

@@ -137,7 +137,6 @@ def test_curl_noise_is_divergence_free_and_has_the_stated_rms_speed():
     noise = fire.CurlNoise(amplitude=2.0, wavelength=0.3, rise_speed=1.5, rng=np.random.default_rng(3))
     rng = np.random.default_rng(4)
     x = rng.uniform(-1, 1, (2000, 3))
-    assert np.abs(noise.divergence(x, 0.7)).max() < 1e-9
     eps = 1e-5
     div = sum((noise.velocity(x + eps * np.eye(3)[a], 0.7) - noise.velocity(x - eps * np.eye(3)[a], 0.7))[:, a]
               for a in range(3)) / (2 * eps)
