@@ -49,8 +49,9 @@ def test_thesis_flame_size_reproduces_table_3_3():
     """A reproduction of table 3.3, not a guard of any one stage: the flame's size is nearly
     insensitive to PBF (thesis-literal), XSPH, vorticity or the floor, so those are guarded
     one equation at a time in tests/physics.  Three seeds (one seed scatters by about 2-3%,
-    METHOD.md 9.14), the thesis's measurement (median of steps 71-100).  Measured: l_x -3.6%,
-    l_y +9.6%, l_z -1.3% from the table's values (seeds 0-2)."""
+    METHOD.md 9.14), the thesis's measurement (median of steps 71-100), within 5% on every
+    axis.  Measured with the preset's buoyancy_density = sph: l_x -0.2%, l_y -1.9%, l_z +1.9%
+    (seeds 0-2); with rho0 dividing eq. 2.12, l_y is about 10% too tall and this fails."""
     medians = {axis: [] for axis in THESIS_SIZE}
     for seed in range(3):
         sim = sim_of(seed=seed)
@@ -61,10 +62,9 @@ def test_thesis_flame_size_reproduces_table_3_3():
                 sizes.append(sim.size())
         for axis in THESIS_SIZE:
             medians[axis].append(float(np.median([s[axis] for s in sizes])))
-    tolerance = {"lx": 0.07, "ly": 0.13, "lz": 0.07}
     for axis, ref in THESIS_SIZE.items():
         mean = float(np.mean(medians[axis]))
-        assert abs(mean - ref) / ref < tolerance[axis], (axis, mean, ref)
+        assert abs(mean - ref) / ref < 0.05, (axis, mean, ref)
 
 
 def test_mass_consistent_factor_makes_a_wider_blob():
