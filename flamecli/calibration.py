@@ -48,17 +48,19 @@ AVERAGE_FRACTION = 0.4  # ... and the parameters are averaged over the last 40% 
 #: settings a calibration depends on: every core parameter the mapper does not set, except
 #: time-step-like numerics that the rates already make irrelevant and drawing-only ones
 _NOT_FINGERPRINTED = {"dt", "particle_radius", "temperature_tolerance", "reorder_every", "emitter_radius", "emission_rate",
-                      "buoyancy", "cooling_rate", "vorticity", "time_scale", "puffing", "curl_noise"}
+                      "buoyancy", "cooling_rate", "vorticity", "time_scale", "puffing", "curl_noise",
+                      "resolution"}  # a calibration holds at every resolution (tested)
 FINGERPRINT_KEYS = tuple(p.name for p in CORE_PARAMS if p.name not in _NOT_FINGERPRINTED)
 
 
 def fingerprint(params: Mapping[str, Any]) -> dict[str, Any]:
-    """The settings a calibration depends on, in the thesis's time (resolved ``params`` are
-    in seconds at their ``time_scale``; the mapper works in the thesis's time)."""
-    from .scene import to_time_scale
+    """The settings a calibration depends on, in the thesis's time at resolution 1 (resolved
+    ``params`` are in seconds at their ``time_scale`` and ``resolution``; the mapper works in
+    the thesis's time at resolution 1)."""
+    from .scene import to_scene_units
 
-    thesis_time = to_time_scale(params, float(params.get("time_scale", 1.0)), inverse=True)
-    return {k: thesis_time[k] for k in FINGERPRINT_KEYS if k in thesis_time}
+    reference = to_scene_units(params, params, inverse=True)
+    return {k: reference[k] for k in FINGERPRINT_KEYS if k in reference}
 
 
 def mismatches(recorded: Mapping[str, Any], params: Mapping[str, Any]) -> list[str]:

@@ -198,6 +198,9 @@ SCENE_OPTIONS = [
                  help="Time step (s; the parameter dt, see `flame params`)."),
     click.option("--conductivity", type=_declared("conductivity", "--conductivity"), default=None, metavar="K",
                  help="Thermal conductivity k (W/(m K)); 0 switches heat diffusion off."),
+    click.option("--resolution", type=_declared("resolution", "--resolution"), default=None, metavar="F",
+                 help="Particle-count multiplier: F times the particles for the same flame, finer "
+                      "(1: preview, 8: final; the parameter resolution)."),
     declared_option("--seed", kind=int, low=0, high=2 ** 63 - 1, metavar="N", show_range=False,
                     help="Random seed for emission (0 or more)."),
     declared_option("--threads", kind=int, low=1, high=4096, metavar="N", show_range=False,
@@ -214,7 +217,7 @@ SCENE_OPTIONS = [
 ]
 
 SCENE_KEYS = ("preset", "volume", "height", "spread", "turbulence", "mapper", "thermal",
-              "neighbours", "dt", "conductivity", "seed", "threads", "calibration", "control", "sets",
+              "neighbours", "dt", "conductivity", "resolution", "seed", "threads", "calibration", "control", "sets",
               "max_memory")
 
 
@@ -249,7 +252,7 @@ def scene_from_options(opts: dict[str, Any]):
         if key in knobs_and_options():
             raise BadInput(f"--set {key}=...: {key} is {knobs_and_options()[key]}, not a parameter: "
                            f"use --{key} {overrides[key]}")
-    for key in ("dt", "conductivity"):
+    for key in ("dt", "conductivity", "resolution"):
         if opts.get(key) is not None:
             overrides[key] = opts[key]
     if opts.get("calibration"):

@@ -39,7 +39,7 @@ import numpy as np
 
 from . import targets as tg
 from .measure import lifetime, snapshot
-from .scene import to_time_scale
+from .scene import to_scene_units
 
 #: vorticity confinement above this blows the flame apart on this solver (METHOD.md 9.6; measured)
 EPS_VORT_MAX = 0.05
@@ -127,12 +127,12 @@ class Controller:
         # measurement noise instead of following it, so the parameters converge
         g = self.gain * self.interval_lifetimes / (1.0 + self.corrections / self.decay_corrections)
         self.corrections += 1
-        # the gains, bounds and steps are in the thesis's time (as the calibration is)
-        scale = float(p.get("time_scale", 1.0))
-        thesis_time = to_time_scale(p, scale, inverse=True)
+        # the gains, bounds and steps are in the thesis's time at resolution 1 (as the
+        # calibration is)
+        thesis_units = to_scene_units(p, p, inverse=True)
         for loop in self.loops.values():
-            self._correct(loop, thesis_time, g)
-            p[loop.param] = to_time_scale({loop.param: thesis_time[loop.param]}, scale)[loop.param]
+            self._correct(loop, thesis_units, g)
+            p[loop.param] = to_scene_units({loop.param: thesis_units[loop.param]}, p)[loop.param]
             loop.history.append((sim.step_index, loop.value, p[loop.param]))
         # the interval follows the lifetime as cooling changes
         self._interval = max(1, int(round(self.interval_lifetimes * lifetime(p) / p["dt"])))

@@ -120,6 +120,15 @@ CORE_PARAMS: tuple[Param, ...] = (
     Param("buoyancy_density", "rest", "density that divides the buoyancy force of eq. 2.12: "
           "'rest' (rho0, decision) or 'sph' (the particle's SPH density)", choices=("rest", "sph"),
           group=_s),
+    Param("resolution", 1.0, "particle-count multiplier F for the speed/quality trade: the "
+          "particle mass / F, the emission rate x F, the spacing, support radius, particle "
+          "radius and emission height x F^(-1/3) (n_max neighbours are kept), so the flame keeps "
+          "its physical size and look, only finer. Every other parameter is given at F = 1 and "
+          "means the same flame at any F: the mass-dependent thesis-literal forms (XSPH and "
+          "vorticity without m/rho, whose sums over neighbours grow as 1/m) are divided by F, "
+          "and rates stay per second (dt is kept; decision: the time step bound holds to F = 16, "
+          "see docs/look.md). Values set explicitly are at F = 1 too, and converted", "", 0.125,
+          64.0, group=_s),
     Param("reorder_every", 20, "every this many steps the particles are sorted by grid cell so "
           "that neighbours sit close in memory (speed only; 0: never)", "steps", 0, 100000,
           kind=int, group=_s),
@@ -153,6 +162,42 @@ def to_time_scale(values: Mapping[str, Any], scale: float, inverse: bool = False
         if key in out and not isinstance(out[key], bool):
             out[key] = out[key] * scale ** (-power if inverse else power)
     return out
+
+
+#: How each per-particle parameter converts under ``resolution`` F (value x F^power): with
+#: the mass m / F and n_max neighbours kept, h ~ m^(1/3) follows, and the thesis-literal
+#: sums over neighbours without m/rho (XSPH, eq. 2.13; vorticity, eq. 2.37) approximate
+#: rho/m times their continuum value, so their coefficients take m's power.
+RESOLUTION_POWERS = {
+    "particle_mass": -1.0,
+    "emission_rate": 1.0,
+    "particle_radius": -1.0 / 3.0,
+    "emit_height": -1.0 / 3.0,
+    "xsph": -1.0,  # eq. 2.13: sum_j (v_j - v_i) W ~ (rho / m) (mean - v_i)
+    "vorticity": -1.0,  # eq. 2.37: omega ~ (rho / m) curl v
+}
+
+
+def to_resolution(values: Mapping[str, Any], factor: float, inverse: bool = False) -> dict[str, Any]:
+    """``values`` with every key of :data:`RESOLUTION_POWERS` converted from resolution 1 to
+    ``factor`` (or back, ``inverse``)."""
+    out = dict(values)
+    if factor == 1.0:
+        return out
+    for key, power in RESOLUTION_POWERS.items():
+        if key in out and not isinstance(out[key], bool):
+            out[key] = out[key] * factor ** (-power if inverse else power)
+    return out
+
+
+def to_scene_units(values: Mapping[str, Any], params: Mapping[str, Any], inverse: bool = False) -> dict[str, Any]:
+    """``values`` from the thesis's time at resolution 1 (the units of the mapper, the
+    calibration and the controller) to those of the scene ``params`` (or back, ``inverse``)."""
+    scale = float(params.get("time_scale", 1.0))
+    factor = float(params.get("resolution", 1.0))
+    if inverse:
+        return to_time_scale(to_resolution(values, factor, inverse=True), scale, inverse=True)
+    return to_resolution(to_time_scale(values, scale), factor)
 
 
 def core_space() -> ParamSpace:
@@ -269,6 +314,9 @@ def resolve(scene: Scene, reg: Registry | None = None) -> Resolved:
     for key, value in overrides.items():
         values[key] = value
         source[key] = "override"
+    # every value so far is at resolution 1 (explicit ones too): the particles' scale last
+    for key, value in to_resolution({k: values[k] for k in RESOLUTION_POWERS}, float(values["resolution"])).items():
+        values[key] = space[key].coerce(value)
     _check_consistency(values)
     return Resolved(replace(scene, knobs=knobs), values, source, tuple(getattr(mapper, "warnings", ())))
 

@@ -1,0 +1,70 @@
+"""The resolution control: F times the particles for the same flame (issue 14).
+
+The benchmark's bound is 3% on every bounding-box size between F = 1 and F = 8 over several
+seeds and the default window (docs/look.md); this quick form runs F = 1 and F = 4 over two
+seeds and a short window, with a wider bound.
+"""
+from __future__ import annotations
+
+import pytest
+
+from flamecli import measure, presets
+from flamecli.scene import RESOLUTION_POWERS, to_resolution, to_scene_units
+
+
+def _resolved(F, **overrides):
+    return presets.load_preset("default").with_changes(overrides={"resolution": F, **overrides}).resolve()
+
+
+def test_resolution_scales_the_particles_and_the_mass_dependent_forms():
+    one, eight = _resolved(1.0), _resolved(8.0)
+    assert eight["particle_mass"] == pytest.approx(one["particle_mass"] / 8)
+    assert eight["emission_rate"] == pytest.approx(one["emission_rate"] * 8)
+    assert eight["particle_radius"] == pytest.approx(one["particle_radius"] / 2)
+    assert eight["emit_height"] == pytest.approx(one["emit_height"] / 2)
+    # the thesis-literal sums without m/rho grow as 1/m: their coefficients follow m
+    assert eight["xsph"] == pytest.approx(one["xsph"] / 8)
+    assert eight["vorticity"] == pytest.approx(one["vorticity"] / 8)
+    # everything else (rates per second, sizes, the time step) is the same flame's
+    for key in ("dt", "cooling_rate", "buoyancy", "emitter_radius", "conductivity", "emit_speed",
+                "pbf_relaxation", "puffing", "curl_noise", "entrainment"):
+        assert eight[key] == one[key], key
+
+
+def test_explicit_values_are_at_resolution_one():
+    r = _resolved(4.0, emission_rate=1000.0, xsph=2e-4)
+    assert r["emission_rate"] == pytest.approx(4000.0)
+    assert r["xsph"] == pytest.approx(5e-5)
+
+
+def test_conversions_round_trip_and_leave_resolution_one_alone():
+    values = {k: 0.37 for k in RESOLUTION_POWERS} | {"floor": True, "dt": 0.01}
+    assert to_resolution(values, 1.0) == values
+    back = to_resolution(to_resolution(values, 6.0), 6.0, inverse=True)
+    assert back == pytest.approx(values)
+    params = {"time_scale": 10.0, "resolution": 8.0}
+    assert to_scene_units({"vorticity": 0.08}, params)["vorticity"] == pytest.approx(0.08 / 10 / 8)
+    assert to_scene_units({"vorticity": 0.001}, params, inverse=True)["vorticity"] == pytest.approx(0.08)
+
+
+def test_the_calibration_does_not_go_stale_with_the_resolution():
+    assert _resolved(8.0).warnings == _resolved(1.0).warnings
+
+
+def test_resolution_range_is_declared():
+    from flamecli.params import BadInput
+
+    with pytest.raises(BadInput, match="resolution"):
+        _resolved(100.0)
+
+
+@pytest.mark.slow
+def test_resolution_keeps_the_flames_size():
+    scene = presets.load_preset("default")
+    sizes = {}
+    for F in (1.0, 4.0):
+        result = measure.measure(scene.with_changes(overrides={"resolution": F}, seed=5),
+                                 window=(1.0, 2.0), seeds=2, threads=1)
+        sizes[F] = result["size"]
+    for key in ("lx", "ly", "lz"):
+        assert sizes[4.0][key] == pytest.approx(sizes[1.0][key], rel=0.12), key
