@@ -61,6 +61,8 @@ class ServeConfig:
     #: answers (and the workers renew their leases) first on a machine the renders fill.
     job_nice: int = 5
     limits: Any = None  # flamecli.jobs.Limits; None: its defaults
+    #: A Dask scheduler's address, or ``local[:N]``: the workers' jobs run there (issue 17).
+    cluster: str | None = None
 
 
 # --------------------------------------------------------------------------- response models
@@ -108,6 +110,7 @@ class Health(BaseModel):
     version: str
     workers: dict[str, int]
     jobs: dict[str, int]
+    cluster: Optional[str] = None
 
 
 def _errors(*codes: int) -> dict:
@@ -171,14 +174,31 @@ def job_body_schema(limits) -> dict:
 
 # --------------------------------------------------------------------------- workers
 class WorkerPool:
-    """The worker processes of this server, restarted when one dies."""
+    """The worker processes of this server, restarted when one dies.  With ``cluster``
+    ``local[:N]`` also the process that holds that LocalCluster (:mod:`.remote`), started
+    first; the workers send their jobs to its scheduler."""
 
-    def __init__(self, data: Path, config: ServeConfig):
+    def __init__(self, data: Path, config: ServeConfig, start_when=None):
         self.data, self.config = data, config
         self.procs: list[subprocess.Popen | None] = [None] * config.workers
+        self.cluster_proc: subprocess.Popen | None = None
+        self.address: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._tag = f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
+        #: a callable that is true once the server answers: the workers (whose imports take
+        #: a few CPU seconds) start after that, so that they do not slow the server's start
+        self.start_when = start_when
+        if config.cluster:
+            from ..distributed import parse_cluster
+
+            kind, where = parse_cluster(config.cluster)
+            if kind == "local":
+                self._local_n = where
+                self._local_port = _free_port()
+                self.address = f"tcp://127.0.0.1:{self._local_port}"
+            else:
+                self.address = where
 
     def _spawn(self, i: int) -> subprocess.Popen:
         c = self.config
@@ -189,17 +209,46 @@ class WorkerPool:
             argv += ["--threads", str(c.threads_per_job)]
         if c.job_nice:
             argv += ["--nice", str(c.job_nice)]
+        if self.address is not None:
+            argv += ["--cluster", self.address]
         return subprocess.Popen(argv, stdin=subprocess.DEVNULL)
 
+    def _spawn_cluster(self) -> subprocess.Popen:
+        argv = [sys.executable, "-m", "flamecli.serve.remote", "--port", str(self._local_port),
+                "--parent", str(os.getpid())]
+        if self._local_n:
+            argv += ["--local", str(self._local_n)]
+        return subprocess.Popen(argv, stdin=subprocess.DEVNULL)
+
+    @property
+    def local_cluster(self) -> bool:
+        return self.config.cluster is not None and self.address is not None and hasattr(self, "_local_port")
+
     def start(self) -> None:
+        if not self.procs:
+            return
+        self._thread = threading.Thread(target=self._watch, name="flame-serve-workers", daemon=True)
+        self._thread.start()
+
+    def _start_all(self) -> None:
+        if self.local_cluster:
+            self.cluster_proc = self._spawn_cluster()
         for i in range(len(self.procs)):
             self.procs[i] = self._spawn(i)
-        if self.procs:
-            self._thread = threading.Thread(target=self._watch, name="flame-serve-workers", daemon=True)
-            self._thread.start()
 
     def _watch(self) -> None:
+        if self.start_when is not None:
+            deadline = time.monotonic() + 10.0
+            while not self.start_when() and time.monotonic() < deadline and not self._stop.wait(0.02):
+                pass
+        if self._stop.is_set():
+            return
+        self._start_all()
         while not self._stop.wait(1.0):
+            if self.cluster_proc is not None and self.cluster_proc.poll() is not None and not self._stop.is_set():
+                print(f"flame serve: the LocalCluster exited with {self.cluster_proc.returncode}; starting another",
+                      file=sys.stderr)
+                self.cluster_proc = self._spawn_cluster()
             for i, proc in enumerate(self.procs):
                 if proc is not None and proc.poll() is not None and not self._stop.is_set():
                     print(f"flame serve: worker {i} exited with {proc.returncode}; starting another", file=sys.stderr)
@@ -209,15 +258,21 @@ class WorkerPool:
         return sum(1 for p in self.procs if p is not None and p.poll() is None)
 
     def stop(self, timeout: float = 10.0) -> None:
-        """SIGTERM every worker (each gives its running job back to the queue), then wait."""
+        """SIGTERM every worker (each gives its running job back to the queue), then wait;
+        then the LocalCluster, if this server started one."""
         self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
         for proc in self.procs:
             if proc is not None and proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + timeout
-        for proc in self.procs:
+        for proc in self.procs + [self.cluster_proc]:
             if proc is None:
                 continue
+            if proc is self.cluster_proc and proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                deadline = time.monotonic() + timeout
             try:
                 proc.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
@@ -225,14 +280,20 @@ class WorkerPool:
                 proc.wait()
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 # --------------------------------------------------------------------------- the app
 class _Service:
-    def __init__(self, data: Path, config: ServeConfig):
+    def __init__(self, data: Path, config: ServeConfig, start_when=None):
         self.data = data
         self.config = config
         self._limits = config.limits
         self._local = threading.local()
-        self.pool = WorkerPool(data, config)
+        self.pool = WorkerPool(data, config, start_when)
 
     @property
     def limits(self):
@@ -348,9 +409,12 @@ class BearerAuth:
         await send({"type": "http.response.body", "body": body})
 
 
-def create_app(data_dir: str | os.PathLike, config: ServeConfig | None = None, **overrides) -> FastAPI:
+def create_app(data_dir: str | os.PathLike, config: ServeConfig | None = None, *, start_workers_when=None,
+               **overrides) -> FastAPI:
     """The service over ``data_dir`` (created if missing).  ``config`` or keyword overrides
-    of :class:`ServeConfig` (``workers=0``: jobs only queue, for tests of the API)."""
+    of :class:`ServeConfig` (``workers=0``: jobs only queue, for tests of the API).
+    ``start_workers_when``: a callable, true once the server answers (``flame serve`` passes
+    uvicorn's ``started``); the workers start then (at most 10 s later), else at once."""
     from dataclasses import replace
 
     config = replace(config or ServeConfig(), **overrides)
@@ -358,7 +422,7 @@ def create_app(data_dir: str | os.PathLike, config: ServeConfig | None = None, *
     for sub in ("jobs", "runs", "tmp"):
         (data / sub).mkdir(parents=True, exist_ok=True)
     db.JobStore(data / "jobs.sqlite").close()  # the schema, before any worker starts
-    svc = _Service(data, config)
+    svc = _Service(data, config, start_workers_when)
 
     @asynccontextmanager
     async def lifespan(app):
@@ -541,7 +605,8 @@ def create_app(data_dir: str | os.PathLike, config: ServeConfig | None = None, *
     def health():
         """Answers while every worker is busy: the jobs by state and the live workers."""
         return {"status": "ok", "version": __version__,
-                "workers": {"configured": config.workers, "alive": svc.pool.alive()}, "jobs": svc.store.counts()}
+                "workers": {"configured": config.workers, "alive": svc.pool.alive()}, "jobs": svc.store.counts(),
+                "cluster": svc.pool.address}
 
     # ------------------------------------------------------------ the page
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)

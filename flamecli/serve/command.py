@@ -39,6 +39,43 @@ def read_token(path: str | None) -> str | None:
     return token
 
 
+def check_cluster(cluster: str | None) -> str | None:
+    """``--cluster`` (else ``$FLAMECLI_CLUSTER``) checked before anything starts: a malformed
+    address, Dask missing or a scheduler that does not answer is bad input (exit 2).  The
+    check is a TCP connection (within ``FLAMECLI_CLUSTER_TIMEOUT`` seconds, default 10), so
+    that the server does not import Dask itself; its workers connect as Dask clients."""
+    import importlib.util
+    import os
+    import socket
+
+    from ..distributed import CONNECT_TIMEOUT, ENV_CLUSTER, parse_cluster
+
+    if cluster is None:
+        cluster = os.environ.get(ENV_CLUSTER) or None
+    if not cluster:
+        return None
+    kind, where = parse_cluster(cluster)
+    if importlib.util.find_spec("distributed") is None:
+        raise BadInput(f"--cluster {cluster}: Dask is not installed; pip install 'flamecli[dask]'")
+    if kind == "local":
+        return cluster.strip()
+    scheme, _, rest = where.partition("://")
+    host, _, port_text = rest.rstrip("/").rpartition(":")
+    try:
+        timeout = float(os.environ.get("FLAMECLI_CLUSTER_TIMEOUT") or CONNECT_TIMEOUT)
+    except ValueError:
+        raise BadInput(f"FLAMECLI_CLUSTER_TIMEOUT={os.environ['FLAMECLI_CLUSTER_TIMEOUT']!r}: "
+                       f"expected seconds") from None
+    if scheme in ("tcp", "tls", "ws", "wss"):
+        try:
+            with socket.create_connection((host.strip("[]"), int(port_text)), timeout=timeout):
+                pass
+        except (OSError, ValueError) as exc:
+            raise BadInput(f"--cluster {where}: cannot reach a Dask scheduler there "
+                           f"({getattr(exc, 'strerror', None) or exc})") from None
+    return where
+
+
 def _positive(name: str, value, low=1):
     if value is not None and value < low:
         raise BadInput(f"{name} {value}: must be at least {low}")
@@ -77,9 +114,13 @@ def _positive(name: str, value, low=1):
                  help="A worker's claim on a job; a job whose worker died runs again once its lease ran out.")
 @click.option("--job-nice", type=click.IntRange(0, 19), default=5, show_default=True, metavar="N",
               help="Niceness added to each job's process, so the API and the leases come first.")
+@click.option("--cluster", default=None, metavar="ADDRESS",
+              help="Run the jobs on a Dask cluster: a scheduler address (tcp://host:8786) or local[:N] (a "
+                   "LocalCluster of N single-threaded processes). --data must then be on storage the cluster's "
+                   "workers see; --workers is the jobs running at once. Default: $FLAMECLI_CLUSTER, else here.")
 @handle_errors
 def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, max_frames, max_duration,
-          max_particles, max_seeds, max_wall, max_queued, max_body, lease, job_nice) -> None:
+          max_particles, max_seeds, max_wall, max_queued, max_body, lease, job_nice, cluster) -> None:
     """Serve render jobs over HTTP: submit (POST /jobs), poll, fetch frames, cancel; a page at /.
 
     \b
@@ -100,6 +141,7 @@ def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, 
     for name, value in (("--max-duration", max_duration), ("--max-wall", max_wall), ("--lease", lease)):
         if not value > 0:
             raise BadInput(f"{name} {value}: must be more than 0 seconds")
+    cluster = check_cluster(cluster)
     try:
         import fastapi  # noqa: F401
         import uvicorn
@@ -111,14 +153,19 @@ def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, 
 
     config = ServeConfig(workers=workers, token=token, max_queued=max_queued, max_body_bytes=max_body,
                          wall_seconds=max_wall, lease_seconds=lease, threads_per_job=threads_per_job, job_nice=job_nice,
+                         cluster=cluster,
                          limits=Limits(max_side=max_side, max_frames=max_frames, max_duration=max_duration,
                                        max_particles=max_particles, max_seeds=max_seeds))
-    app = create_app(data_dir, config)
+    server = None
+    # the workers start once the server answers: their imports would slow its start
+    app = create_app(data_dir, config, start_workers_when=lambda: server is not None and server.started)
     shown = f"[{host}]" if ":" in host else host
     click.echo(f"flame serve: http://{shown}:{port}/ (data {Path(data_dir).resolve()}, {workers} workers"
+               f"{f', jobs on the Dask cluster {cluster}' if cluster else ''}"
                f"{', token required' if token else ''})", err=True)
+    # ws="none": no websocket protocol is served (and its modules are not imported)
     server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False,
-                                           lifespan="on", timeout_graceful_shutdown=5))
+                                           lifespan="on", timeout_graceful_shutdown=5, ws="none"))
     try:
         server.run()
     except KeyboardInterrupt:  # uvicorn re-raises the SIGTERM/Ctrl-C it shut down on
@@ -134,3 +181,14 @@ def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, 
 
 def register(main: click.Group) -> None:
     main.add_command(serve)
+
+
+def run_alone() -> None:
+    """``flame serve`` without the rest of the ``flame`` group (and its numpy and numba
+    imports): a group of this one command, with the group's error handling; exits."""
+    from ..cli_common import FlameGroup
+
+    group = FlameGroup(name="flame", commands={"serve": serve},
+                       context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+    group.main(sys.argv[1:], prog_name="flame")
+    sys.exit(0)

@@ -24,6 +24,7 @@ import argparse
 import json
 import math
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -36,6 +37,21 @@ from .db import JobStore
 
 #: How much of stderr an error message keeps.
 STDERR_TAIL = 2000
+#: Seconds a worker waits for a cluster task it told to stop (the task stops its process
+#: within a poll and a 2 s grace period; a task that does not answer is left behind).
+STOP_WAIT = 15.0
+#: Seconds a worker waits for the Dask scheduler (``FLAMECLI_CLUSTER_TIMEOUT`` overrides).
+CLUSTER_TIMEOUT = 30.0
+#: The name the service's Dask worker set-up is registered under.
+SERVE_PLUGIN = "flamecli-serve-worker-setup"
+
+
+def unlimited_limits():
+    """A job's limits were checked on submission: when it runs, it is checked for sense only."""
+    from ..jobs import Limits
+
+    return Limits(max_side=10 ** 6, max_frames=10 ** 12, max_duration=math.inf, max_particles=10 ** 15,
+                  max_seeds=10 ** 6)
 
 
 def job_dir(data: Path, job_id: str) -> Path:
@@ -99,7 +115,7 @@ class _Heartbeat(threading.Thread):
 class Worker:
     def __init__(self, data: str | os.PathLike, owner: str, *, lease_seconds: float = 10.0,
                  wall_seconds: float = 600.0, threads: int | None = None, parent: int | None = None,
-                 poll_seconds: float = 0.1, nice: int = 0):
+                 poll_seconds: float = 0.1, nice: int = 0, cluster: str | None = None):
         self.data = Path(data)
         self.owner = owner
         self.lease = float(lease_seconds)
@@ -110,6 +126,27 @@ class Worker:
         self.nice = int(nice)
         self.stopping = False
         self.store = JobStore(self.data / "jobs.sqlite")
+        self.cluster = cluster
+        self.client = None  # a Dask client, with --cluster
+
+    def connect(self) -> None:
+        """With a cluster: connect, and set its workers up (threads, numba cache, one tiny
+        render to warm it) before the first job; registered under one name, so that the
+        server's other workers find it done."""
+        from ..cli_batch import warm_render
+        from ..dask_worker import WorkerSetup
+        from .remote import connect
+
+        timeout = float(os.environ.get("FLAMECLI_CLUSTER_TIMEOUT") or CLUSTER_TIMEOUT)
+        self.client = connect(self.cluster, timeout)
+        self.client.wait_for_workers(1, timeout=timeout)
+        hosts: dict[str, int] = {}
+        for info in self.client.scheduler_info(n_workers=-1)["workers"].values():
+            hosts[info["host"]] = hosts.get(info["host"], 0) + info["nthreads"]
+        local = self.cluster.startswith(("tcp://127.", "tcp://localhost"))  # this machine: numba's own cache
+        setup = WorkerSetup(hosts, node_cache=not local, warm_pairs=(), warm_calls=[warm_render])
+        setup.name, setup.idempotent = SERVE_PLUGIN, True  # once per cluster, not once per server worker
+        self.client.register_plugin(setup)
 
     def server_gone(self) -> bool:
         return self.parent is not None and os.getppid() != self.parent
@@ -117,6 +154,14 @@ class Worker:
     def run(self) -> None:
         signal.signal(signal.SIGTERM, self._on_term)
         signal.signal(signal.SIGINT, self._on_term)
+        if self.cluster is not None:
+            try:
+                self.connect()
+            except Exception as exc:  # the server restarts this worker: jobs wait in the queue
+                print(f"flame serve: worker {self.owner}: cannot use the cluster {self.cluster}: {exc}",
+                      file=sys.stderr, flush=True)
+                time.sleep(5.0)
+                sys.exit(1)
         _warm()
         while not self.stopping and not self.server_gone():
             job = self.store.claim(self.owner, self.lease)
@@ -135,16 +180,14 @@ class Worker:
 
     # ---------------------------------------------------------------- one job
     def run_job(self, job: dict, heartbeat: _Heartbeat | None = None) -> None:
-        from ..jobs import Limits, job_argv, validate_job
+        from ..jobs import job_argv, validate_job
 
         job_id = job["id"]
         out, run = job_dir(self.data, job_id), run_dir(self.data, job_id)
         remove_job_files(self.data, job_id)  # an earlier, interrupted attempt starts again from nothing
         run.mkdir(parents=True)
         try:
-            unlimited = Limits(max_side=10 ** 6, max_frames=10 ** 12, max_duration=math.inf,
-                               max_particles=10 ** 15, max_seeds=10 ** 6)  # checked on submission
-            spec = validate_job(job["spec"], unlimited)
+            spec = validate_job(job["spec"], unlimited_limits())  # its limits were checked on submission
             if self.threads is not None and (spec.threads is None or spec.threads > self.threads):
                 from dataclasses import replace
 
@@ -154,30 +197,10 @@ class Worker:
             self.store.finish(job_id, self.owner, "failed", {"kind": "bad_input", "message": str(exc),
                                                               "stage": None, "step": None})
             return
-        if spec.kind == "render":
-            out.parent.mkdir(parents=True, exist_ok=True)
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        started = time.monotonic()
-        with open(run / "stdout.json", "wb") as stdout, open(run / "stderr.txt", "wb") as stderr:
-            proc = subprocess.Popen(argv, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL, env=env,
-                                    start_new_session=True, preexec_fn=lambda: _job_process_setup(self.nice))
-        outcome = None
-        while True:
-            try:
-                proc.wait(timeout=self.poll)
-                break
-            except subprocess.TimeoutExpired:
-                pass
-            now = time.monotonic()
-            if self.stopping:
-                outcome = "stopping"
-            elif (heartbeat is not None and heartbeat.lost.is_set()) or not self.store.still_mine(job_id, self.owner):
-                outcome = "cancelled"
-            elif now - started > self.wall:
-                outcome = "wall"
-            if outcome is not None:
-                _stop(proc)
-                break
+        if self.client is not None:
+            outcome, rc, manifest = self._run_on_cluster(job, out, run, heartbeat)
+        else:
+            outcome, rc, manifest = self._run_here(job_id, argv, spec.kind, out, run, heartbeat)
         if outcome == "stopping":
             self.store.release(job_id, self.owner)  # runs again, from the start, after a restart
             return
@@ -192,16 +215,97 @@ class Worker:
                 "kind": "limit", "message": f"the job ran longer than the wall-time limit of {self.wall:g} s and "
                                             f"was stopped", "stage": None, "step": None})
             return
-        self._record(job_id, spec.kind, proc.returncode, out, run)
+        if outcome == "lost":  # the cluster lost the task (the scheduler went away): run it again later
+            self.store.release(job_id, self.owner)
+            time.sleep(1.0)
+            return
+        self._record(job_id, spec.kind, rc, out, run, manifest)
 
-    def _record(self, job_id: str, kind: str, rc: int, out: Path, run: Path) -> None:
+    def _why_stop(self, job_id: str, heartbeat: _Heartbeat | None, started: float) -> str | None:
+        if self.stopping:
+            return "stopping"
+        if (heartbeat is not None and heartbeat.lost.is_set()) or not self.store.still_mine(job_id, self.owner):
+            return "cancelled"
+        if time.monotonic() - started > self.wall:
+            return "wall"
+        return None
+
+    def _run_here(self, job_id: str, argv, kind, out: Path, run: Path, heartbeat):
+        """The job as a ``flame`` process of this worker -> (outcome, exit status, manifest)."""
+        if kind == "render":
+            out.parent.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        started = time.monotonic()
+        with open(run / "stdout.json", "wb") as stdout, open(run / "stderr.txt", "wb") as stderr:
+            proc = subprocess.Popen(argv, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL, env=env,
+                                    start_new_session=True, preexec_fn=lambda: _job_process_setup(self.nice))
+        while True:
+            try:
+                proc.wait(timeout=self.poll)
+                break
+            except subprocess.TimeoutExpired:
+                pass
+            outcome = self._why_stop(job_id, heartbeat, started)
+            if outcome is not None:
+                _stop(proc)
+                return outcome, None, False
+        return None, proc.returncode, (out / "manifest.json").is_file()
+
+    def _run_on_cluster(self, job: dict, out: Path, run: Path, heartbeat):
+        """The job's ``flame`` process on a Dask worker (:mod:`.remote`): this worker keeps
+        the lease and the checks, and tells the task through ``run/control.json``."""
+        from distributed import CancelledError
+
+        from .remote import run_task, write_control
+
+        job_id = job["id"]
+        token = f"{self.owner}:{job['attempts']}:{secrets.token_hex(4)}"
+        beat, beat_every = 0, max(0.2, min(1.0, self.lease / 10))
+        write_control(run, token, beat)
+        payload = {"spec": job["spec"], "out": str(out), "run": str(run), "token": token, "poll": self.poll,
+                   "stall": max(1.0, self.lease / 2), "nice": self.nice, "threads": self.threads}
+        future = self.client.submit(run_task, payload, key=f"flame-serve-{job_id}-{token.rsplit(':', 1)[1]}",
+                                    pure=False, retries=0)
+        started = last_beat = time.monotonic()
+        outcome = None
+        try:
+            while not future.done():
+                time.sleep(self.poll)
+                outcome = self._why_stop(job_id, heartbeat, started)
+                if outcome is not None:
+                    write_control(run, token, beat, stop=outcome)
+                    try:  # the task stops its process within a poll and a grace period
+                        future.result(timeout=STOP_WAIT)
+                    except Exception:
+                        pass
+                    return outcome, None, False
+                if time.monotonic() - last_beat >= beat_every:
+                    beat += 1
+                    write_control(run, token, beat)
+                    last_beat = time.monotonic()
+            try:
+                report = future.result()
+            except CancelledError:
+                return "lost", None, False
+            except Exception as exc:  # the task raised (a worker without flamecli, a worker killed too often)
+                report = {"rc": 1, "stdout": "", "stderr": f"{type(exc).__name__}: {exc}", "manifest": False,
+                          "stopped": None}
+        finally:
+            future.release()
+        if report.get("stopped"):
+            return "lost", None, False  # it saw itself superseded: never recorded as this run
+        _write_atomic(run / "stdout.json", report["stdout"].encode("utf-8"))
+        _write_atomic(run / "stderr.txt", report["stderr"].encode("utf-8"))
+        return None, report["rc"], bool(report["manifest"])
+
+    def _record(self, job_id: str, kind: str, rc: int, out: Path, run: Path, manifest: bool) -> None:
         raw = (run / "stdout.json").read_bytes()
         try:
             result = json.loads(raw) if raw.strip() else None
         except ValueError:
             result = None
         tail = (run / "stderr.txt").read_bytes()[-STDERR_TAIL:].decode("utf-8", "replace").strip()
-        if rc == 0 and isinstance(result, dict) and (kind != "render" or (out / "manifest.json").is_file()):
+        if rc == 0 and isinstance(result, dict) and (kind != "render" or manifest):
             _write_atomic(run / "result.json", raw)
             self.store.finish(job_id, self.owner, "done")
             return
@@ -250,9 +354,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--parent", type=int, default=None)
     ap.add_argument("--poll", type=float, default=0.1)
     ap.add_argument("--nice", type=int, default=0, help="niceness added to each job's process")
+    ap.add_argument("--cluster", default=None, help="a Dask scheduler's address: jobs run there")
     a = ap.parse_args(argv)
-    Worker(a.data, a.owner, lease_seconds=a.lease, wall_seconds=a.wall, threads=a.threads, parent=a.parent,
-           poll_seconds=a.poll, nice=a.nice).run()
+    worker = Worker(a.data, a.owner, lease_seconds=a.lease, wall_seconds=a.wall, threads=a.threads, parent=a.parent,
+                    poll_seconds=a.poll, nice=a.nice, cluster=a.cluster)
+    try:
+        worker.run()
+    finally:
+        if worker.client is not None:
+            worker.client.close()
 
 
 if __name__ == "__main__":
