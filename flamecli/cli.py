@@ -27,6 +27,13 @@ if sys.argv and sys.argv[0].endswith(("/flame", "flamecli/__main__.py")):  # the
 
     _signal.signal(_signal.SIGINT, _interrupted_while_starting)
     _signal.signal(_signal.SIGTERM, _interrupted_while_starting)
+    if sys.argv[1:2] == ["serve"]:
+        # `flame serve` needs none of the modules below (numpy and numba alone take most of a
+        # CPU second): its own small group, with the same error handling, so that the server
+        # answers sooner (docs/serve.md, the start-to-first-answer target)
+        from .serve.command import run_alone as _serve_alone
+
+        _serve_alone()
 
 import click  # noqa: E402
 
