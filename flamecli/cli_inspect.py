@@ -114,6 +114,10 @@ def trade(quick: bool, out_dir: str, sections: tuple[str, ...], threads: int | N
     probe_folder(out, "--out")  # before the measurements, not after them
     chosen = sections or SECTIONS
     say = (lambda message: None) if quiet else (lambda message: warn(f"flame: trade: {message}"))
+    from . import trade_plot
+
+    if not trade_plot.available():  # said before the measurements, not after them
+        warn("flame: trade: matplotlib is not installed (pip install 'flamecli[plots]'): no trade.png")
     # on a cluster: one job per thermal (snapshot, initial field), PBF and neighbours one each;
     # rows compared with each other are timed in one job (run one worker per machine)
     with for_command(cluster, 1, warm=[(n, t) for n in ("grid", "kdtree", "brute") for t in ("explicit", "cg", "amg")],

@@ -44,6 +44,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from . import trade_plot
+
 COLUMNS = ("section", "choice", "setting", "snapshot", "initial", "k", "dt", "steps", "stable",
            "seconds_per_step", "iterations_per_step", "error", "error_unit", "error_vs_exact",
            "time_error", "dt_lambda_max", "note")
@@ -591,252 +593,23 @@ def to_markdown(result: Mapping[str, Any]) -> str:
 
 
 def write_outputs(result: Mapping[str, Any], out_dir: str | Path) -> dict[str, str]:
-    """Write ``trade.csv``, ``trade.md`` and ``trade.png`` into ``out_dir`` (created if
-    missing), each atomically; returns their paths."""
+    """Write ``trade.csv``, ``trade.md`` and, where matplotlib is installed (the ``plots``
+    extra), ``trade.png`` into ``out_dir`` (created if missing), each atomically; returns
+    their paths."""
     from .cli_common import atomic_path
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    files = {"csv": out / "trade.csv", "markdown": out / "trade.md", "png": out / "trade.png"}
+    files = {"csv": out / "trade.csv", "markdown": out / "trade.md"}
     with atomic_path(files["csv"]) as tmp:
         tmp.write_text(to_csv(result["rows"]), encoding="utf-8")
     with atomic_path(files["markdown"]) as tmp:
         tmp.write_text(to_markdown(result), encoding="utf-8")
-    with atomic_path(files["png"]) as tmp:
-        plot(result).save(tmp, format="PNG")
+    if trade_plot.available():
+        files["png"] = out / "trade.png"
+        with atomic_path(files["png"]) as tmp:
+            trade_plot.save_png(result, tmp)
     return {k: str(v) for k, v in files.items()}
-
-
-# --------------------------------------------------------------------------- the plot
-_COLOURS = {"cg": (31, 119, 180), "amg": (214, 39, 40), "explicit": (44, 160, 44), "direct": (110, 110, 110),
-            "time": (255, 127, 14)}
-_SERIES = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (140, 86, 75), (227, 119, 194)]
-PANEL_W, PANEL_H = 300, 230
-
-
-class _Panel:
-    """One log-log (or lin) panel drawn with PIL: axes, decade ticks, polylines, markers."""
-
-    def __init__(self, image, draw, font, box, title, xlabel, ylabel, xs, ys, xlog=True, ylog=True, xticks=True):
-        self.d, self.font = draw, font
-        x0, y0, x1, y1 = box
-        self.area = (x0 + 58, y0 + 22, x1 - 12, y1 - 32)
-        self.xlog, self.ylog = xlog, ylog
-        self.xr = self._range(xs, xlog)
-        self.yr = self._range(ys, ylog)
-        ax0, ay0, ax1, ay1 = self.area
-        draw.rectangle(self.area, outline=(0, 0, 0))
-        draw.text((x0 + 8, y0 + 5), title, fill=(0, 0, 0), font=font)
-        draw.text(((ax0 + ax1) / 2 - draw.textlength(xlabel, font=font) / 2, ay1 + 17), xlabel,
-                  fill=(60, 60, 60), font=font)
-        _vertical_text(image, (x0 + 2, (ay0 + ay1) / 2), ylabel, font)
-        self._ticks(xticks)
-
-    @staticmethod
-    def _range(values, log):
-        v = [float(x) for x in values if x is not None and math.isfinite(x) and (x > 0 or not log)]
-        if not v:
-            return (1e-3, 1.0) if log else (0.0, 1.0)
-        lo, hi = min(v), max(v)
-        if log:
-            lo, hi = math.floor(math.log10(lo) - 0.05), math.ceil(math.log10(hi) + 0.05)  # markers off the frame
-            if hi - lo < 1:
-                hi = lo + 1
-            return (lo, hi)
-        if hi - lo <= 0:
-            lo, hi = lo - 0.5 * abs(lo or 1.0), hi + 0.5 * abs(hi or 1.0)
-        pad = 0.05 * (hi - lo)
-        return (lo - pad, hi + pad)
-
-    def _t(self, v, log, r, a0, a1, flip=False):
-        if v is None or not math.isfinite(v) or (log and v <= 0):
-            return None
-        u = ((math.log10(v) if log else v) - r[0]) / (r[1] - r[0])
-        return a1 - u * (a1 - a0) if flip else a0 + u * (a1 - a0)
-
-    def xy(self, x, y):
-        ax0, ay0, ax1, ay1 = self.area
-        px = self._t(x, self.xlog, self.xr, ax0, ax1)
-        py = self._t(y, self.ylog, self.yr, ay0, ay1, flip=True)
-        return None if px is None or py is None else (px, py)
-
-    def _ticks(self, xticks=True):
-        ax0, ay0, ax1, ay1 = self.area
-        for axis, r, log in (("x", self.xr, self.xlog), ("y", self.yr, self.ylog)):
-            if axis == "x" and not xticks:
-                continue
-            if log:
-                step = max(1, int(math.ceil((r[1] - r[0]) / 6)))
-                values = [10.0 ** e for e in range(int(r[0]), int(r[1]) + 1, step)]
-                labels = [f"1e{int(round(math.log10(v)))}" for v in values]
-            else:
-                values = list(np.linspace(r[0], r[1], 4))
-                labels = [f"{v:.2g}" for v in values]
-            for v, label in zip(values, labels):
-                if axis == "x":
-                    p = self.xy(v, 10.0 ** self.yr[0] if self.ylog else self.yr[0])
-                    if p:
-                        self.d.line([(p[0], ay1), (p[0], ay1 + 3)], fill=(0, 0, 0))
-                        half = self.d.textlength(label, font=self.font) / 2
-                        self.d.text((p[0] - half, ay1 + 4), label, fill=(0, 0, 0), font=self.font)
-                else:
-                    p = self.xy(10.0 ** self.xr[0] if self.xlog else self.xr[0], v)
-                    if p:
-                        self.d.line([(ax0 - 3, p[1]), (ax0, p[1])], fill=(0, 0, 0))
-                        width = self.d.textlength(label, font=self.font)
-                        self.d.text((ax0 - 5 - width, p[1] - 6), label, fill=(0, 0, 0), font=self.font)
-
-    def line(self, pts, colour, labels=None):
-        xy = [self.xy(x, y) for x, y in pts]
-        good = [p for p in xy if p]
-        if len(good) > 1:
-            self.d.line(good, fill=colour, width=2)
-        for i, p in enumerate(xy):
-            if p:
-                self.d.ellipse([p[0] - 3, p[1] - 3, p[0] + 3, p[1] + 3], fill=colour)
-                if labels and labels[i]:
-                    self.d.text((p[0] + 4, p[1] - 11), labels[i], fill=colour, font=self.font)
-
-    def marker(self, x, y, colour, shape="square"):
-        p = self.xy(x, y)
-        if p:
-            if shape == "square":
-                self.d.rectangle([p[0] - 4, p[1] - 4, p[0] + 4, p[1] + 4], fill=colour)
-            else:
-                self.d.polygon([(p[0], p[1] - 5), (p[0] - 5, p[1] + 4), (p[0] + 5, p[1] + 4)], fill=colour)
-
-    def dashed(self, colour, x=None, y=None):
-        ax0, ay0, ax1, ay1 = self.area
-        if x is not None:
-            p = self.xy(x, 10.0 ** self.yr[0] if self.ylog else self.yr[0])
-            if p and ax0 <= p[0] <= ax1:
-                for yy in range(int(ay0), int(ay1), 8):
-                    self.d.line([(p[0], yy), (p[0], min(yy + 4, ay1))], fill=colour, width=1)
-        if y is not None:
-            p = self.xy(10.0 ** self.xr[0] if self.xlog else self.xr[0], y)
-            if p and ay0 <= p[1] <= ay1:
-                for xx in range(int(ax0), int(ax1), 8):
-                    self.d.line([(xx, p[1]), (min(xx + 4, ax1), p[1])], fill=colour, width=1)
-
-    def note(self, text, colour=(120, 120, 120), row=0):
-        ax0, ay0, ax1, ay1 = self.area
-        self.d.text((ax0 + 4, ay0 + 3 + 12 * row), text, fill=colour, font=self.font)
-
-
-def _vertical_text(image, centre, text, font) -> None:
-    """Paste ``text`` rotated by 90 degrees, its left edge at ``centre[0]``, centred on ``centre[1]``."""
-    from PIL import Image, ImageDraw
-
-    probe = ImageDraw.Draw(image)
-    w = int(probe.textlength(text, font=font)) + 2
-    tile = Image.new("L", (w, 14), 0)
-    ImageDraw.Draw(tile).text((1, 0), text, fill=255, font=font)
-    tile = tile.rotate(90, expand=True)
-    ink = Image.new("RGB", tile.size, (60, 60, 60))
-    image.paste(ink, (int(centre[0]), int(centre[1] - tile.size[1] / 2)), tile)
-
-
-def _font():
-    from PIL import ImageFont
-
-    try:
-        return ImageFont.load_default(size=11)
-    except TypeError:  # Pillow < 10.1
-        return ImageFont.load_default()
-
-
-def plot(result: Mapping[str, Any]):
-    """The PNG: one cost-vs-error panel per (k, dt) for the first snapshot and initial field
-    (cg's curve through its tolerances, amg and explicit as markers, the direct solve's cost
-    and the time-discretisation error as dashed lines), then one panel each for PBF,
-    neighbour search and renderers."""
-    from PIL import Image, ImageDraw
-
-    rows = result["rows"]
-    thermal = [r for r in rows if r["section"] == "thermal"]
-    others = [s for s in ("pbf", "neighbours", "render") if any(r["section"] == s for r in rows)]
-    ks = sorted({r["k"] for r in thermal})
-    dts = sorted({r["dt"] for r in thermal})
-    cols = max(len(dts), len(others), 1)
-    n_rows = len(ks) + (1 if others else 0)
-    legend_h = 36
-    img = Image.new("RGB", (cols * PANEL_W, legend_h + max(1, n_rows) * PANEL_H), "white")
-    d = ImageDraw.Draw(img)
-    font = _font()
-    x = 6
-    for label, colour in (("cg (rtol 1e-2 .. 1e-10)", _COLOURS["cg"]), ("amg", _COLOURS["amg"]),
-                          ("explicit", _COLOURS["explicit"]), ("direct: cost", _COLOURS["direct"]),
-                          ("backward Euler's time error", _COLOURS["time"])):
-        d.rectangle([x, 8, x + 10, 18], fill=colour)
-        d.text((x + 14, 6), label, fill=(0, 0, 0), font=font)
-        x += 20 + int(d.textlength(label, font=font))
-    if thermal:
-        snap, init = thermal[0]["snapshot"], thermal[0]["initial"]
-        d.text((6, 22), f"thermal: seconds per heat step vs error after "
-                        f"{result['grid']['t_end']:g} s; snapshot {snap}, initial {init}", fill=(0, 0, 0), font=font)
-    for i, k in enumerate(ks):
-        for j, dt in enumerate(dts):
-            rs = [r for r in thermal if r["k"] == k and r["dt"] == dt and r["snapshot"] == thermal[0]["snapshot"]
-                  and r["initial"] == thermal[0]["initial"]]
-            if not rs:
-                continue
-            box = (j * PANEL_W, legend_h + i * PANEL_H, (j + 1) * PANEL_W, legend_h + (i + 1) * PANEL_H)
-            errs = [r["error"] for r in rs if r["stable"] and r["choice"] != "direct"] + [rs[0]["time_error"]]
-            costs = [r["seconds_per_step"] for r in rs if r["stable"] or r["choice"] == "direct"]
-            panel = _Panel(img, d, font, box, f"k = {k:g}, dt = {dt:g} s", "max |T - T_direct| (K)", "seconds per step", errs, costs)
-            cg = [r for r in rs if r["choice"] == "cg" and r["stable"]]
-            panel.line([(r["error"], r["seconds_per_step"]) for r in cg], _COLOURS["cg"],
-                       labels=[r["setting"].split("e")[-1] if idx in (0, len(cg) - 1) else None for idx, r in enumerate(cg)])
-            for r in rs:
-                if r["choice"] == "amg" and r["stable"]:
-                    panel.marker(r["error"], r["seconds_per_step"], _COLOURS["amg"])
-                if r["choice"] == "explicit":
-                    if r["stable"]:
-                        panel.marker(r["error"], r["seconds_per_step"], _COLOURS["explicit"], "triangle")
-                    else:
-                        panel.note(f"explicit unstable (dt*lambda_max {_g(r['dt_lambda_max'])})", _COLOURS["explicit"])
-                if r["choice"] == "direct":
-                    panel.dashed(_COLOURS["direct"], y=r["seconds_per_step"])
-            panel.dashed(_COLOURS["time"], x=rs[0]["time_error"])
-            zero = [r for r in rs if r["stable"] and r["choice"] != "direct" and r["error"] is not None and r["error"] <= 0]
-            if zero:
-                panel.note("error 0 (not drawn): " + ", ".join(f"{r['choice']} {r['setting']}".strip() for r in zero)[:60],
-                           row=1)
-    base_y = legend_h + len(ks) * PANEL_H
-    for j, section in enumerate(others):
-        box = (j * PANEL_W, base_y, (j + 1) * PANEL_W, base_y + PANEL_H)
-        rs = [r for r in rows if r["section"] == section]
-        if section == "pbf":
-            panel = _Panel(img, d, font, box, "PBF iterations (labels): cost vs density error", "mean |C|", "seconds per step",
-                           [r["error"] for r in rs], [r["seconds_per_step"] for r in rs], xlog=False, ylog=True)
-            for c, choice in enumerate(dict.fromkeys(r["choice"] for r in rs)):
-                cr = [r for r in rs if r["choice"] == choice]
-                colour = _SERIES[c % len(_SERIES)]
-                panel.line([(r["error"], r["seconds_per_step"]) for r in cr], colour,
-                           labels=[str(r["iterations_per_step"]) for r in cr])
-                panel.note(choice, colour, row=c)
-        elif section == "neighbours":
-            panel = _Panel(img, d, font, box, "neighbour search", "plugin", "seconds per step (stage)",
-                           [0, len(rs) + 1], [r["seconds_per_step"] for r in rs], xlog=False, ylog=True, xticks=False)
-            for c, r in enumerate(rs):
-                colour = _SERIES[c % len(_SERIES)]
-                panel.marker(c + 1, r["seconds_per_step"], colour)
-                p = panel.xy(c + 1, r["seconds_per_step"])
-                if p:
-                    d.text((p[0] + 6, p[1] - 6), r["choice"] + ("" if r["stable"] else " DIFFERS"), fill=colour, font=font)
-        else:
-            ok = [r for r in rs if r["stable"] and r["seconds_per_step"] is not None]
-            panel = _Panel(img, d, font, box, "renderers: cost vs error", "error %", "seconds per frame",
-                           [r["error"] for r in ok], [r["seconds_per_step"] for r in ok], xlog=False, ylog=True)
-            for c, choice in enumerate(dict.fromkeys(r["choice"] for r in ok)):
-                colour = _SERIES[c % len(_SERIES)]
-                for r in ok:
-                    if r["choice"] == choice:
-                        panel.marker(r["error"], r["seconds_per_step"], colour)
-                panel.note(choice, colour, row=c)
-            if not ok:
-                panel.note("no renderer measured")
-    return img
 
 
 def format_summary(result: Mapping[str, Any], files: Mapping[str, str] | None = None) -> str:

@@ -36,9 +36,32 @@ def test_three_files_with_the_columns(tiny_result, tmp_path):
         assert heading in md
     from PIL import Image
 
-    with Image.open(files["png"]) as img:
-        assert img.format == "PNG" and img.size[0] >= 2 * trade.PANEL_W
+    with Image.open(files["png"]) as img:  # two dt columns of panels, three thermal/other rows
+        assert img.format == "PNG" and img.size[0] >= 2 * 300 and img.size[1] >= 3 * 250
+        assert len(img.convert("RGB").getcolors(1 << 16) or ()) > 20  # drawn on, not blank
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["trade.csv", "trade.md", "trade.png"]
+
+
+def test_figure_has_a_panel_per_k_and_dt_and_one_per_other_section(tiny_result):
+    from flamecli import trade_plot
+
+    fig = trade_plot.figure(tiny_result)
+    drawn = [ax for ax in fig.axes if ax.axison]
+    titles = {ax.get_title() for ax in drawn}
+    assert {f"k = {k:g}, dt = {dt:g} s" for k in TINY.ks for dt in TINY.dts} <= titles
+    assert {"neighbour search", "PBF iterations (labels): cost vs density error"} <= titles
+    assert len(drawn) == len(TINY.ks) * len(TINY.dts) + 2
+    thermal = [ax for ax in drawn if ax.get_title().startswith("k = ")]
+    assert all(ax.get_xscale() == "log" and ax.get_yscale() == "log" for ax in thermal)
+
+
+def test_without_matplotlib_the_csv_and_markdown_are_still_written(tiny_result, tmp_path, monkeypatch):
+    from flamecli import trade_plot
+
+    monkeypatch.setattr(trade_plot, "available", lambda: False)
+    files = trade.write_outputs(tiny_result, tmp_path / "out")
+    assert set(files) == {"csv", "markdown"}
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["trade.csv", "trade.md"]
 
 
 def test_cg_error_falls_as_the_tolerance_tightens(tiny_result):
