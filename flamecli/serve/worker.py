@@ -294,6 +294,9 @@ class Worker:
             future.release()
         if report.get("stopped"):
             return "lost", None, False  # it saw itself superseded: never recorded as this run
+        where = {"address": self.cluster, "host": report.get("host"), "worker_pid": report.get("pid"),
+                 "seconds": report.get("seconds")}
+        _write_atomic(run / "cluster.json", json.dumps(where).encode("utf-8"))  # where the job ran
         _write_atomic(run / "stdout.json", report["stdout"].encode("utf-8"))
         _write_atomic(run / "stderr.txt", report["stderr"].encode("utf-8"))
         return None, report["rc"], bool(report["manifest"])
