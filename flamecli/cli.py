@@ -560,20 +560,10 @@ def _print_sweep(r):
                    "new calibration and correct it onto the targets (81 measurements a pass).")
 @declared_option("--refine-seeds", kind=int, default=5, low=1, high=1000, show_default=True,
               help="Seeds of each refinement measurement (the default window).")
-@click.option("--refine-levels", default=None, metavar="LIST",
-              help="Knob levels of the refinement's nodes, e.g. 0,0.5,0.75,1 (default: the grid's); "
-                   "corrections so far are carried onto new nodes by interpolation.")
-@click.option("--refine-knob-levels", "refine_knob_levels", multiple=True, metavar="KNOB=LIST",
-              help="One knob's own refinement levels, e.g. spread=0,0.25,0.5,0.75,1 (repeatable; "
-                   "the others keep --refine-levels or the levels so far).")
-@click.option("--refine-only-new", is_flag=True,
-              help="Measure only the refinement nodes never measured before (with --refine-levels).")
-@click.option("--refine-only", "refine_only", multiple=True, metavar="KNOB=LIST",
-              help="Measure only the nodes with this knob at these levels, e.g. height=0,0.25 "
-                   "(repeatable: all must hold).")
-@click.option("--refine-fresh", is_flag=True,
-              help="Count every node as never measured: full Newton steps instead of 1/n of one "
-                   "(after the step's Jacobian changed, so the steps so far were biased).")
+@click.option("--plan", "plan", type=click.Path(exists=True, dir_okay=False), default=None, metavar="FILE.toml",
+              help="Refinement plan: which grid nodes the passes measure (levels, one knob's own levels, "
+                   "only some nodes, only new ones, full steps; see docs/reference.md). Default: every "
+                   "node at the levels so far.")
 @declared_option("--jacobian-seeds", kind=int, default=4, low=0, high=1000, show_default=True,
               help="Seeds of the Jacobian measurement before the first refinement pass (18 "
                    "measurements; 0: the curves' secants instead). A --start-from file's is kept.")
@@ -589,9 +579,8 @@ def _print_sweep(r):
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @handle_errors
-def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, refine_levels,
-              refine_knob_levels, refine_only_new, refine_only, refine_fresh, jacobian_seeds, start_from, check_points,
-              check_seeds, workers, max_memory, cluster, as_json, quiet) -> None:
+def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine_seeds, plan, jacobian_seeds,
+              start_from, check_points, check_seeds, workers, max_memory, cluster, as_json, quiet) -> None:
     """Fit the calibrated mapper to this solver, and show linearity before and after.
 
     For each knob, a sweep of flames held at the knobs' linear targets by the feedback
@@ -604,133 +593,27 @@ def calibrate(preset, out, points, lifetimes, grid_levels, refine_passes, refine
     own metric and cross-talk into the others, as a fraction of their own ranges. Use the result with --calibration FILE (or ship it as
     flamecli/data/calibration.json).
     """
-    import itertools
-    import json as _json
-    import math
     import os
-    import tempfile
 
-    import numpy as np
-
-    from . import calibration as cal
+    from . import calibration_run
     from .presets import load_preset
 
     if out:
         probe_writable(out, "--out")  # before the run (a full calibration takes over half an hour)
-    workers = workers or os.cpu_count() or 1
-    scene = load_preset(preset).with_changes(plugins={"mapper": "thesis"}, control=False)
-    resolved = scene.resolve()
-    if grid_levels == 1:
-        raise BadInput(f"--grid-levels {grid_levels}: 0, or at least 2")
-    if check_points == 1:
-        raise BadInput(f"--check-points {check_points}: 0 (no check sweeps), or at least 2")
-    from .measure import lifetime
-
-    largest = scene.with_changes(knobs={k: 1.0 for k in ("volume", "height", "spread", "turbulence")}).resolve()
-    tau = lifetime(largest.params)
-    check_memory(largest.params, lifetimes * (tau if math.isfinite(tau) else 0.05), {"max_memory": max_memory})
-    if refine_fresh and refine_only_new:
-        raise BadInput("--refine-fresh measures every node; it cannot go with --refine-only-new")
-    if start_from:
-        data = cal.load(start_from)
-        grid_levels = len(data["grid"]["levels"]) if "grid" in data else 0
-        stale = cal.mismatches(data["fingerprint"], resolved.params)
-        if stale:
-            raise BadInput(f"--start-from {start_from}: fitted for other solver settings ({'; '.join(stale)})")
-    if refine_passes and not grid_levels:
-        raise BadInput("--refine needs a grid (--grid-levels 2 or more): it corrects the grid's nodes")
-    from .scene import KNOBS
-
-    def parse_levels(option, text):
-        try:
-            values = sorted({float(v) for v in text.split(",")})
-        except ValueError:
-            raise BadInput(f"{option} {text!r}: expected numbers separated by commas") from None
-        if len(values) < 2 or values[0] != 0.0 or values[-1] != 1.0 or not all(0.0 <= v <= 1.0 for v in values):
-            raise BadInput(f"{option} {text!r}: need at least 0 and 1, all within [0, 1] (no NaN)")
-        return values
-
-    old_levels = cal.knob_levels((data.get("refine") or data["grid"])["levels"]) if start_from and grid_levels else None
-    default_levels = old_levels or cal.knob_levels([float(v) for v in np.linspace(0, 1, max(grid_levels, 2))])
-    if refine_levels is not None:
-        default_levels = cal.knob_levels(parse_levels("--refine-levels", refine_levels))
-    chosen = dict(default_levels)
-    def knob_item(option, item):
-        knob, _, text = item.partition("=")
-        if knob not in KNOBS:
-            raise BadInput(f"{option} {item!r}: expected KNOB=LIST, KNOB one of {', '.join(KNOBS)}")
-        return knob, text
-
-    for item in refine_knob_levels:
-        knob, text = knob_item("--refine-knob-levels", item)
-        chosen[knob] = parse_levels("--refine-knob-levels", text)
-    refine_levels = chosen if (refine_levels is not None or refine_knob_levels) else None
-    only = {}
-    for item in refine_only:
-        knob, text = knob_item("--refine-only", item)
-        try:
-            only[knob] = {float(v) for v in text.split(",")}
-        except ValueError:
-            only[knob] = set()
-        if not only[knob] or not only[knob] <= set(chosen[knob]):
-            raise BadInput(f"--refine-only {item!r}: expected KNOB=LIST, the levels among the refinement's: "
-                           f"{chosen[knob]}")
-    counted = {k: only.get(k, chosen[k]) for k in KNOBS}
-    nodes = int(np.prod([len(v) for v in counted.values()]))
-    if refine_only_new and old_levels and refine_levels:
-        nodes -= int(np.prod([len(set(counted[k]) & set(old_levels[k])) for k in KNOBS]))
-    runs_total = 0 if start_from else 4 * points + grid_levels ** 4
-    measure_jac = bool(refine_passes and jacobian_seeds and not (start_from and "jacobian" in data))
-    total = (runs_total + refine_passes * nodes + (2 * 4 * check_points if check_points else 0)
-             + (6 * len(cal.JACOBIAN_POINTS) if measure_jac else 0))
-    workers = for_command(cluster, workers, scenes=[scene], quiet=quiet)  # local processes or a Dask cluster
-    progress = Progress(total, "calibrating", quiet)
-    result = {"saturated_runs": []}
+    settings = calibration_run.Settings(points, lifetimes, grid_levels, refine_passes, refine_seeds, jacobian_seeds,
+                                        check_points, check_seeds)
+    job = calibration_run.prepare(load_preset(preset), settings, plan=plan, start_from=start_from)
+    check_memory(job.largest_params, job.memory_seconds, {"max_memory": max_memory})
+    workers = for_command(cluster, workers or os.cpu_count() or 1, scenes=[job.scene], quiet=quiet)
+    progress = Progress(job.total, "calibrating", quiet)
     try:
-        if not start_from:
-            runs = cal.run_controlled(scene, points, workers, lifetimes, progress.update)
-            base_rate = resolved["emission_rate"] / resolved["emitter_radius"] ** 2
-            import flamecli
-
-            data = cal.fit(runs, cal.fingerprint(resolved.params),
-                           {"emission_per_area": base_rate, "points": points, "lifetimes": lifetimes,
-                            "flamecli_version": flamecli.__version__, "preset": scene.name})
-            result["saturated_runs"] = [r for r in runs if r["saturated"]]
-            if grid_levels:
-                levels = [float(v) for v in np.linspace(0, 1, grid_levels)]
-                data["grid"] = cal.grid_table(cal.grid_runs(scene, levels, workers, lifetimes, progress.update), levels)
-        with tempfile.TemporaryDirectory(dir=scratch_dir(workers)) as tmp:  # the workers read these
-            counter = itertools.count(1)
-
-            def path_for(calibration_data):
-                path = os.path.join(tmp, f"calibration-{next(counter)}.json")  # a new name: no stale cache
-                with open(path, "w") as fh:
-                    _json.dump(calibration_data, fh)
-                return path
-
-            if measure_jac:
-                data["jacobian"] = cal.measure_jacobian(data, scene, jacobian_seeds, workers, path_for, progress.update)
-            for i in range(refine_passes):
-                cal.refine(data, scene, refine_seeds, workers, path_for, progress.update, levels=refine_levels,
-                           only_new=refine_only_new, fresh=refine_fresh and i == 0, only=only)
-            if check_points:
-                before = cal.check_sweeps(scene, check_points, check_seeds, workers, progress=progress.update)
-                after_scene = scene.with_changes(plugins={"mapper": "calibrated"},
-                                                 overrides={"calibrated.file": path_for(data)})
-                after = cal.check_sweeps(after_scene, check_points, check_seeds, workers, progress=progress.update)
-                result["before"] = cal.summary_rows(before)
-                result["after"] = cal.summary_rows(after)
-                data["check"] = {"before": result["before"], "after": result["after"],
-                                 "points": check_points, "seeds": check_seeds}
-        result["calibration"] = {k: data[k] for k in ("curves", "compensation", "fingerprint")}
-        if "refine" in data:
-            result["refine_residuals"] = data["refine"]["residuals"]
+        data, result = calibration_run.run(job, workers, progress.update, scratch_dir(workers))
     finally:
         progress.close()
         workers.close()
     if out:
         with atomic_path(out) as tmp:
-            tmp.write_text(_json.dumps(data, indent=1))
+            tmp.write_text(json.dumps(data, indent=1))
         result["written"] = out
     if as_json:
         print_json(result)

@@ -161,9 +161,7 @@ def test_measure_sweep_all_reports_every_knob():
     (["--refine-seeds", "0"], "--refine-seeds = 0 is out of range: allowed [1, 1000]"),
     (["--grid-levels", "1"], "--grid-levels 1: 0, or at least 2"),
     (["--jacobian-seeds", "-1"], "--jacobian-seeds = -1 is out of range: allowed [0, 1000]"),
-    (["--refine-fresh", "--refine-only-new"], "cannot go with --refine-only-new"),
-    (["--refine-only", "height=0.3"], "--refine-only 'height=0.3'"),
-    (["--refine-only", "colour=0"], "KNOB one of volume"),
+    (["--plan", "/no/such.toml"], "'/no/such.toml' does not exist"),
 ])
 def test_calibrate_refuses_bad_options_before_any_work(args, needle):
     res = CliRunner().invoke(main, ["calibrate", *args])
