@@ -90,10 +90,14 @@ def exposure(rho: np.ndarray, offsets: np.ndarray, indices: np.ndarray) -> np.nd
     return np.clip(1.0 - rho / np.where(ref > 0, ref, 1.0), 0.0, 1.0)
 
 
-def core_temperature(r_over_R: np.ndarray, T0: float, T_min: float, c: float) -> np.ndarray:
-    """The luminous core: emission at ``T0 - c (T0 - T_min) (r/R)^2`` (``c < 1``: every
-    particle is born above the burnout temperature, the rim's closest to it)."""
-    return T0 - c * (T0 - T_min) * np.asarray(r_over_R) ** 2
+def core_temperature(r_over_R: np.ndarray, T0: float, T_min: float, c: float,
+                     exponent: float = 2.0) -> np.ndarray:
+    """The luminous core: emission at ``T0 - c (T0 - T_min) (r/R)^p`` (``c < 1``: every
+    particle is born above the burnout temperature, the rim's closest to it).  A particle
+    lives about (T - T_min) / cooling and rises in proportion, so the flame's top follows
+    1 - c (r/R)^p: p = 2 a dome (the width at 80% of the height is 2 sqrt(0.2 / c) R), p = 1
+    a cone (2 (0.2 / c) R)."""
+    return T0 - c * (T0 - T_min) * np.asarray(r_over_R) ** exponent
 
 
 def surface_cooling(T: np.ndarray, e: np.ndarray, rate: float, T_amb: float, dt: float) -> None:

@@ -85,6 +85,8 @@ CORE_PARAMS: tuple[Param, ...] = (
           "(T0 - T_min) (r/R)^2, hottest at the centre of the emitter and cooler towards its rim, "
           "so the rim's gas burns out lower and the flame narrows to a tip (decision, FIRE.md: a "
           "flame's soot core; the thesis emits at T0 everywhere); 0: off", "", 0.0, 0.99, group=_x),
+    Param("core_exponent", 2.0, "p of the luminous core's profile T0 - c (T0 - T_min) (r/R)^p: "
+          "2 a dome-shaped top, 1 a cone", "", 0.25, 8.0, group=_x),
     Param("surface_cooling", 0.0, "heat loss to the air at the flame's surface: dT/dt = -k_s e "
           "(T - T_amb), e the particle's exposure (its density deficit against the flame's "
           "90th percentile); the edges and the top burn out first, so the flame narrows to a "

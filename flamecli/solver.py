@@ -216,7 +216,8 @@ class Simulation:
         v[:, 1] = p["emit_speed"] * (1.0 - 0.5 * (r / R) ** 2)
         T = p["emit_temperature"]
         if p["core_profile"] > 0:  # beyond the thesis: the luminous core (fire.py)
-            T = fire.core_temperature(r / R, T, p["burnout_temperature"], p["core_profile"])
+            T = fire.core_temperature(r / R, T, p["burnout_temperature"], p["core_profile"],
+                                      p["core_exponent"])
         self.state.append(x, v, T, p["conductivity"])
         self.stats.emitted += count
 

@@ -198,3 +198,20 @@ def test_largest_dt_stays_finite_and_within_the_temperature_bounds():
     assert sim.params["burnout_temperature"] <= sim.state.T.min() and sim.state.T.max() <= 1000.0 + 1e-9
     default = Simulation(_scene(), threads=1).run(120).report()
     assert default["cfl_max"] < 0.5 < r["cfl_max"], "the default step keeps CFL under 0.5"
+
+
+@pytest.mark.parametrize("exponent", [1.0, 2.0])
+def test_the_luminous_core_follows_its_profile_at_emission(exponent):
+    """Emitted particles are born at T0 - c (T0 - T_min) (r/R)^p: hottest at the centre, the
+    rim c of the way down to T_min, and the profile's power p in between."""
+    scene = load_preset("default").with_changes(overrides={"core_profile": 0.8, "core_exponent": exponent,
+                                                           "emission_pattern": "random"})
+    sim = Simulation(scene, threads=1, warmup=False)
+    sim._emission()
+    p, s = sim.params, sim.state
+    r = np.hypot(s.x[: s.n, 0], s.x[: s.n, 2]) / p["emitter_radius"]
+    drop = (p["emit_temperature"] - s.T[: s.n]) / (p["emit_temperature"] - p["burnout_temperature"])
+    assert s.n > 3
+    np.testing.assert_allclose(drop, 0.8 * r ** exponent, rtol=1e-12, atol=1e-12)
+    assert fire.core_temperature(1.0, 1000.0, 650.0, 0.8, exponent) == pytest.approx(1000.0 - 0.8 * 350.0)
+    assert fire.core_temperature(0.5, 1000.0, 650.0, 0.8, exponent) == pytest.approx(1000.0 - 0.8 * 350.0 * 0.5 ** exponent)
