@@ -7,7 +7,9 @@
   `python -m flamecli render ...` (the render itself), target under 1 s;
 * GET /health latency while every worker is busy and 50 clients poll;
 * a restart with 100 queued jobs: queue 100, SIGKILL the server and its workers mid-run,
-  start it again, count the jobs that finish (target: all 100).
+  start it again, count the jobs that finish (target: all 100);
+* the same renders run by two workers here and on ``--cluster local:2`` (issue 17): the
+  wall time of each and whether the frames are the same.
 
     python docs/serve_bench.py              # all of it, JSON on stdout (several minutes)
     python docs/serve_bench.py --jobs 20    # a shorter restart case
@@ -166,6 +168,43 @@ def bench_restart(root: Path, jobs: int) -> dict:
             "rerun": sum(listed[i]["attempts"] > 1 for i in ids), "seconds_after_restart": time.perf_counter() - t0}
 
 
+SHOT = {"kind": "render", "threads": 1, "seed": 1,
+        "options": {"duration": 1, "fps": 30, "size": "128x192", "renderer": "raymarch"}}
+
+
+def bench_cluster(root: Path, jobs: int) -> dict:
+    """The same ``jobs`` renders (1 s at 30 fps, 128x192) through two workers running them
+    here and through ``--cluster local:2``: wall time from the first submit to the last job
+    done, with the server already up (the cluster's start and warm-up are reported apart)."""
+    out = {}
+    for name, extra in (("here", ()), ("local_cluster_2", ("--cluster", "local:2"))):
+        server = ServerProcess(root / f"cluster-{name}", workers=2,
+                               extra=("--threads-per-job", "1", "--job-nice", "0", *extra)).start()
+        try:
+            t0 = time.perf_counter()
+            # a first job: the workers (and the cluster) are up and warm before the clock starts
+            first = server.call("POST", "/jobs", {**SHOT, "options": {**SHOT["options"], "duration": 0.1}})[1]["id"]
+            wait_for(lambda: server.call("GET", f"/jobs/{first}")[1]["state"] in ("done", "failed"), 600, 0.2)
+            ready = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            ids = [server.call("POST", "/jobs", {**SHOT, "seed": i + 1})[1]["id"] for i in range(jobs)]
+            wait_for(lambda: all(server.call("GET", f"/jobs/{i}")[1]["state"] in ("done", "failed") for i in ids),
+                     1800, 0.5, "every job finished")
+            wall = time.perf_counter() - t0
+            states = [server.call("GET", f"/jobs/{i}")[1]["state"] for i in ids]
+            frames = {i: server.call("GET", f"/jobs/{i}/manifest")[1]["frames"] for i in ids}
+            out[name] = {"jobs": jobs, "wall_s": wall, "first_job_ready_s": ready,
+                         "done": states.count("done"), "frames": sum(len(f) for f in frames.values())}
+            out[name]["_files"] = {i: [server.call("GET", f"/jobs/{i}/files/{f['file']}")[1] for f in frames[i]]
+                                   for i in ids}
+        finally:
+            server.stop()
+    here, there = out["here"].pop("_files"), out["local_cluster_2"].pop("_files")
+    out["same_frames"] = [v for v in here.values()] == [v for v in there.values()]
+    out["ratio_cluster_over_here"] = out["local_cluster_2"]["wall_s"] / out["here"]["wall_s"]
+    return out
+
+
 def screenshot(path: str) -> None:
     """The page after a finished render, in headless chromium (as tests/test_serve_page.py)."""
     import shutil
@@ -214,7 +253,9 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=100, help="jobs queued across the restart")
     ap.add_argument("--clients", type=int, default=50)
     ap.add_argument("--load-seconds", type=float, default=10.0)
-    ap.add_argument("--skip", action="append", default=[], choices=["start", "overhead", "health", "restart"])
+    ap.add_argument("--cluster-jobs", type=int, default=4, help="renders of the local-vs-LocalCluster case")
+    ap.add_argument("--skip", action="append", default=[],
+                    choices=["start", "overhead", "health", "restart", "cluster"])
     ap.add_argument("--screenshot", metavar="FILE.png", help="only save a screenshot of the page")
     a = ap.parse_args()
     if a.screenshot:
@@ -231,6 +272,9 @@ def main() -> None:
     if "health" not in a.skip:
         say("health under load ...")
         result["health_under_load"] = bench_health_under_load(root, a.clients, a.load_seconds)
+    if "cluster" not in a.skip:
+        say(f"{a.cluster_jobs} renders here and on --cluster local:2 ...")
+        result["cluster"] = bench_cluster(root, a.cluster_jobs)
     if "restart" not in a.skip:
         say(f"restart with {a.jobs} queued jobs ...")
         result["restart"] = bench_restart(root, a.jobs)

@@ -81,19 +81,13 @@ def test_submit_poll_and_fetch_a_short_render(worker_client):
     assert job_id in [j["id"] for j in c.get("/jobs").json()["jobs"]]
 
 
-def _render_processes(job_dir: Path) -> list[int]:
-    """Pids whose command line writes into ``job_dir`` (the job's flame subprocess)."""
-    pids = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if str(job_dir).encode() in cmdline and b"render" in cmdline:
-            pids.append(int(entry))
-    return pids
+def _alive(pid: int) -> bool:
+    """The process exists and is not a zombie (its worker reaps it once it ended)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="needs /proc to see the job's process")
@@ -103,16 +97,19 @@ def test_cancel_stops_a_running_job_within_a_frame(worker_client):
                                    "options": {"duration": 10, "fps": 30, "size": "64x64", "renderer": "raymarch",
                                                "preroll": 0.05}}).json()["id"]
     job_dir = c.data.resolve() / "jobs" / job_id
+    pid_file = c.data.resolve() / "runs" / job_id / "pid"
     _wait(c, job_id, states=("running",))
     deadline = time.monotonic() + 60
-    while not _render_processes(job_dir):
+    while not pid_file.exists():
         assert time.monotonic() < deadline, "the job's flame process never appeared"
         time.sleep(0.1)
+    pid = int(pid_file.read_text())
+    assert _alive(pid)
     frames_at_cancel = len(list(job_dir.glob("frame_*.png")))
     r = c.delete(f"/jobs/{job_id}")
     assert r.status_code == 200 and r.json()["state"] == "cancelled"
     deadline = time.monotonic() + 30  # a bound, not a timing: the process group is signalled at once
-    while _render_processes(job_dir):
+    while _alive(pid):
         assert time.monotonic() < deadline, "the cancelled job's process is still running"
         time.sleep(0.05)
     assert len(list(job_dir.glob("frame_*.png"))) <= frames_at_cancel + 1  # at most the frame in hand

@@ -115,7 +115,7 @@ class _Heartbeat(threading.Thread):
 class Worker:
     def __init__(self, data: str | os.PathLike, owner: str, *, lease_seconds: float = 10.0,
                  wall_seconds: float = 600.0, threads: int | None = None, parent: int | None = None,
-                 poll_seconds: float = 0.1, nice: int = 0, cluster: str | None = None):
+                 poll_seconds: float = 0.1, nice: int = 0, cluster: str | None = None, fork: bool = True):
         self.data = Path(data)
         self.owner = owner
         self.lease = float(lease_seconds)
@@ -128,6 +128,7 @@ class Worker:
         self.store = JobStore(self.data / "jobs.sqlite")
         self.cluster = cluster
         self.client = None  # a Dask client, with --cluster
+        self.fork = fork  # start a job as a fork of this warm process (where it is safe)
 
     def connect(self) -> None:
         """With a cluster: connect, and set its workers up (threads, numba cache, one tiny
@@ -180,7 +181,7 @@ class Worker:
 
     # ---------------------------------------------------------------- one job
     def run_job(self, job: dict, heartbeat: _Heartbeat | None = None) -> None:
-        from ..jobs import job_argv, validate_job
+        from ..jobs import job_args, validate_job
 
         job_id = job["id"]
         out, run = job_dir(self.data, job_id), run_dir(self.data, job_id)
@@ -192,7 +193,7 @@ class Worker:
                 from dataclasses import replace
 
                 spec = replace(spec, threads=self.threads)
-            argv = job_argv(spec, out, preset_file=run / "preset.toml")
+            args = job_args(spec, out, preset_file=run / "preset.toml")  # after `flame`
         except Exception as exc:  # a spec that validated on submission: the code changed under it
             self.store.finish(job_id, self.owner, "failed", {"kind": "bad_input", "message": str(exc),
                                                               "stage": None, "step": None})
@@ -200,7 +201,7 @@ class Worker:
         if self.client is not None:
             outcome, rc, manifest = self._run_on_cluster(job, out, run, heartbeat)
         else:
-            outcome, rc, manifest = self._run_here(job_id, argv, spec.kind, out, run, heartbeat)
+            outcome, rc, manifest = self._run_here(job_id, args, spec.kind, out, run, heartbeat)
         if outcome == "stopping":
             self.store.release(job_id, self.owner)  # runs again, from the start, after a restart
             return
@@ -230,15 +231,21 @@ class Worker:
             return "wall"
         return None
 
-    def _run_here(self, job_id: str, argv, kind, out: Path, run: Path, heartbeat):
-        """The job as a ``flame`` process of this worker -> (outcome, exit status, manifest)."""
+    def _run_here(self, job_id: str, args: list[str], kind, out: Path, run: Path, heartbeat):
+        """``flame ARGS`` as a process of this worker -> (outcome, exit status, manifest): a
+        fork of this warm process where that is safe, else ``python -m flamecli ARGS``."""
         if kind == "render":
             out.parent.mkdir(parents=True, exist_ok=True)
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
         started = time.monotonic()
-        with open(run / "stdout.json", "wb") as stdout, open(run / "stderr.txt", "wb") as stderr:
-            proc = subprocess.Popen(argv, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL, env=env,
-                                    start_new_session=True, preexec_fn=lambda: _job_process_setup(self.nice))
+        if self.fork and fork_is_safe():
+            proc = _ForkedJob(args, run / "stdout.json", run / "stderr.txt", self.nice)
+        else:
+            argv = [sys.executable, "-m", "flamecli", *args]
+            env = dict(os.environ, PYTHONUNBUFFERED="1")
+            with open(run / "stdout.json", "wb") as stdout, open(run / "stderr.txt", "wb") as stderr:
+                proc = subprocess.Popen(argv, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL, env=env,
+                                        start_new_session=True, preexec_fn=lambda: _job_process_setup(self.nice))
+        _write_atomic(run / "pid", f"{proc.pid}\n".encode())  # the job's process (and group)
         while True:
             try:
                 proc.wait(timeout=self.poll)
@@ -324,13 +331,89 @@ class Worker:
 
 
 def _warm() -> None:
-    """Import the validators and load the plugin registry before the first claim."""
+    """Import the validators, the plugin registry and the command line before the first
+    claim: a job then starts as a fork of this process with all of it loaded."""
     try:
+        from .. import cli  # noqa: F401  (the job's command; its numba kernels load in the job)
         from ..jobs import validate_job
 
         validate_job({"kind": "render"})
     except Exception:
         pass
+
+
+def fork_is_safe() -> bool:
+    """A job may start as a fork of its worker: on Linux, and only while this process has
+    started no numba thread pool (an OpenMP pool does not survive a fork)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    parallel = sys.modules.get("numba.np.ufunc.parallel")
+    return parallel is None or not getattr(parallel, "_is_initialized", False)
+
+
+class _ForkedJob:
+    """``flame ARGS`` as a fork of this (warm) worker: what ``python -m flamecli ARGS`` does,
+    less its start (Python, numpy, numba, the plugins: one to two CPU seconds).  The child is
+    a process group of its own at ``nice``, dies with its worker (``PR_SET_PDEATHSIG``),
+    writes its stdout and stderr to the run's files and exits with the command's exit code.
+    ``wait``, ``pid`` and ``returncode`` as :class:`subprocess.Popen`'s, for :func:`_stop`."""
+
+    def __init__(self, args: list[str], stdout: Path, stderr: Path, nice: int):
+        self.args = list(args)
+        self.returncode: int | None = None
+        sys.stdout.flush()
+        sys.stderr.flush()  # nothing of this process's buffers may end in the job's files
+        out_fd = os.open(stdout, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        err_fd = os.open(stderr, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        pid = os.fork()
+        if pid == 0:  # the child: never returns
+            self._child(out_fd, err_fd, nice)
+        os.close(out_fd)
+        os.close(err_fd)
+        self.pid = pid
+
+    def _child(self, out_fd: int, err_fd: int, nice: int) -> None:
+        code = 1
+        try:
+            os.setsid()
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, signal.SIG_DFL)
+            _job_process_setup(nice)
+            null = os.open(os.devnull, os.O_RDONLY)
+            os.dup2(null, 0)
+            os.dup2(out_fd, 1)
+            os.dup2(err_fd, 2)
+            for fd in (null, out_fd, err_fd):
+                os.close(fd)
+            sys.argv = ["flame", *self.args]
+            from ..cli import main
+
+            main.main(self.args, prog_name="flame")
+            code = 0
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        except BaseException:  # noqa: BLE001  (the child must end here, whatever happened)
+            import traceback
+
+            traceback.print_exc()
+        finally:
+            try:
+                sys.stdout.flush()
+                sys.stderr.flush()
+            finally:
+                os._exit(code)
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid == self.pid:
+                self.returncode = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+                break
+            if deadline is not None and time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(self.args, timeout)
+            time.sleep(0.005)
+        return self.returncode
 
 
 def _stop(proc: subprocess.Popen, grace: float = 2.0) -> None:
@@ -358,9 +441,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--poll", type=float, default=0.1)
     ap.add_argument("--nice", type=int, default=0, help="niceness added to each job's process")
     ap.add_argument("--cluster", default=None, help="a Dask scheduler's address: jobs run there")
+    ap.add_argument("--exec", action="store_true", help="start each job as a new python process, never a fork")
     a = ap.parse_args(argv)
     worker = Worker(a.data, a.owner, lease_seconds=a.lease, wall_seconds=a.wall, threads=a.threads, parent=a.parent,
-                    poll_seconds=a.poll, nice=a.nice, cluster=a.cluster)
+                    poll_seconds=a.poll, nice=a.nice, cluster=a.cluster, fork=not a.exec)
     try:
         worker.run()
     finally:
