@@ -7,7 +7,7 @@ flickers, and the step response of `--control` from far off and from the calibra
 import numpy as np
 
 from flamecli import targets as tg
-from flamecli.measure import lifetime, snapshot
+from flamecli.metrics import lifetime, snapshot
 from flamecli.parallel import parallel_map
 from flamecli.presets import load_preset
 from flamecli.solver import Simulation
@@ -36,7 +36,7 @@ def step_response(args):
     while sim.time < 6.0:
         sim.step()
     out = {}
-    for m, loop in sim.controller.loops.items():
+    for m, loop in sim.observer("control").loops.items():
         lo, hi = tg.RANGES[m]
         h = np.array([(s * sim.params["dt"], (v - loop.target) / (hi - lo)) for s, v, _ in loop.history])
         out[m] = [h[(h[:, 0] >= a) & (h[:, 0] < a + 0.5), 1].mean() for a in np.arange(0, 6, 0.5)]

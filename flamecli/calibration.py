@@ -500,7 +500,7 @@ def controlled_run(args) -> dict[str, Any]:
             for p in OWNER:
                 sums[p] += sim.params[p] * dl
             weight += dl
-    report = sim.controller.report()
+    report = sim.observer("control").report()
     return {"knob": knob, "value": value, "params": {p: s / weight for p, s in sums.items()},
             "saturated": report["saturated"], "measured": {m: l["measured"] for m, l in report["loops"].items()},
             "steps": sim.step_index}

@@ -38,11 +38,9 @@ from typing import Any, Mapping
 import numpy as np
 
 from . import targets as tg
-from .measure import lifetime, snapshot
+from .metrics import lifetime, snapshot
+from .params import BadInput, Param, settings_of
 from .scene import to_scene_units
-
-#: vorticity confinement above this blows the flame apart on this solver (METHOD.md 9.6; measured)
-EPS_VORT_MAX = 0.05
 
 #: measured sensitivities of ly (d log ly / d log parameter) on this solver
 LY_PER_COOLING = 2.0
@@ -51,11 +49,32 @@ LY_PER_BETA = 0.7
 #: a loop has settled once its parameter stays this close to its final value (relative)
 SETTLE_BAND = 0.02
 
-BOUNDS = {
-    "cooling_rate": (500.0, 60000.0),
-    "buoyancy": (0.02, 2.0),
-    "vorticity": (0.0, EPS_VORT_MAX),
-}
+#: the loops, in the order they correct (buoyancy's feed-forward into cooling comes first)
+LOOPS = ("spread", "ly", "turbulence_metric")
+PARAM_OF = {"ly": "cooling_rate", "spread": "buoyancy", "turbulence_metric": "vorticity"}
+
+_UNITS = "in the thesis's time at resolution 1, as the calibration"
+#: the controller's gains and bounds, settable as ``control.KEY`` (``--set control.gain=0.5``)
+PARAMS = (
+    Param("gain", 0.35, "integral gain per particle lifetime: the share of a loop's relative error "
+          "corrected per lifetime", "", 0.0, 10.0, group="control"),
+    Param("interval", 0.25, "particle lifetimes between corrections", "lifetimes", 0.0, 10.0, open_low=True,
+          group="control"),
+    Param("decay", 15.0, "lifetimes' worth of corrections after which the gain is halved (it is divided "
+          "by 1 + n / (decay / interval) after n corrections, so it averages the flicker)", "lifetimes",
+          0.0, 1e6, open_low=True, group="control"),
+    Param("cooling_min", 500.0, f"lower bound of cooling_rate ({_UNITS})", "K/s", 0.0, 1e9, open_low=True,
+          group="control"),
+    Param("cooling_max", 60000.0, f"upper bound of cooling_rate ({_UNITS})", "K/s", 0.0, 1e9, open_low=True,
+          group="control"),
+    Param("buoyancy_min", 0.02, "lower bound of buoyancy (beta of eq. 2.12)", "", 0.0, 1e3, open_low=True,
+          group="control"),
+    Param("buoyancy_max", 2.0, "upper bound of buoyancy (beta of eq. 2.12)", "", 0.0, 1e3, open_low=True,
+          group="control"),
+    Param("vorticity_max", 0.05, f"upper bound of vorticity (eps_vort, {_UNITS}) and the scale of its "
+          "steps; confinement above about 0.05 blows the flame apart on this solver (METHOD.md 9.6)", "",
+          0.0, 1.0, open_low=True, group="control"),
+)
 
 
 @dataclass
@@ -70,24 +89,50 @@ class LoopState:
 
 
 class Controller:
-    """Integral feedback on cooling, buoyancy and vorticity towards the knobs' targets."""
+    """Integral feedback on cooling, buoyancy and vorticity towards the knobs' targets.
 
-    def __init__(self, knobs: Mapping[str, float], *, gain: float = 0.35, interval_lifetimes: float = 0.25,
-                 decay_lifetimes: float = 15.0,
-                 loops: tuple[str, ...] = ("spread", "ly", "turbulence_metric"),
-                 target_values: Mapping[str, float] | None = None):
-        self.knobs = dict(knobs)
-        self.gain = gain
-        self.interval_lifetimes = interval_lifetimes
-        self.targets = {**tg.targets(knobs), **(target_values or {})}
-        param_of = {"ly": "cooling_rate", "spread": "buoyancy", "turbulence_metric": "vorticity"}
-        self.loops = {m: LoopState(m, param_of[m], self.targets[m]) for m in loops}
+    An observer of the run (``flame simulate --control``): :meth:`prepare` sets the open-loop
+    emitter before the floor is built, :meth:`observe` measures and corrects after every
+    step, :meth:`report` says where each loop stands.  It is registered as the ``control``
+    plugin of the kind ``observer``, so its :data:`PARAMS` are ``control.KEY``."""
+
+    name = "control"
+    params = PARAMS
+    adjusts = tuple(PARAM_OF.values())  # the parameters it changes while the flame runs
+
+    def __init__(self, knobs: Mapping[str, float] | None = None, *, loops: tuple[str, ...] = LOOPS,
+                 target_values: Mapping[str, float] | None = None, **settings: Any):
+        s = settings_of(self.name, self.params, settings)
+        for low, high in (("cooling_min", "cooling_max"), ("buoyancy_min", "buoyancy_max")):
+            if s[low] >= s[high]:
+                raise BadInput(f"control.{low} = {s[low]:g} must be below control.{high} = {s[high]:g}")
+        self.gain = s["gain"]
+        self.interval_lifetimes = s["interval"]
+        self.vorticity_max = s["vorticity_max"]
+        self.bounds = {"cooling_rate": (s["cooling_min"], s["cooling_max"]),
+                       "buoyancy": (s["buoyancy_min"], s["buoyancy_max"]),
+                       "vorticity": (0.0, s["vorticity_max"])}
+        self._loop_names = loops
+        self._target_values = dict(target_values or {})
         self._next = None
         self._interval = None
         self._feedforward = 0.0
         self._dt = None
         self.corrections = 0
-        self.decay_corrections = decay_lifetimes / interval_lifetimes
+        self.decay_corrections = s["decay"] / s["interval"]
+        if knobs is not None:
+            self.set_knobs(knobs)
+
+    def set_knobs(self, knobs: Mapping[str, float]) -> None:
+        """Aim the loops at ``knobs``' targets (or the ``target_values`` given)."""
+        self.knobs = dict(knobs)
+        self.targets = {**tg.targets(knobs), **self._target_values}
+        self.loops = {m: LoopState(m, PARAM_OF[m], self.targets[m]) for m in self._loop_names}
+
+    def prepare(self, params: dict[str, Any], knobs: Mapping[str, float]) -> None:
+        """Before the run: aim at ``knobs`` and set the open-loop emitter in ``params``."""
+        self.set_knobs(knobs)
+        self.apply_open_loop(params)
 
     # ------------------------------------------------------------------ set-up
     def apply_open_loop(self, params: dict[str, Any], base_rate_per_area: float | None = None) -> None:
@@ -99,14 +144,17 @@ class Controller:
         params["emission_rate"] = base_rate_per_area * radius ** 2
 
     # ------------------------------------------------------------------ the loop
-    def __call__(self, sim) -> None:
-        """Callback for ``Simulation.run``: measure and correct every ``interval``."""
+    def observe(self, sim) -> None:
+        """After each step: measure, and correct every ``interval``.  It counts the step just
+        taken from 0 and its start time (a controller that corrects after step n changes
+        step n + 1 onward)."""
         p = sim.params
         tau = lifetime(p)
         self._dt = p["dt"]
+        step = sim.step_index - 1
         if self._interval is None:
             self._interval = max(1, int(round(self.interval_lifetimes * tau / p["dt"])))
-            self._next = sim.step_index + self._interval
+            self._next = step + self._interval
         # the last lifetime's values, reduced as `flame measure` reduces them
         keep = max(1, int(round(tau / p["dt"]))) if math.isfinite(tau) else 1
         metrics = snapshot(sim)
@@ -114,14 +162,14 @@ class Controller:
             loop.recent.append(metrics[loop.metric])
             while len(loop.recent) > keep:
                 loop.recent.popleft()
-        if sim.step_index < self._next:
+        if step < self._next:
             return
         for loop in self.loops.values():
             reduce = np.mean if loop.metric == "turbulence_metric" else np.median
             loop.value = float(reduce(loop.recent))
         # wait one lifetime before the first correction: the flame must exist first
-        if sim.time < tau:
-            self._next = sim.step_index + self._interval
+        if step * p["dt"] < tau:
+            self._next = step + self._interval
             return
         # decreasing gain (stochastic approximation): fast at first, then it averages the
         # measurement noise instead of following it, so the parameters converge
@@ -133,13 +181,15 @@ class Controller:
         for loop in self.loops.values():
             self._correct(loop, thesis_units, g)
             p[loop.param] = to_scene_units({loop.param: thesis_units[loop.param]}, p)[loop.param]
-            loop.history.append((sim.step_index, loop.value, p[loop.param]))
+            loop.history.append((step, loop.value, p[loop.param]))
         # the interval follows the lifetime as cooling changes
         self._interval = max(1, int(round(self.interval_lifetimes * lifetime(p) / p["dt"])))
-        self._next = sim.step_index + self._interval
+        self._next = step + self._interval
+
+    __call__ = observe  # a callback for ``Simulation.run`` too
 
     def _correct(self, loop: LoopState, p: dict[str, Any], g: float) -> None:
-        lo, hi = BOUNDS[loop.param]
+        lo, hi = self.bounds[loop.param]
         target, value = loop.target, loop.value
         if loop.param == "cooling_rate":
             # ly ~ cooling^-2 (measured), so the log-gain is divided by 2
@@ -157,7 +207,7 @@ class Controller:
         else:
             lo_w, hi_w = tg.RANGES["turbulence_metric"]
             step = g * (target - value) / (hi_w - lo_w)
-            new = p["vorticity"] + EPS_VORT_MAX * float(np.clip(step, -0.1, 0.1))
+            new = p["vorticity"] + self.vorticity_max * float(np.clip(step, -0.1, 0.1))
         clamped = min(max(new, lo), hi)
         loop.saturated = clamped != new or (clamped in (lo, hi) and _pushing_out(loop, clamped, lo, hi, step))
         p[loop.param] = clamped

@@ -1,9 +1,7 @@
-"""Measuring a flame (thesis 2.5.1): the axis-aligned bounding box of the particles that
-are not strays, normalised by the domain size.
+"""Measuring a flame (thesis 2.5.1) over runs: windows, seeds, sweeps and their linearity.
 
-A stray has fewer than 10% of ``N_max`` fluid neighbours; the particle itself and the
-floor boundary particles do not count (decision, METHOD.md section 9 item 10: "10% of
-N_max" is then 3 neighbours at the default N_max = 30).
+What one step's flame measures (the filtered bounding box, the swirl, the snapshot) is in
+:mod:`flamecli.metrics`, re-exported here; this module runs simulations to measure them.
 """
 from __future__ import annotations
 
@@ -12,71 +10,14 @@ from typing import Any, Mapping
 
 import numpy as np
 
-STRAY_FRACTION = 0.1
-
-
-def min_neighbours(n_max: int) -> int:
-    return int(math.ceil(STRAY_FRACTION * n_max - 1e-9))
-
-
-def filtered_aabb(x: np.ndarray, neighbour_counts: np.ndarray, n_max: int) -> np.ndarray:
-    """(l_x, l_y, l_z) in metres of the particles with at least 10% of N_max neighbours;
-    zeros when none qualifies."""
-    keep = neighbour_counts >= min_neighbours(n_max)
-    if not keep.any():
-        return np.zeros(3)
-    pts = x[keep]
-    return pts.max(axis=0) - pts.min(axis=0)
-
-
-def size_from_extent(extent: np.ndarray, params: Mapping[str, Any]) -> dict[str, float]:
-    """The ``size`` object: l_x, l_y, l_z normalised by the domain, ``width = (l_x + l_z)/2``
-    and ``spread = width - 2R`` (R normalised too; table 3.6)."""
-    L = params["domain_size"]
-    lx, ly, lz = (float(v) / L for v in extent)
-    width = 0.5 * (lx + lz)
-    return {"lx": lx, "ly": ly, "lz": lz, "width": width,
-            "spread": width - 2.0 * params["emitter_radius"] / L}
-
-
-def flame_size(x: np.ndarray, neighbour_counts: np.ndarray, params: Mapping[str, Any]) -> dict[str, float]:
-    return size_from_extent(filtered_aabb(x, neighbour_counts, params["n_max"]), params)
-
-
-# --------------------------------------------------------------------------- turbulence metric
-def swirl(x: np.ndarray, v: np.ndarray, keep: np.ndarray | None = None) -> float:
-    """The turbulence metric: RMS azimuthal velocity (m/s) about the flame's vertical axis
-    through the emitter centre, over the non-stray particles.
-
-    A perfectly axisymmetric, laminar flame has none (its mean flow is upward and radial),
-    so it measures disorder rather than spreading; vorticity confinement (eq. 2.38) raises
-    it steeply (thesis preset, eps_vort 0 / 0.01 / 0.02: about 0.72 / 0.98 / 1.48 m/s)."""
-    if keep is not None:
-        x, v = x[keep], v[keep]
-    if len(x) == 0:
-        return 0.0
-    r = np.hypot(x[:, 0], x[:, 2])
-    ok = r > 1e-9
-    if not ok.any():
-        return 0.0
-    vt = (x[ok, 0] * v[ok, 2] - x[ok, 2] * v[ok, 0]) / r[ok]
-    return float(np.sqrt(np.mean(vt * vt)))
-
+from .metrics import (STRAY_FRACTION, filtered_aabb, flame_size, lifetime, min_neighbours,  # noqa: F401
+                      size_from_extent, snapshot, swirl)
 
 # --------------------------------------------------------------------------- measurement runs
 SIZE_KEYS = ("lx", "ly", "lz", "width", "spread")
 DEFAULT_SEEDS = 5
 SETTLE_LIFETIMES = 4.0  # the default window starts after this many particle lifetimes ...
 WINDOW_LIFETIMES = 10.0  # ... and lasts this many
-
-
-def lifetime(params: Mapping[str, Any]) -> float:
-    """Seconds a particle takes to cool from T0 to T_min by the cooling rate alone (diffusion
-    only shortens the hottest particles' lives a little)."""
-    rate = params["cooling_rate"]
-    if rate <= 0:
-        return math.inf
-    return (params["emit_temperature"] - params["burnout_temperature"]) / rate
 
 
 def default_preroll(params: Mapping[str, Any]) -> float:
@@ -124,16 +65,6 @@ def parse_window(text: str | None):
     return a, b
 
 
-def snapshot(sim) -> dict[str, float]:
-    """The flame now: the ``size`` object plus ``turbulence_metric``, over the non-strays."""
-    counts = sim.fluid_neighbour_counts()
-    keep = counts >= min_neighbours(sim.params["n_max"])
-    size = size_from_extent(filtered_aabb(sim.state.x, counts, sim.params["n_max"]), sim.params)
-    # in the thesis's time units (m per thesis second), so one calibration serves every time scale
-    scale = float(sim.params.get("time_scale", 1.0))
-    return {**size, "turbulence_metric": scale * swirl(sim.state.x, sim.state.v, keep)}
-
-
 def measure_run(sim, first: int, last: int, callback=None) -> dict[str, Any]:
     """Run ``sim`` to step ``last``; per step from ``first`` on, the filtered AABB and swirl.
     Returns the per-seed reduction: medians of the sizes, mean of the swirl."""
@@ -159,7 +90,7 @@ def measure_run(sim, first: int, last: int, callback=None) -> dict[str, Any]:
         "steps_per_second": steps / max(sim.stats.wall_seconds - wall0, 1e-12),
         "seconds": time.perf_counter() - t0,
         "particles": int(sim.state.n),
-        **({"control": sim.controller.report()} if sim.controller is not None else {}),
+        **{o.name: o.report() for o in sim.observers},
     }
 
 

@@ -205,3 +205,16 @@ def _prefixed(p: Param, prefix: str) -> Param:
         group=prefix,
         open_low=p.open_low,
     )
+
+
+def settings_of(owner: str, params: Iterable[Param], settings: Mapping[str, Any]) -> dict[str, Any]:
+    """A plugin's settings: every declared ``Param``'s default, overridden by ``settings``,
+    each coerced and checked against its declaration.  An unknown key is refused with the
+    same error for every plugin, naming the plugin and the keys it has."""
+    declared = {p.name: p for p in params}
+    for key in settings:
+        if key not in declared:
+            allowed = ", ".join(declared) or "none"
+            raise BadInput(f"unknown setting {key!r} for {owner}; allowed: {allowed} (see `flame plugins`)")
+    return {name: p.coerce(settings[name], f"{owner}.{name}") if name in settings else p.default
+            for name, p in declared.items()}

@@ -16,7 +16,7 @@ import numpy as np
 
 from .params import BadInput, Param, ParamSpace
 
-KINDS = ("neighbours", "thermal", "mapper", "renderer")
+KINDS = ("neighbours", "thermal", "mapper", "renderer", "observer")
 
 
 # --------------------------------------------------------------------------- interfaces
@@ -132,11 +132,31 @@ class Renderer(Protocol):
         ...
 
 
+@runtime_checkable
+class Observer(Protocol):
+    """Watches a running :class:`flamecli.solver.Simulation` from outside its step (the
+    feedback controller of ``--control``): ``prepare`` may set the run's ``params`` before
+    the floor and the particle store are built; ``observe`` is called after every step and
+    may change the parameters named in ``adjusts`` (their stages then stay enabled); it
+    never changes the particles.  ``report`` goes into the run's report under ``name``."""
+
+    name: str
+    params: tuple[Param, ...]
+    adjusts: tuple[str, ...]
+
+    def prepare(self, params: dict[str, Any], knobs: Mapping[str, float]) -> None: ...
+
+    def observe(self, sim: Any) -> None: ...
+
+    def report(self) -> dict[str, Any]: ...
+
+
 PROTOCOLS: dict[str, type] = {
     "neighbours": NeighbourSearch,
     "thermal": ThermalSolver,
     "mapper": Mapper,
     "renderer": Renderer,
+    "observer": Observer,
 }
 
 _REQUIRED_METHODS = {
@@ -144,6 +164,7 @@ _REQUIRED_METHODS = {
     "thermal": ("solve",),
     "mapper": ("physical",),
     "renderer": ("render",),
+    "observer": ("prepare", "observe", "report"),
 }
 
 

@@ -19,6 +19,7 @@ import numpy as np
 from . import fire, jit, pbf
 from .errors import SimulationError, Unstable
 from .kernels import poly6, rest_spacing, support_radius
+from .metrics import flame_size
 from .plugins import HeatProblem, Registry, registry as default_registry
 from .scene import Resolved, Scene
 from .state import ParticleState
@@ -40,7 +41,6 @@ STAGES = (
     "puffing",  # beyond the thesis (fire.py): vortex rings shed at 1.5 / sqrt(D) Hz
     "curl_noise",  # beyond the thesis (fire.py): divergence-free detail
     "deletion",  # below T_min, outside the side and top walls
-    "control",  # feedback control of the shape (--control; the thesis's future work)
 )
 
 
@@ -85,12 +85,14 @@ class Simulation:
         self.domain_low = np.array([-half, 0.0, -half])
         self.domain_high = np.array([half, p["domain_size"], half])
         self.rng = np.random.Generator(np.random.PCG64(self.scene.seed))
-        self.controller = None
+        # observers of the run (--control: the feedback controller, the `control` plugin of
+        # kind observer): set up before the floor and the particle store are sized, called
+        # after every step, never a stage of it
+        self.observers = []
         if self.scene.control:
-            from .control import Controller
-
-            self.controller = Controller(self.scene.knobs)
-            self.controller.apply_open_loop(p)
+            self.observers.append(self.registry.create("observer", "control", self.resolved.plugin_settings("control")))
+        for observer in self.observers:
+            observer.prepare(p, self.scene.knobs)
         self.state = ParticleState(capacity=max(1024, int(p["emission_rate"] * 0.1)))
         self.time = 0.0
         self.step_index = 0
@@ -144,7 +146,7 @@ class Simulation:
             "velocity_update": True,
             "density": True,
             "xsph": p["xsph"] > 0,
-            "vorticity": p["vorticity"] > 0 or self.controller is not None,
+            "vorticity": p["vorticity"] > 0 or any("vorticity" in o.adjusts for o in self.observers),
             "heat": heat,
             "cooling": p["cooling_rate"] > 0,
             "surface_cooling": p["surface_cooling"] > 0,
@@ -152,7 +154,6 @@ class Simulation:
             "puffing": p["puffing"] > 0,
             "curl_noise": p["curl_noise"] > 0,
             "deletion": True,
-            "control": self.controller is not None,
         }
 
     @property
@@ -183,6 +184,8 @@ class Simulation:
             st.t_max = max(st.t_max, float(self.state.T.max()))
             v = self.state.v
             st.cfl_max = max(st.cfl_max, float(np.sqrt(np.einsum("ij,ij->i", v, v).max())) * self.dt / self.h)
+        for observer in self.observers:
+            observer.observe(self)
 
     def run(self, steps: int, callback: Callable[["Simulation"], None] | None = None) -> "Simulation":
         for _ in range(int(steps)):
@@ -366,9 +369,6 @@ class Simulation:
                                          self._flow_rng(2))
         self.state.x[:] += self.dt * self._noise.velocity(self.state.x, self.time)
 
-    def _control(self) -> None:
-        self.controller(self)
-
     def _deletion(self) -> None:
         s = self.state
         if s.n == 0:
@@ -398,6 +398,10 @@ class Simulation:
         self.state.permute(np.argsort(key, kind="stable"))
 
     # ------------------------------------------------------------------ read-outs
+    def observer(self, name: str):
+        """The observer of the run called ``name`` (``control``), or None."""
+        return next((o for o in self.observers if o.name == name), None)
+
     def fluid_neighbour_counts(self) -> np.ndarray:
         """Fluid neighbours of each live particle at the current positions."""
         nb = self.neighbours.find(np.ascontiguousarray(self.state.x), self.h, self.state.n)
@@ -405,8 +409,6 @@ class Simulation:
 
     def size(self) -> dict[str, float]:
         """The filtered AABB of the live particles (thesis 2.5.1), normalised by the domain."""
-        from .measure import flame_size
-
         return flame_size(self.state.x, self.fluid_neighbour_counts(), self.params)
 
     def report(self) -> dict[str, Any]:
@@ -441,7 +443,7 @@ class Simulation:
             "support_radius": self.h,
             "boundary_particles": int(len(self.boundary)),
             "warnings": list(self.resolved.warnings),
-            **({"control": self.controller.report()} if self.controller is not None else {}),
+            **{o.name: o.report() for o in self.observers},
         }
 
 

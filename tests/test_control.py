@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from flamecli import targets as tg
-from flamecli.control import BOUNDS, Controller
-from flamecli.measure import lifetime
+from flamecli.control import Controller
+from flamecli.metrics import lifetime
 from flamecli.presets import load_preset
 from flamecli.solver import Simulation
 
@@ -46,7 +46,7 @@ def test_settles_on_reachable_target_without_oscillating():
 def test_saturates_cleanly_on_unreachable_target():
     sim, ctl = controlled(0.002, 40)  # shorter than one particle spacing: impossible
     loop = ctl.loops["ly"]
-    _, fastest = BOUNDS["cooling_rate"]  # the upper bound: the fastest cooling allowed
+    _, fastest = ctl.bounds["cooling_rate"]  # the upper bound: the fastest cooling allowed
     assert loop.saturated and sim.params["cooling_rate"] == fastest
     assert ctl.report()["saturated"] == ["ly"]
     tail = [h[2] for h in loop.history[-10:]]
@@ -69,10 +69,28 @@ def test_open_loop_radius_follows_targets():
     assert params["emission_rate"] / params["emitter_radius"] ** 2 == pytest.approx(rate_per_area)  # n ~ R^2
 
 
-def test_control_scene_option_runs_the_controller():
+def test_control_scene_option_runs_the_controller_as_an_observer():
     sim = Simulation(load_preset("default").with_changes(control=True)).run(80)
-    assert "control" in sim.stages_run and "vorticity" in sim.stages_run
+    assert "control" not in sim.stages_run and "vorticity" in sim.stages_run  # it may raise eps_vort from 0
+    assert [o.name for o in sim.observers] == ["control"]
     assert set(sim.report()["control"]["loops"]) == {"ly", "spread", "turbulence_metric"}
+    assert sim.observer("control").loops["ly"].history, "the controller never corrected"
+
+
+def test_controller_gains_and_bounds_are_declared_and_settable_with_set():
+    from flamecli.params import BadInput
+
+    scene = load_preset("thesis").with_changes(control=True, overrides={"control.cooling_max": 9000.0,
+                                                                       "control.gain": 0.5})
+    ctl = Simulation(scene, warmup=False).observer("control")
+    assert ctl.bounds["cooling_rate"] == (500.0, 9000.0) and ctl.gain == 0.5
+    assert Controller().gain == next(p.default for p in Controller.params if p.name == "gain")
+    with pytest.raises(BadInput, match=r"control.cooling_min = 9000 must be below control.cooling_max = 500"):
+        Controller(cooling_min=9000.0, cooling_max=500.0)
+    with pytest.raises(BadInput, match=r"unknown setting 'gian' for control; allowed: gain, interval"):
+        Controller(gian=1.0)
+    with pytest.raises(BadInput, match=r"control.gain.*allowed \[0, 10\]"):
+        load_preset("thesis").with_changes(control=True, overrides={"control.gain": 11.0}).resolve()
 
 
 def test_controller_reduces_like_flame_measure(monkeypatch):
@@ -98,7 +116,7 @@ def test_controller_reduces_like_flame_measure(monkeypatch):
     for i in range(4 * tau_steps):
         sim.step_index, sim.time = i + 1, (i + 1) * params["dt"]
         ctl(sim)
-        if ctl.loops["spread"].history and ctl.loops["spread"].history[-1][0] == sim.step_index:
+        if ctl.loops["spread"].history and ctl.loops["spread"].history[-1][0] == sim.step_index - 1:  # step just taken
             seen.append(sim.step_index)
     assert seen, "the controller never corrected"
     last = seen[-1]
