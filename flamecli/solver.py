@@ -108,6 +108,7 @@ class Simulation:
         self._pipeline = [(name, getattr(self, f"_{name}")) for name in STAGES if self.enabled[name]]
         self._pts = np.zeros((0, 3))
         self._nbrs = None
+        self._pairs = pbf.PairBuffers()  # per-pair kernel weights, reused within a step
         self._exposure_step, self._exposure_cache = -1, None
         self._rings = None
         self._noise = None
@@ -251,20 +252,27 @@ class Simulation:
         mass, rho0 = p["particle_mass"], p["rest_density"]
         lam, c, dp = np.empty(n), np.empty(n), np.empty((n, 3))
         scorr_w = poly6((0.2 * self.h) ** 2, self.h)  # Macklin's dq = 0.2 h
+        w, gs = self._pairs.take(len(nb.indices))  # the lambda pass's weights, reused by the delta pass
         errors = []
         for _ in range(p["pbf_iterations"]):
-            pbf.constraint_lambda(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
-                                  p["pbf_epsilon"], self.state.rho, lam, c)
+            pbf.constraint_lambda_pairs(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
+                                        p["pbf_epsilon"], self.state.rho, lam, c, p["s_corr"] > 0, w, gs)
             errors.append(float(np.abs(c).mean()) if n else 0.0)
-            pbf.constraint_delta(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
-                                 lam, p["pbf_relaxation"], p["s_corr"], scorr_w, dp)
+            pbf.constraint_delta_pairs(pts, n, nb.offsets, nb.indices, mass, self.psi, rho0,
+                                       lam, p["pbf_relaxation"], p["s_corr"], scorr_w, w, gs, dp)
             pbf.apply_delta(pts, n, dp)
         self.stats.density_error = errors
 
     def _density(self) -> None:
+        """eq. 2.2 at the new positions; where XSPH or vorticity run, also the pairs' kernel
+        weights at these positions, which they then read instead of recomputing."""
         nb = self._nbrs
-        pbf.density(self._cur_pts, self.state.n, nb.offsets, nb.indices, self.params["particle_mass"],
-                    self.psi, self.h, self.state.rho)
+        args = (self._cur_pts, self.state.n, nb.offsets, nb.indices, self.params["particle_mass"],
+                self.psi, self.h, self.state.rho)
+        if self.enabled["xsph"] or self.enabled["vorticity"]:
+            pbf.density_pairs(*args, *self._pairs.take(len(nb.indices)))
+        else:
+            pbf.density(*args)
 
     def _velocity_update(self) -> None:
         s = self.state
@@ -276,7 +284,8 @@ class Simulation:
         s = self.state
         nb = self._nbrs
         v_new = np.empty_like(s.v)
-        pbf.xsph(s.x, s.v, s.n, nb.offsets, nb.indices, self.h, self.params["xsph"], v_new)
+        w, _ = self._pairs.take(len(nb.indices))  # from _density, at these positions
+        pbf.xsph_pairs(s.v, s.n, nb.offsets, nb.indices, w, self.params["xsph"], v_new)
         s.v[:] = v_new
 
     def _vorticity(self) -> None:
@@ -286,8 +295,9 @@ class Simulation:
         s = self.state
         nb = self._nbrs
         omega = np.empty((s.n, 3))
-        pbf.vorticity(s.x, s.v, s.n, nb.offsets, nb.indices, self.h, omega)
-        pbf.confinement(s.x, s.v, s.n, nb.offsets, nb.indices, self.h, omega, self.params["vorticity"], self.dt)
+        _, gs = self._pairs.take(len(nb.indices))  # from _density, at these positions
+        pbf.vorticity_pairs(s.x, s.v, s.n, nb.offsets, nb.indices, gs, omega)
+        pbf.confinement_pairs(s.x, s.v, s.n, nb.offsets, nb.indices, gs, omega, self.params["vorticity"], self.dt)
         if not pbf.all_finite(s.v):
             raise Unstable("vorticity confinement made velocities non-finite")
 
