@@ -103,7 +103,7 @@ def test_cancel_stops_a_running_job_within_a_frame(worker_client):
     while not pid_file.exists():
         assert time.monotonic() < deadline, "the job's flame process never appeared"
         time.sleep(0.1)
-    pid = int(pid_file.read_text())
+    pid = int(pid_file.read_text().split()[0])
     assert _alive(pid)
     frames_at_cancel = len(list(job_dir.glob("frame_*.png")))
     r = c.delete(f"/jobs/{job_id}")

@@ -245,7 +245,8 @@ class Worker:
             with open(run / "stdout.json", "wb") as stdout, open(run / "stderr.txt", "wb") as stderr:
                 proc = subprocess.Popen(argv, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL, env=env,
                                         start_new_session=True, preexec_fn=lambda: _job_process_setup(self.nice))
-        _write_atomic(run / "pid", f"{proc.pid}\n".encode())  # the job's process (and group)
+        # the job's process (and group), and how it started
+        _write_atomic(run / "pid", f"{proc.pid} {'fork' if isinstance(proc, _ForkedJob) else 'exec'}\n".encode())
         while True:
             try:
                 proc.wait(timeout=self.poll)
