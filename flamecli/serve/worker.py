@@ -218,7 +218,6 @@ class Worker:
             return
         if outcome == "lost":  # the cluster lost the task (the scheduler went away): run it again later
             self.store.release(job_id, self.owner)
-            time.sleep(1.0)
             return
         self._record(job_id, spec.kind, rc, out, run, manifest)
 
@@ -293,7 +292,9 @@ class Worker:
                     last_beat = time.monotonic()
             try:
                 report = future.result()
-            except CancelledError:
+            except CancelledError:  # the scheduler lost it: the task may still run, so stop it first
+                write_control(run, token, beat, stop="lost")
+                time.sleep(self.poll + 2.5)  # its poll, then its SIGTERM grace
                 return "lost", None, False
             except Exception as exc:  # the task raised (a worker without flamecli, a worker killed too often)
                 report = {"rc": 1, "stdout": "", "stderr": f"{type(exc).__name__}: {exc}", "manifest": False,
