@@ -262,46 +262,66 @@ def look_of_folder(folder: str | Path) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- particles
-def particle_images(snapshots: Sequence[np.ndarray], view, radius: float) -> list[np.ndarray]:
-    """Particle clouds drawn as discs: each point ``(x, y, z)`` a filled disc of the projected
-    ``radius`` (metres at the point's depth) through ``view`` (a
-    :class:`flamecli.render.camera.View`); a pixel counts the discs whose area holds its
-    centre.  Thresholded like the frames' luminance (:func:`metrics_from_luminance`), a lone
-    particle at the tip of a dense flame falls under 10% of the sequence's 99.5th percentile,
-    as its faint glow does in the picture."""
+def particle_images(snapshots: Sequence[np.ndarray], view, radius: float,
+                    weights: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
+    """Particle clouds drawn as their SPH kernels seen from the camera: each point ``(x, y, z)``
+    a disc of the projected ``radius`` (metres at the point's depth) through ``view`` (a
+    :class:`flamecli.render.camera.View`), shaded as the poly6 kernel's column density
+    (1 - q^2)^(7/2) (q the distance from the centre over the radius; 1 at the centre), times
+    its ``weights`` (1 each by default), summed over the particles (decision: the
+    simulation's own continuous field, as thin gas shows it; flat discs made a flame's
+    sparse top as wide as its dense base).  Thresholded like the frames' luminance
+    (:func:`metrics_from_luminance`), a lone particle at the tip of a dense flame falls under
+    10% of the sequence's 99.5th percentile, as its faint glow does in the picture."""
     W, H = view.width, view.height
     images = []
-    for x in snapshots:
+    for k, x in enumerate(snapshots):
         image = np.zeros((H, W), dtype=np.float64)
         x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        w = np.ones(len(x)) if weights is None else np.asarray(weights[k], dtype=np.float64).reshape(-1)
         if len(x):
             rel = x - view.eye
             z = rel @ view.forward
             keep = z > 1e-9
-            rel, z = rel[keep], z[keep]
+            rel, z, w = rel[keep], z[keep], w[keep]
             col = ((rel @ view.right) / (z * view.tan_x) + 1.0) * 0.5 * W - 0.5
             row = (1.0 - (rel @ view.up) / (z * view.tan_y)) * 0.5 * H - 0.5
             rad = radius / (z * view.tan_y) * 0.5 * H
-            _draw_discs(image, row, col, rad)
+            _draw_discs(image, row, col, rad, w)
         images.append(image)
     return images
 
 
+def net_radiance(T: np.ndarray, ambient: float, hot: float) -> np.ndarray:
+    """A gas particle's glow relative to the hottest gas's: (T^4 - T_amb^4) / (T0^4 - T_amb^4)
+    (Stefan-Boltzmann), clipped to [0, 1]."""
+    T = np.asarray(T, dtype=np.float64)
+    return np.clip((T ** 4 - ambient ** 4) / (hot ** 4 - ambient ** 4), 0.0, 1.0)
+
+
 def look_of_particle_snapshots(positions: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
                                visible_temperature: float, view, support_radius: float,
-                               times: Sequence[float], emitter_radius: float | None = None) -> dict[str, Any]:
+                               times: Sequence[float], emitter_radius: float | None = None,
+                               radiance: tuple[float, float] | None = None) -> dict[str, Any]:
     """The look metrics of the particles behind each frame: those hotter than
     ``visible_temperature``, drawn as discs (:func:`particle_images`) and thresholded as frames
-    are (what ``flame render`` reports as ``look.particles`` and ``flame look --particles``)."""
-    visible = [np.asarray(x)[np.asarray(t) > visible_temperature] for x, t in zip(positions, temperatures)]
-    images = particle_images(visible, view, support_radius)
+    are (what ``flame render`` reports as ``look.particles`` and ``flame look --particles``).
+    With ``radiance = (T_amb, T0)`` each disc weighs its gas's net radiance
+    (:func:`net_radiance`; decision: the simulation's own glow, so the cooling top of a flame
+    counts as little as it shines, whatever the renderer does with it); without, 1."""
+    pairs = [(np.asarray(x), np.asarray(t)) for x, t in zip(positions, temperatures)]
+    visible = [x[t > visible_temperature] for x, t in pairs]
+    weights = None
+    if radiance is not None:
+        weights = [net_radiance(t[t > visible_temperature], *radiance) for x, t in pairs]
+    images = particle_images(visible, view, support_radius, weights)
     out = metrics_from_luminance(images, list(times)[:len(images)], emitter_radius)
     out["visible_temperature"] = float(visible_temperature)
     return out
 
 
 @nb.njit(cache=True)
-def _draw_discs(image, row, col, rad):  # pragma: no cover - compiled
+def _draw_discs(image, row, col, rad, weight):  # pragma: no cover - compiled
     H, W = image.shape
     for p in range(len(row)):
         r0, c0, rp = row[p], col[p], rad[p]
@@ -309,12 +329,15 @@ def _draw_discs(image, row, col, rad):  # pragma: no cover - compiled
         j0, j1 = max(int(math.floor(c0 - rp)), 0), min(int(math.ceil(c0 + rp)), W - 1)
         for i in range(i0, i1 + 1):
             for j in range(j0, j1 + 1):
-                if (i - r0) ** 2 + (j - c0) ** 2 <= rp * rp:
-                    image[i, j] += 1.0
+                q2 = ((i - r0) ** 2 + (j - c0) ** 2) / (rp * rp)
+                if q2 <= 1.0:
+                    # the projected poly6 kernel: int (h^2 - r^2 - z^2)^3 dz ~ (1 - q^2)^(7/2)
+                    image[i, j] += weight[p] * (1.0 - q2) ** 3.5
 
 
 def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
-                   visible_temperature: float, support_radius: float) -> None:
+                   visible_temperature: float, support_radius: float,
+                   radiance: tuple[float, float] | None = None) -> None:
     """The particles behind each frame (positions and temperatures, float32), written
     atomically beside the frames for ``flame look --particles``."""
     from .render.output import atomic_write
@@ -327,7 +350,8 @@ def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatur
         if temperatures else np.zeros(0, np.float32)
     atomic_write(path, lambda fh: np.savez_compressed(
         fh, x=x, T=T, offsets=offsets, visible_temperature=np.float64(visible_temperature),
-        support_radius=np.float64(support_radius)))
+        support_radius=np.float64(support_radius),
+        **({"radiance": np.array(radiance, dtype=np.float64)} if radiance is not None else {})))
 
 
 def look_of_particles(folder: str | Path) -> dict[str, Any]:
@@ -357,7 +381,8 @@ def look_of_particles(folder: str | Path) -> dict[str, Any]:
     frames = range(len(off) - 1)
     return look_of_particle_snapshots([x[off[i]:off[i + 1]] for i in frames], [T[off[i]:off[i + 1]] for i in frames],
                                       float(data["visible_temperature"]), view, float(data["support_radius"]),
-                                      [float(f["time"]) for f in manifest["frames"]], emitter_radius_of(manifest))
+                                      [float(f["time"]) for f in manifest["frames"]], emitter_radius_of(manifest),
+                                      tuple(map(float, data["radiance"])) if "radiance" in data else None)
 
 
 def agreement(pixels: Mapping[str, Any], particles: Mapping[str, Any]) -> dict[str, Any]:

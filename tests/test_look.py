@@ -10,7 +10,8 @@ from click.testing import CliRunner
 from PIL import Image
 
 from flamecli.cli import main
-from flamecli.look import (dominant_frequency, look_of_folder, metrics_from_luminance, metrics_from_masks,
+from flamecli.look import (dominant_frequency, look_of_folder, look_of_particle_snapshots, metrics_from_luminance,
+                           metrics_from_masks, net_radiance,
                            particle_images)
 from flamecli.render.camera import Camera
 
@@ -131,7 +132,11 @@ def test_particle_silhouette_matches_the_known_projection():
     h = 0.5
     (mask,) = particle_images([np.array([[0.0, 0.0, 0.0]])], view, h)
     rad = h / (10.0 * math.tan(math.radians(15))) * H / 2
-    assert abs(mask.sum() - math.pi * rad ** 2) < 2 * math.pi * rad, "area of the disc"
+    assert abs((mask > 0).sum() - math.pi * rad ** 2) < 2 * math.pi * rad, "area of the disc"
+    # shaded as the projected poly6 kernel, (1 - q^2)^(7/2): its integral over the disc is
+    # pi rad^2 / (9/2)
+    assert mask.sum() == pytest.approx(math.pi * rad ** 2 / 4.5, rel=0.1)
+    assert mask.max() == pytest.approx(1.0, abs=0.05)
     rows, cols = np.nonzero(mask)
     assert abs(rows.mean() - (H / 2 - 0.5)) < 0.5 and abs(cols.mean() - (W / 2 - 0.5)) < 0.5
     # a particle 1 m to the right moves right by 1 / (d tan_x) * W/2 pixels
@@ -144,9 +149,27 @@ def test_particle_silhouette_matches_the_known_projection():
     # overlapping discs count; a lone disc beside a dense cloud falls under the threshold
     cloud = np.vstack([np.zeros((30, 3)), [[2.0, 0.0, 0.0]]])
     (img,) = particle_images([cloud], view, h)
-    assert img.max() == 30
+    assert img.max() == pytest.approx(30 * mask.max())
     r = metrics_from_luminance([img], [0.0])
     assert r["pieces"] == 1.0, "the lone particle's disc (count 1 of 30) is under 10%"
+
+
+def test_particle_discs_weigh_their_gas_glow():
+    """Weighted discs sum their weights; the net radiance is (T^4 - T_amb^4) / (T0^4 - T_amb^4):
+    a cool cloud beside a hot one of the same size falls under the threshold, counted it would
+    not."""
+    assert net_radiance(np.array([300.0, 1000.0, 1200.0, 200.0]), 300.0, 1000.0).tolist() == [0.0, 1.0, 1.0, 0.0]
+    assert net_radiance(np.array([650.0]), 300.0, 1000.0)[0] == pytest.approx((650 ** 4 - 300 ** 4) / (1000 ** 4 - 300 ** 4))
+    cam = Camera(distance=10.0, elevation=0.0, azimuth=0.0, fov=30.0, target=(0.0, 0.0, 0.0))
+    view = cam.view((W, H))
+    (img,) = particle_images([np.zeros((4, 3))], view, 0.5, [np.array([0.5, 0.25, 0.125, 0.125])])
+    assert img.max() == pytest.approx(1.0, abs=0.05)
+    hot, cool = np.zeros((10, 3)), np.zeros((10, 3)) + [1.5, 0.0, 0.0]
+    T = np.concatenate([np.full(10, 1000.0), np.full(10, 520.0)])  # glow 6.6% of the hot one's
+    both = np.vstack([hot, cool])
+    counted = look_of_particle_snapshots([both], [T], 500.0, view, 0.5, [0.0])
+    weighed = look_of_particle_snapshots([both], [T], 500.0, view, 0.5, [0.0], radiance=(300.0, 1000.0))
+    assert counted["pieces"] == 2.0 and weighed["pieces"] == 1.0
 
 
 def test_look_command_prints_one_json_object_and_refuses_a_folder_without_manifest(tmp_path):

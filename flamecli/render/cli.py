@@ -371,9 +371,10 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     radius = float(sim.params.get("emitter_radius", 0.0)) or None
     t0 = time.perf_counter()
     look = look_of_frames(images, times, radius)
+    glow = (float(sim.params["ambient_temperature"]), float(sim.params["emit_temperature"]))
     look_particles = look_of_particle_snapshots(snaps_x, snaps_T, t_vis, cam.view((width, height)), float(sim.h),
-                                                times, radius)
-    save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, float(sim.h))
+                                                times, radius, glow)
+    save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, float(sim.h), glow)
     stage["look"] = time.perf_counter() - t0
     del images, snaps_x, snaps_T, visible
     preview_name = None
