@@ -222,6 +222,17 @@ def slice_geometry(volume, view, slices: int) -> tuple[np.ndarray, float]:
     return verts.reshape(-1, 3).astype(np.float32), float(dz)
 
 
+#: OpenGL renderer strings of Mesa's CPU rasterisers: with one of them the slicer runs on the
+#: same cores as the ray marcher and was measured slower at matching quality (docs/speed.md).
+SOFTWARE_RENDERERS = ("llvmpipe", "softpipe", "swrast", "software rasterizer")
+
+
+def is_software(info: dict) -> bool:
+    """Whether a context's ``info`` (its ``GL_RENDERER`` string) is a CPU rasteriser."""
+    text = str(info.get("renderer", "")).lower()
+    return any(name in text for name in SOFTWARE_RENDERERS)
+
+
 class GLRenderer:
     """View-aligned slices through a 3D texture on OSMesa/EGL (thesis 2.6, Cabral 1994)."""
 
@@ -246,6 +257,15 @@ class GLRenderer:
     @property
     def info(self) -> dict:
         return dict(self._ctx.info) if self._ctx else {"platform": self.platform}
+
+    def check(self) -> dict:
+        """Create the context, the shaders and a small float framebuffer, exactly what a frame
+        needs; returns :attr:`info` with ``software`` (:func:`is_software`).  Raises where
+        any of it fails (``flame render``'s ``auto`` asks this of a child process)."""
+        if self._ctx is None:
+            self._setup()
+        self._ensure_fbo(4, 4)
+        return {**self.info, "software": is_software(self.info)}
 
     def _setup(self) -> None:
         try:

@@ -27,6 +27,11 @@ class RaymarchRenderer:
     def __init__(self, step: float = 1.0, **_ignored: Any) -> None:
         self.step = float(step)
 
+    def check(self) -> dict:
+        """Nothing to set up beyond numba (always available): :attr:`info`, ``software`` true
+        (it runs on the CPU)."""
+        return {**self.info, "software": True}
+
     @property
     def info(self) -> dict:
         import numba

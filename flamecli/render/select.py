@@ -1,5 +1,7 @@
-"""Choosing a renderer: ``auto`` is ``gl`` where an OpenGL context can be created, else
-``raymarch``.
+"""Choosing a renderer: ``auto`` is the faster available renderer at matching quality: ``gl``
+where a hardware OpenGL context can be created, else ``raymarch`` (on a software OpenGL such
+as Mesa's llvmpipe the slicer shares the CPU with everything else and measured slower than
+the ray marcher at matched quality: docs/speed.md, ``flame bench render``).
 
 Whether a context can be created is asked of a child process (``python -c``), once per
 process and cached: creating a context can crash a process outright (a driver abort), and
@@ -25,10 +27,7 @@ PROBE_TIMEOUT_S = 60.0
 _PROBE_CODE = r"""
 import json, sys
 from flamecli_plugins.render_gl import GLRenderer
-r = GLRenderer(platform=sys.argv[1])
-r._setup()
-r._ensure_fbo(4, 4)
-print("FLAMECLI_GL_PROBE " + json.dumps(r.info))
+print("FLAMECLI_GL_PROBE " + json.dumps(GLRenderer(platform=sys.argv[1]).check()))
 """
 
 
@@ -111,9 +110,13 @@ def select_renderer(name: str, settings: Mapping[str, Any] | None = None, *,
     why = ""
     if name == "auto":
         probe = probe_gl()
-        if probe.ok:
+        if probe.ok and not probe.info.get("software"):
             chosen = "gl"
-            why = f"OpenGL context available ({probe.platform}: {probe.info.get('renderer', '?')})"
+            why = f"hardware OpenGL context available ({probe.platform}: {probe.info.get('renderer', '?')})"
+        elif probe.ok:
+            chosen = "raymarch"
+            why = (f"OpenGL is a software rasteriser ({probe.platform}: {probe.info.get('renderer', '?')}): "
+                   f"the ray marcher is faster at matching quality; --renderer gl to use it anyway")
         else:
             chosen = "raymarch"
             why = f"no OpenGL context: {probe.reason}"
