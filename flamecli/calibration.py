@@ -34,7 +34,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from .parallel import parallel_map
-from .scene import CORE_PARAMS
+from . import targets as tg
+from .scene import CORE_PARAMS, KNOBS
 
 OWNER = {"cooling_rate": "height", "buoyancy": "spread", "vorticity": "turbulence"}
 INCREASING = {"cooling_rate": False, "buoyancy": False, "vorticity": True}
@@ -141,7 +142,6 @@ def isotonic(y: np.ndarray, increasing: bool) -> np.ndarray:
 
 def fit(runs: list[dict[str, Any]], fingerprint_params: Mapping[str, Any], meta: Mapping[str, Any]) -> dict[str, Any]:
     """Calibration data from controlled runs: each ``{"knob", "value", "params": {...}}``."""
-    from .scene import KNOBS
 
     curves: dict[str, Any] = {}
     compensation: dict[str, dict[str, Any]] = {}
@@ -230,7 +230,6 @@ def _grid_value(grid: Mapping[str, Any], param: str, knobs: Mapping[str, float])
 
 def knob_levels(levels) -> dict[str, list[float]]:
     """``levels`` as each knob's own list: one list for every knob, or ``{knob: list}``."""
-    from .scene import KNOBS
 
     if isinstance(levels, Mapping):
         return {k: [float(v) for v in levels[k]] for k in KNOBS}
@@ -242,7 +241,6 @@ def _table_value(levels, table, knobs: Mapping[str, float]) -> float:
     (one list for every knob, or each knob's own)."""
     from scipy.interpolate import RegularGridInterpolator
 
-    from .scene import KNOBS
 
     axes = [np.array(v, float) for v in knob_levels(levels).values()]
     point = [float(np.clip(knobs[k], a[0], a[-1])) for k, a in zip(KNOBS, axes)]
@@ -253,7 +251,6 @@ def grid_runs(scene, levels, workers: int, lifetimes: float = SETTLE_LIFETIMES, 
     """Controlled runs at every combination of the knobs at ``levels``."""
     import itertools
 
-    from .scene import KNOBS
 
     combos = list(itertools.product(levels, repeat=len(KNOBS)))
     jobs = [(scene, dict(zip(KNOBS, c)), lifetimes) for c in combos]
@@ -269,7 +266,6 @@ def _controlled_at(args):
 
 
 def grid_table(runs, levels) -> dict[str, Any]:
-    from .scene import KNOBS
 
     index = {float(v): i for i, v in enumerate(levels)}
     shape = (len(levels),) * len(KNOBS)
@@ -292,7 +288,6 @@ def sensitivities(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> dict[st
     ``d spread / d log beta`` and ``d swirl / d eps``."""
     from scipy.interpolate import PchipInterpolator
 
-    from . import targets as tg
 
     out = {}
     for param, curve in cal["curves"].items():
@@ -319,9 +314,7 @@ STEP_PARAMS = ("cooling_rate", "buoyancy", "vorticity")
 STEP_METRICS = ("ly", "spread", "turbulence_metric")
 #: where :func:`measure_jacobian` measures: along the knob cube's diagonal (spread 0.25 at the
 #: low end, where the spread axis is most non-linear), and its central differences' half steps
-JACOBIAN_POINTS = ({"volume": 0.2, "height": 0.2, "spread": 0.25, "turbulence": 0.2},
-                   {"volume": 0.5, "height": 0.5, "spread": 0.5, "turbulence": 0.5},
-                   {"volume": 0.8, "height": 0.8, "spread": 0.8, "turbulence": 0.8})
+JACOBIAN_POINTS = tuple(dict(zip(KNOBS, levels)) for levels in ((0.2, 0.2, 0.25, 0.2), (0.5,) * 4, (0.8,) * 4))
 JACOBIAN_DELTA = {"cooling_rate": 0.05, "buoyancy": 0.2, "vorticity": 0.003}
 
 
@@ -384,7 +377,6 @@ def newton_step(cal: Mapping[str, Any], knobs: Mapping[str, float], measured: Ma
     Newton step on the open-loop mapping with the Jacobian of :func:`jacobian` (log of the
     factor for cooling and buoyancy, an added eps for vorticity), each held within
     :data:`MAX_STEP`."""
-    from . import targets as tg
 
     error = _step_metrics(tg.targets(knobs)) - _step_metrics(measured)
     step = np.linalg.solve(jacobian(cal, knobs), error)
@@ -399,7 +391,6 @@ def node_residuals(knob_sets, results) -> dict[str, dict[str, float]]:
     """Measured minus target at each node, as a fraction of each metric's range: rms and max,
     for the three metrics the refinement corrects (width is 2R + spread by design, so it is
     not held to volume's target when spread is up)."""
-    from . import targets as tg
 
     out = {}
     for metric in ("ly", "spread", "turbulence_metric"):
@@ -432,8 +423,6 @@ def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progr
     import itertools
 
     from . import measure as m
-    from . import targets as tg
-    from .scene import KNOBS
 
     previous = cal.get("refine")
     levels = knob_levels(levels if levels is not None else (previous["levels"] if previous else cal["grid"]["levels"]))
@@ -507,7 +496,6 @@ def controlled_run(args) -> dict[str, Any]:
 
 
 def run_controlled(scene, points: int, workers: int, lifetimes: float = SETTLE_LIFETIMES, progress=None):
-    from .scene import KNOBS
 
     jobs = [(scene, k, float(v), lifetimes) for k in KNOBS if k != "volume" for v in np.linspace(0, 1, points)]
     # volume is open-loop in R; its sweep still measures how the other parameters must move
@@ -519,7 +507,6 @@ def check_sweeps(scene, points: int, seeds: int, workers: int, window="auto", pr
     """Linearity and cross-talk of every knob for ``scene``'s mapper: a sweep per knob, the
     others at their preset values; cross-talk relative to each metric's own range."""
     from . import measure as m
-    from .scene import KNOBS
 
     values = [float(v) for v in np.linspace(0, 1, points)]
     jobs = [(scene.with_changes(knobs={k: v}), window, seeds, 1) for k in KNOBS for v in values]
@@ -531,7 +518,7 @@ def check_sweeps(scene, points: int, seeds: int, workers: int, window="auto", pr
         sweeps[k] = rows
     own_ranges = {}
     for k, rows in sweeps.items():
-        metric = m.OWN_METRIC[k]
+        metric = tg.OWN[k]
         own_ranges[metric] = m.line_fit([r["value"] for r in rows], [r[metric] for r in rows])["range"]
     return {k: {"rows": rows, "analysis": m.analyse(k, rows, own_ranges)} for k, rows in sweeps.items()}
 

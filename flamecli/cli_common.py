@@ -216,9 +216,9 @@ SCENE_OPTIONS = [
     MAX_MEMORY_OPTION,
 ]
 
-SCENE_KEYS = ("preset", "volume", "height", "spread", "turbulence", "mapper", "thermal",
-              "neighbours", "dt", "conductivity", "resolution", "seed", "threads", "calibration", "control", "sets",
-              "max_memory")
+#: the scene options' keys besides the knobs (scene.KNOBS, imported where they are needed)
+SCENE_KEYS = ("preset", "mapper", "thermal", "neighbours", "dt", "conductivity", "resolution", "seed", "threads",
+              "calibration", "control", "sets", "max_memory")
 
 
 def scene_options(fn: Callable) -> Callable:
@@ -245,7 +245,9 @@ def scene_from_options(opts: dict[str, Any]):
     from .presets import load_preset
 
     scene = load_preset(opts["preset"])
-    knobs = {k: opts[k] for k in ("volume", "height", "spread", "turbulence") if opts.get(k) is not None}
+    from .scene import KNOBS
+
+    knobs = {k: opts[k] for k in KNOBS if opts.get(k) is not None}
     plugins = {k: opts[k] for k in ("mapper", "thermal", "neighbours") if opts.get(k)}
     overrides = parse_sets(opts.get("sets") or ())
     for key in overrides:
@@ -287,7 +289,9 @@ def check_memory(params, seconds: float, opts: dict[str, Any], driver: str | Non
 
 
 def pop_scene_options(kwargs: dict[str, Any]) -> dict[str, Any]:
-    return {k: kwargs.pop(k) for k in SCENE_KEYS if k in kwargs}
+    from .scene import KNOBS
+
+    return {k: kwargs.pop(k) for k in SCENE_KEYS + KNOBS if k in kwargs}
 
 
 # --------------------------------------------------------------------------- output

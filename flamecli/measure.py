@@ -10,6 +10,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .targets import LEAVE_ALONE, OWN
 from .metrics import (STRAY_FRACTION, filtered_aabb, flame_size, lifetime, min_neighbours,  # noqa: F401
                       size_from_extent, snapshot, swirl)
 
@@ -133,10 +134,6 @@ def measure(scene, *, window="auto", seeds: int = DEFAULT_SEEDS, threads: int | 
 
 
 # --------------------------------------------------------------------------- sweeps
-#: The metric each knob is meant to move, and the ones it must leave alone (issue 3).
-OWN_METRIC = {"volume": "width", "height": "ly", "spread": "spread", "turbulence": "turbulence_metric"}
-LEAVE_ALONE = {"volume": ("ly", "turbulence_metric"), "height": ("width", "turbulence_metric"),
-               "spread": ("ly", "turbulence_metric"), "turbulence": ("width", "ly")}
 METRICS = SIZE_KEYS + ("turbulence_metric",)
 
 
@@ -192,8 +189,8 @@ def analyse(name: str, rows, own_ranges: Mapping[str, float] | None = None) -> d
     x = [r["value"] for r in rows]
     span = max(x) - min(x)
     out: dict[str, Any] = {"fits": {m: line_fit(x, [r[m] for r in rows]) for m in METRICS}}
-    if name in OWN_METRIC:
-        own = OWN_METRIC[name]
+    if name in OWN:
+        own = OWN[name]
         out["own_metric"] = own
         out["linearity"] = {"r2": out["fits"][own]["r2"], "max_deviation": out["fits"][own]["max_deviation"]}
         cross = {}

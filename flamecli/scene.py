@@ -9,14 +9,26 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
+from . import thesis
 from .params import BadInput, Param, ParamSpace
 from .plugins import Registry, registry as default_registry
+from .thesis import THESIS_DT
 
-KNOBS = ("volume", "height", "spread", "turbulence")
+#: The four visual parameters: the one list of the knobs' names (everything else imports KNOBS).
+KNOB_PARAMS: tuple[Param, ...] = tuple(
+    Param(k, d, desc, "", 0.0, 1.0, group="visual")
+    for k, d, desc in (
+        ("volume", 0.0, "flame size at the base (emitter radius and emission)"),
+        ("height", 0.5, "flame height"),
+        ("spread", 0.0, "how far the flame's body spreads sideways"),
+        ("turbulence", 0.0, "visible disorder (vorticity confinement)"),
+    )
+)
+KNOB_SPACE = ParamSpace.of(KNOB_PARAMS)
+KNOBS = tuple(p.name for p in KNOB_PARAMS)
 
-#: Thesis step length (table 3.2).  Per-step quantities of the thesis (Delta_T, n_gene)
-#: are per this step; the mapper converts them to rates (METHOD.md section 9 item 7).
-THESIS_DT = 0.001
+#: the mapped parameters' defaults: the thesis's mapping (eqs. 2.47-2.53) at the knobs' defaults
+_THESIS_AT_DEFAULTS = thesis.physical(KNOB_SPACE.defaults())
 
 _g = "geometry"
 _f = "fixed"
@@ -66,11 +78,12 @@ CORE_PARAMS: tuple[Param, ...] = (
           "(--dt, --set, a preset's [params]) are taken as they are, in seconds. 1: the "
           "thesis's time (the `thesis` preset)", "", 0.01, 1000.0, group=_f),
     # ---- mapped from the visual parameters (the mapper sets them; --set overrides win)
-    Param("emitter_radius", 0.5, "emitter disc radius R (eq. 2.47)", "m", 0.001, 100.0, group=_m),
-    Param("emission_rate", 30000.0, "particles emitted per second (eq. 2.48's n_gene per "
+    Param("emitter_radius", _THESIS_AT_DEFAULTS["emitter_radius"], "emitter disc radius R (eq. 2.47)", "m",
+          0.001, 100.0, group=_m),
+    Param("emission_rate", _THESIS_AT_DEFAULTS["emission_rate"], "particles emitted per second (eq. 2.48's n_gene per "
           "0.001 s step)", "1/s", 0.0, 1e8, group=_m),
-    Param("buoyancy", 0.3586, "beta of eq. 2.12, scales buoyancy", "", 0.0, 100.0, group=_m),
-    Param("cooling_rate", 8448.0, "cooling per second (eq. 2.53's Delta_T per 0.001 s step)",
+    Param("buoyancy", _THESIS_AT_DEFAULTS["buoyancy"], "beta of eq. 2.12, scales buoyancy", "", 0.0, 100.0, group=_m),
+    Param("cooling_rate", _THESIS_AT_DEFAULTS["cooling_rate"], "cooling per second (eq. 2.53's Delta_T per 0.001 s step)",
           "K/s", 0.0, 1e8, group=_m),
     Param("vorticity", 0.0, "eps_vort of eq. 2.38 (confinement strength; 0 switches it off)",
           "", 0.0, 10.0, group=_m),
@@ -128,8 +141,9 @@ CORE_PARAMS: tuple[Param, ...] = (
           "its physical size and look, only finer. Every other parameter is given at F = 1 and "
           "means the same flame at any F: the mass-dependent thesis-literal forms (XSPH and "
           "vorticity without m/rho, whose sums over neighbours grow as 1/m) are divided by F, "
-          "and rates stay per second (dt is kept; decision: the time step bound holds to F = 16, "
-          "see docs/look.md). Values set explicitly are at F = 1 too, and converted", "", 0.125,
+          "the time step follows h (F^(-1/3), the same CFL number), and what acts once a step "
+          "(XSPH, the PBF relaxation) follows dt, so every rate stays per second (docs/look.md). "
+          "Values set explicitly are at F = 1 too, and converted", "", 0.125,
           64.0, group=_s),
     Param("reorder_every", 20, "every this many steps the particles are sorted by grid cell so "
           "that neighbours sit close in memory (speed only; 0: never)", "steps", 0, 100000,
@@ -167,16 +181,23 @@ def to_time_scale(values: Mapping[str, Any], scale: float, inverse: bool = False
 
 
 #: How each per-particle parameter converts under ``resolution`` F (value x F^power): with
-#: the mass m / F and n_max neighbours kept, h ~ m^(1/3) follows, and the thesis-literal
-#: sums over neighbours without m/rho (XSPH, eq. 2.13; vorticity, eq. 2.37) approximate
-#: rho/m times their continuum value, so their coefficients take m's power.
+#: the mass m / F and n_max neighbours kept, h ~ m^(1/3) follows, and the time step follows
+#: h (dt ~ F^(-1/3)) so that the gas moves the same fraction of h a step (the CFL number;
+#: at resolution 1, 4 and 8 the steady flame's max |v| dt / h is 0.39, 0.38 and 0.39).
+#: What acts once a step then keeps its rate per second: the thesis-literal sums over
+#: neighbours without m/rho (XSPH, eq. 2.13; vorticity, eq. 2.37) approximate rho/m times
+#: their continuum value, so their coefficients take m's power, and XSPH and the PBF
+#: relaxation (a fraction of the density error a step) take dt's as well (the vorticity
+#: is applied as an acceleration, times dt already).
 RESOLUTION_POWERS = {
     "particle_mass": -1.0,
     "emission_rate": 1.0,
     "particle_radius": -1.0 / 3.0,
     "emit_height": -1.0 / 3.0,
-    "xsph": -1.0,  # eq. 2.13: sum_j (v_j - v_i) W ~ (rho / m) (mean - v_i)
+    "dt": -1.0 / 3.0,
+    "xsph": -4.0 / 3.0,  # eq. 2.13: sum_j (v_j - v_i) W ~ (rho / m) (mean - v_i), once a step
     "vorticity": -1.0,  # eq. 2.37: omega ~ (rho / m) curl v
+    "pbf_relaxation": -1.0 / 3.0,  # eqs. 2.33-2.36: once a step (times the iterations)
 }
 
 
@@ -205,17 +226,6 @@ def to_scene_units(values: Mapping[str, Any], params: Mapping[str, Any], inverse
 def core_space() -> ParamSpace:
     return ParamSpace.of(CORE_PARAMS)
 
-
-KNOB_PARAMS: tuple[Param, ...] = tuple(
-    Param(k, d, desc, "", 0.0, 1.0, group="visual")
-    for k, d, desc in (
-        ("volume", 0.0, "flame size at the base (emitter radius and emission)"),
-        ("height", 0.5, "flame height"),
-        ("spread", 0.0, "how far the flame's body spreads sideways"),
-        ("turbulence", 0.0, "visible disorder (vorticity confinement)"),
-    )
-)
-KNOB_SPACE = ParamSpace.of(KNOB_PARAMS)
 
 PLUGIN_DEFAULTS = {"mapper": "calibrated", "thermal": "cg", "neighbours": "grid", "renderer": "auto"}
 

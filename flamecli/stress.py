@@ -33,6 +33,8 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
+from .scene import KNOBS
+
 THERMALS = ("explicit", "cg", "amg")
 CONDUCTIVITIES = (0.01, 0.5, 3.0, 30.0)
 TIME_STEPS = (0.0005, 0.001, 0.004, 0.01)
@@ -52,8 +54,6 @@ MUST_FAIL_ABOVE = 3.0
 WALL_FRACTION = 0.05
 SPAN_LIMIT = 0.95
 
-KNOB_NAMES = ("volume", "height", "spread", "turbulence")
-
 
 def corners() -> list[tuple[int, int, int, int]]:
     """All 16 corners of the knob cube (volume, height, spread, turbulence) in {0, 1}^4."""
@@ -71,7 +71,7 @@ def grid(quick: bool = False, *, thermals: Iterable[str] = THERMALS, sim_time: f
         sim_time = SIM_TIME if sim_time is None else sim_time
     cases = []
     for thermal, corner, k, dt, em in itertools.product(tuple(thermals), knob_sets, ks, dts, ems):
-        cases.append({"thermal": thermal, "knobs": dict(zip(KNOB_NAMES, map(float, corner))), "k": k,
+        cases.append({"thermal": thermal, "knobs": dict(zip(KNOBS, map(float, corner))), "k": k,
                       "dt": dt, "emission_factor": em, "sim_time": sim_time, "preset": preset,
                       "seed": seed})
     return cases
@@ -336,7 +336,7 @@ def summarise(cases: list[dict[str, Any]], wall: float, workers: int) -> dict[st
 
 # --------------------------------------------------------------------------- table
 def _knob_code(knobs: Mapping[str, float]) -> str:
-    return "".join(f"{knobs[k]:g}" if knobs[k] in (0.0, 1.0) else f"{knobs[k]:.2g}," for k in KNOB_NAMES)
+    return "".join(f"{knobs[k]:g}" if knobs[k] in (0.0, 1.0) else f"{knobs[k]:.2g}," for k in KNOBS)
 
 
 def format_table(result: Mapping[str, Any], *, reason_width: int = 80) -> str:

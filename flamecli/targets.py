@@ -23,7 +23,13 @@ from __future__ import annotations
 
 from typing import Mapping
 
-OWN = {"volume": "width", "height": "ly", "spread": "spread", "turbulence": "turbulence_metric"}
+from .scene import KNOBS
+
+#: The metric each knob is meant to move (in the order of :data:`flamecli.scene.KNOBS`) ...
+OWN = dict(zip(KNOBS, ("width", "ly", "spread", "turbulence_metric")))
+#: ... and the ones it must leave alone (issue 3)
+LEAVE_ALONE = {"volume": ("ly", "turbulence_metric"), "height": ("width", "turbulence_metric"),
+               "spread": ("ly", "turbulence_metric"), "turbulence": ("width", "ly")}
 
 RANGES: dict[str, tuple[float, float]] = {
     "width": (0.06, 0.16),

@@ -12,7 +12,7 @@ import numpy as np
 
 from flamecli import heat
 from flamecli.errors import Unstable
-from flamecli.params import Param
+from flamecli.params import Param, settings_of
 from flamecli.plugins import HeatProblem, HeatResult
 
 _RTOL_HELP = "relative residual ||b - S T|| / ||b|| at which the solve stops"
@@ -40,7 +40,7 @@ class NoThermal:
     implicit = False
 
     def __init__(self, **settings):
-        pass
+        settings_of(self.name, self.params, settings)  # none, and unknown ones are refused
 
     def solve(self, problem: HeatProblem) -> HeatResult:
         return HeatResult(T=np.array(problem.T_old, dtype=np.float64, copy=True))
@@ -78,9 +78,10 @@ class ExplicitThermal:
     )
     implicit = False
 
-    def __init__(self, allow_unstable: bool = False, power_iterations: int = 30, **settings):
-        self.allow_unstable = bool(allow_unstable)
-        self.power_iterations = int(power_iterations)
+    def __init__(self, **settings):
+        s = settings_of(self.name, self.params, settings)
+        self.allow_unstable = s["allow_unstable"]
+        self.power_iterations = s["power_iterations"]
 
     def solve(self, problem: HeatProblem) -> HeatResult:
         indptr, indices, data, w, T_old = _checked(problem)
@@ -113,9 +114,10 @@ class CGThermal:
     )
     implicit = True
 
-    def __init__(self, rtol: float = 1e-8, maxiter: int = 500, **settings):
-        self.rtol = float(rtol)
-        self.maxiter = int(maxiter)
+    def __init__(self, **settings):
+        s = settings_of(self.name, self.params, settings)
+        self.rtol = s["rtol"]
+        self.maxiter = s["maxiter"]
 
     def solve(self, problem: HeatProblem) -> HeatResult:
         indptr, indices, data, w, T_old = _checked(problem)
@@ -141,7 +143,8 @@ class AMGThermal:
     )
     implicit = True
 
-    def __init__(self, rtol: float = 1e-8, maxiter: int = 200, **settings):
+    def __init__(self, **settings):
+        s = settings_of(self.name, self.params, settings)
         import pyamg  # lazily: users of the other solvers do not pay for the import
         from threadpoolctl import ThreadpoolController
 
@@ -149,8 +152,8 @@ class AMGThermal:
         # one controller, made once pyamg (and so scipy's and numpy's OpenBLAS) is loaded:
         # entering its limit costs ~0.02 ms against ~0.4 ms for a fresh threadpool_limits
         self._threadpools = ThreadpoolController()
-        self.rtol = float(rtol)
-        self.maxiter = int(maxiter)
+        self.rtol = s["rtol"]
+        self.maxiter = s["maxiter"]
 
     def solve(self, problem: HeatProblem) -> HeatResult:
         _checked(problem)

@@ -43,3 +43,24 @@ def test_rates_are_per_second(registry):
     # a different dt keeps the rates: the flame's look does not depend on dt
     res2 = Scene().with_changes(overrides={"dt": 0.0005, **thesis_time}, plugins={"mapper": "thesis"}).resolve(registry)
     assert res2["emission_rate"] == res["emission_rate"] and res2["cooling_rate"] == res["cooling_rate"]
+
+
+def test_mapped_defaults_are_the_thesis_mapper_at_the_default_knobs(registry):
+    """The scene declares no mapped number of its own: the defaults of the mapped parameters
+    are eqs. 2.47-2.53 at the knobs' defaults (vorticity excepted: off unless mapped)."""
+    from flamecli.scene import KNOB_SPACE, core_space
+
+    mapped = ThesisMapper().physical(KNOB_SPACE.defaults(), {})
+    defaults = core_space().defaults()
+    for key in ("emitter_radius", "emission_rate", "buoyancy", "cooling_rate"):
+        assert defaults[key] == mapped[key], key
+    assert defaults["vorticity"] == 0.0
+
+
+def test_thesis_mapper_settings_come_from_its_params():
+    from flamecli.params import BadInput
+
+    assert vars(ThesisMapper()) == {p.name: p.default for p in ThesisMapper.params}
+    assert ThesisMapper(tau=4.0).tau == 4.0
+    with pytest.raises(BadInput, match="unknown setting 'taux' for thesis; allowed: r_min, r_max, n_min, tau"):
+        ThesisMapper(taux=4.0)

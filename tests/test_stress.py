@@ -28,7 +28,7 @@ def test_full_grid_covers_every_corner():
     corners of the unit hypercube (the claim of ``flame stress``); the quick grid is a subset
     of the full one's axes with both ends of k and dt."""
     cases = stress.grid()
-    keys = [(c["thermal"], tuple(c["knobs"][k] for k in stress.KNOB_NAMES), c["k"], c["dt"],
+    keys = [(c["thermal"], tuple(c["knobs"][k] for k in stress.KNOBS), c["k"], c["dt"],
              c["emission_factor"]) for c in cases]
     assert len(set(keys)) == len(keys)  # no case twice
     axes = [sorted({key[a] for key in keys}) for a in range(5)]
@@ -36,7 +36,7 @@ def test_full_grid_covers_every_corner():
     assert set(axes[1]) == set(itertools.product((0.0, 1.0), repeat=4))  # every corner
     assert set(axes[0]) == {"explicit", "cg", "amg"}
     quick = stress.grid(quick=True)
-    q_axes = [{(c["thermal"], tuple(c["knobs"][k] for k in stress.KNOB_NAMES), c["k"], c["dt"],
+    q_axes = [{(c["thermal"], tuple(c["knobs"][k] for k in stress.KNOBS), c["k"], c["dt"],
                 c["emission_factor"])[a] for c in quick} for a in range(5)]
     assert all(q <= set(full) for q, full in zip(q_axes, axes))
     assert {min(axes[2]), max(axes[2])} <= q_axes[2] and {min(axes[3]), max(axes[3])} <= q_axes[3]
@@ -65,7 +65,7 @@ def test_verdict_band():
 
 
 def test_explicit_failure_is_a_clean_named_failure():
-    case = dict(thermal="explicit", knobs=dict.fromkeys(stress.KNOB_NAMES, 0.0), k=30.0, dt=0.01,
+    case = dict(thermal="explicit", knobs=dict.fromkeys(stress.KNOBS, 0.0), k=30.0, dt=0.01,
                 emission_factor=1, sim_time=0.02, preset="default", seed=0)
     r = stress.run_case(case)
     assert r["stable"] is False and r["passed"] is False and r["expected"] is False and r["as_expected"] is True
