@@ -6,6 +6,7 @@ seeds and a short window, with a wider bound.
 """
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from flamecli import measure, presets
@@ -13,6 +14,7 @@ from flamecli.scene import RESOLUTION_POWERS, to_resolution, to_scene_units
 
 
 def _resolved(F, **overrides):
+    # (the presets set resolution 4; every case here sets its own)
     return presets.load_preset("default").with_changes(overrides={"resolution": F, **overrides}).resolve()
 
 
@@ -22,19 +24,22 @@ def test_resolution_scales_the_particles_and_the_mass_dependent_forms():
     assert eight["emission_rate"] == pytest.approx(one["emission_rate"] * 8)
     assert eight["particle_radius"] == pytest.approx(one["particle_radius"] / 2)
     assert eight["emit_height"] == pytest.approx(one["emit_height"] / 2)
-    # the thesis-literal sums without m/rho grow as 1/m: their coefficients follow m
-    assert eight["xsph"] == pytest.approx(one["xsph"] / 8)
+    # the time step follows h; the thesis-literal sums without m/rho grow as 1/m, so their
+    # coefficients follow m, and what acts once a step follows dt as well
+    assert eight["dt"] == pytest.approx(one["dt"] / 2)
+    assert eight["xsph"] == pytest.approx(one["xsph"] / 16)
     assert eight["vorticity"] == pytest.approx(one["vorticity"] / 8)
-    # everything else (rates per second, sizes, the time step) is the same flame's
-    for key in ("dt", "cooling_rate", "buoyancy", "emitter_radius", "conductivity", "emit_speed",
-                "pbf_relaxation", "puffing", "curl_noise", "entrainment"):
+    assert eight["pbf_relaxation"] == pytest.approx(one["pbf_relaxation"] / 2)
+    # everything else (rates per second, sizes) is the same flame's
+    for key in ("cooling_rate", "buoyancy", "emitter_radius", "conductivity", "emit_speed",
+                "puffing", "curl_noise", "entrainment", "pbf_iterations"):
         assert eight[key] == one[key], key
 
 
 def test_explicit_values_are_at_resolution_one():
-    r = _resolved(4.0, emission_rate=1000.0, xsph=2e-4)
-    assert r["emission_rate"] == pytest.approx(4000.0)
-    assert r["xsph"] == pytest.approx(5e-5)
+    r = _resolved(8.0, emission_rate=1000.0, xsph=2e-4)
+    assert r["emission_rate"] == pytest.approx(8000.0)
+    assert r["xsph"] == pytest.approx(2e-4 / 16)
 
 
 def test_conversions_round_trip_and_leave_resolution_one_alone():
@@ -56,6 +61,23 @@ def test_resolution_range_is_declared():
 
     with pytest.raises(BadInput, match="resolution"):
         _resolved(100.0)
+
+
+@pytest.mark.slow
+def test_the_time_step_follows_the_support_radius():
+    """The steady flame moves the same fraction of h a step at any resolution (max |v| dt / h
+    after 1.2 s: 0.39 / 0.38 / 0.39 at 1 / 4 / 8); with dt kept it would grow as F^(1/3)."""
+    from flamecli.solver import Simulation
+
+    cfl = {}
+    for F in (1.0, 4.0):
+        sim = Simulation(presets.load_preset("default").with_changes(overrides={"resolution": F}, seed=5),
+                         threads=1)
+        sim.run(int(round(1.2 / sim.dt)))
+        v = np.linalg.norm(sim.state.v[: sim.state.n], axis=1)
+        cfl[F] = float(v.max() * sim.dt / sim.h)
+    assert cfl[1.0] < 0.5 and cfl[4.0] < 0.5
+    assert cfl[4.0] == pytest.approx(cfl[1.0], rel=0.25)
 
 
 @pytest.mark.slow
