@@ -713,8 +713,8 @@ def presets(as_json: bool) -> None:
 # --------------------------------------------------------------------------- bench
 @main.group()
 def bench() -> None:
-    """Benchmarks: solver speed (`speed`), rendering speed (`render`), cost against error (`trade`),
-    the look of every preset (`look`)."""
+    """Benchmarks: solver speed (`speed`), cost and memory as particles grow (`scale`), rendering
+    speed (`render`), cost against error (`trade`), the look of every preset (`look`)."""
 
 
 @bench.command("speed")
@@ -729,18 +729,22 @@ def bench() -> None:
                  help="Repeats; the median is reported.")
 @declared_option("--threads", kind=int, low=1, high=4096, help="Worker threads (default: all cores).")
 @MAX_MEMORY_OPTION
+@click.option("--peer-python", default=None, metavar="PATH",
+              help="An interpreter with taichi installed, for Taichi's dam break beside ours (default: this one; "
+                   "skipped where it has no taichi).")
 @click.option("--json", "as_json", is_flag=True, help='Print one JSON object {"cases": {NAME: ...}}.')
 @handle_errors
-def bench_speed(cases, particles, iterations, steps, repeats, threads, max_memory, as_json) -> None:
-    """Particle-steps per second with the time split by stage (medians after warm-up).
+def bench_speed(cases, particles, iterations, steps, repeats, threads, max_memory, peer_python, as_json) -> None:
+    """Particle-steps per second with the time split by stage (medians after warm-up), and the
+    bytes of memory per particle (each case runs in a fresh process).
 
     \b
     default   the `thesis` preset's flame (about 1,250 live particles)
     large     the same flame scaled to --particles live particles (emitter R ~ sqrt(n), eq. 2.48)
-    dambreak  PBF only: a cube of --particles fluid particles in a box, 4 iterations
+    dambreak  PBF only: a cube of --particles fluid particles in a box, 4 iterations; Taichi's
+              dam break (shared/peers/taichi_pbf3d.py) runs beside it when taichi is installed
     """
-    from .bench import run_speed
-
+    from .bench import DAMBREAK_DEFAULT, run_measured, run_peer
     from .bench import check_memory as check_bench_memory
 
     names = list(dict.fromkeys(cases)) or ["default", "large", "dambreak"]
@@ -748,17 +752,66 @@ def bench_speed(cases, particles, iterations, steps, repeats, threads, max_memor
         check_bench_memory(name, particles, parse_memory(max_memory))
     results = {}
     for name in names:
-        results[name] = run_speed(name, particles=particles, iterations=iterations, steps=steps,
-                                  repeats=repeats, threads=threads)
+        print(f"flame bench speed: {name} ...", file=sys.stderr, flush=True)
+        r = run_measured(name, particles=particles, iterations=iterations, steps=steps, repeats=repeats,
+                         threads=threads)
+        if name == "dambreak":
+            peer = run_peer(particles or DAMBREAK_DEFAULT, threads=r["threads"], python=peer_python)
+            r["taichi"] = peer
+            r["ratio_to_taichi"] = r["particle_steps_per_second"] / peer["psps"] if "psps" in peer else None
+        results[name] = r
     if as_json:
         print_json({"cases": results})  # the same shape for one case or several
         return
     for name, r in results.items():
         click.echo(f"{name}: {r['particles']:,.0f} particles, {r['steps_per_second']:.1f} steps/s, "
-                   f"{r['particle_steps_per_second']:,.0f} particle-steps/s ({r['threads']} threads)")
+                   f"{r['particle_steps_per_second']:,.0f} particle-steps/s ({r['threads']} threads), "
+                   f"{r['memory']['bytes_per_particle'] or 0:,.0f} bytes/particle "
+                   f"(peak {r['memory']['peak_bytes'] / 2 ** 20:,.0f} MiB)")
         total = sum(r["stage_seconds_per_step"].values()) or 1.0
         for stage, secs in r["stage_seconds_per_step"].items():
             click.echo(f"    {stage:<20} {1000 * secs:8.3f} ms/step  {100 * secs / total:5.1f}%")
+        if "taichi" in r:
+            peer = r["taichi"]
+            click.echo(f"    taichi {peer.get('version', '')}: " + (f"{peer['psps']:,.0f} particle-steps/s; "
+                       f"ours is x{r['ratio_to_taichi']:.2f}" if "psps" in peer else f"skipped: {peer['skipped']}"))
+
+
+@bench.command("scale")
+@click.option("--size", "sizes", multiple=True, type=int, metavar="N",
+              help="Particle counts (repeatable; default 10000 30000 100000 300000 1000000).")
+@click.option("--case", type=click.Choice(["large", "dambreak"]), default="large", show_default=True,
+              help="The full flame step with heat (large) or PBF only (dambreak).")
+@declared_option("--steps", kind=int, default=3, low=1, high=100_000, show_default=True, help="Timed steps per size.")
+@declared_option("--preroll", kind=int, low=0, high=100_000,
+                 help="Pre-roll steps of the flame before timing (default: the large case's 90).")
+@declared_option("--threads", kind=int, low=1, high=4096, help="Worker threads (default: all cores).")
+@MAX_MEMORY_OPTION
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
+@handle_errors
+def bench_scale(sizes, case, steps, preroll, threads, max_memory, as_json) -> None:
+    """Particle-steps per second and peak memory as the particle count grows (each size in a
+    fresh process): a flat cost per particle means no super-linear term."""
+    from .bench import SCALE_SIZES, run_scale
+    from .bench import check_memory as check_bench_memory
+
+    sizes = tuple(sizes) or SCALE_SIZES
+    for n in sizes:
+        if n < 8:
+            raise BadInput(f"--size {n}: at least 8 particles")
+        check_bench_memory(case, n, parse_memory(max_memory))
+    say = lambda row: print(f"flame bench scale: {row['particles']:,.0f} particles: "  # noqa: E731
+                            f"{row['particle_steps_per_second']:,.0f} particle-steps/s", file=sys.stderr, flush=True)
+    result = run_scale(sizes, case=case, steps=steps, threads=threads, preroll=preroll, progress=say)
+    if as_json:
+        print_json(result)
+        return
+    click.echo(f"{'particles':>10} {'particle-steps/s':>17} {'ns/particle-step':>17} {'ms/step':>9} "
+               f"{'peak MiB':>9} {'bytes/particle':>15}")
+    for row in result["sizes"]:
+        click.echo(f"{row['particles']:>10,.0f} {row['particle_steps_per_second']:>17,.0f} "
+                   f"{row['ns_per_particle_step']:>17,.0f} {row['ms_per_step']:>9.1f} "
+                   f"{row['peak_bytes'] / 2 ** 20:>9,.0f} {row['bytes_per_particle'] or 0:>15,.0f}")
 
 
 @bench.command("render")
@@ -769,15 +822,25 @@ def bench_speed(cases, particles, iterations, steps, repeats, threads, max_memor
 @declared_option("--particles", kind=int, default=1250, low=1, high=10_000_000, show_default=True,
                  help="Particles of the flame-like cloud.")
 @declared_option("--repeats", kind=int, default=10, low=1, high=10_000, show_default=True, help="Frames timed per case.")
+@click.option("--default/--no-default", "default_render", default=True, show_default=True,
+              help="Also time `flame render --preset default` with its default options (JSON key `default`; "
+                   "`default.realtime_factor`: its wall seconds, compilation excluded, over the simulated seconds "
+                   "it covers, pre-roll plus duration).")
+@click.option("--default-set", "default_sets", multiple=True, metavar="KEY=VALUE",
+              help="A --set for that default render, e.g. --default-set resolution=8 (repeatable).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
 @handle_errors
-def bench_render_cmd(sizes, renderers, particles, repeats, as_json) -> None:
-    """Milliseconds per frame for each renderer and size, PNG encoding reported separately."""
-    from .render.bench import bench_render, format_bench
+def bench_render_cmd(sizes, renderers, particles, repeats, default_render, default_sets, as_json) -> None:
+    """Milliseconds per frame for each renderer and size, PNG encoding reported separately; and
+    the default render's wall time against the simulated time it covers."""
+    from .render.bench import bench_default_render, bench_render, format_bench
     from .render.cli import parse_size
 
     result = bench_render(tuple(parse_size(s) for s in sizes), tuple(renderers), particles=particles,
                           repeats=repeats)
+    if default_render:
+        print("flame bench render: timing flame render --preset default ...", file=sys.stderr, flush=True)
+        result["default"] = bench_default_render(default_sets)
     if as_json:
         print_json(result)
     else:

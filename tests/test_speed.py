@@ -113,3 +113,62 @@ def test_pair_buffers_grow_and_reuse():
     assert np.shares_memory(w, w2) and buf.nbytes == size
     buf.take(100)
     assert buf.nbytes >= 2 * 100 * 8
+
+
+# --------------------------------------------------------------------------- the benchmarks, tiny
+def _json(args):
+    import json
+
+    from click.testing import CliRunner
+
+    from flamecli.cli import main
+
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout)
+
+
+def test_bench_speed_reports_memory_and_the_peer_or_why_not():
+    out = _json(["bench", "speed", "--case", "dambreak", "--particles", "512", "--steps", "1", "--repeats", "1",
+                 "--peer-python", "/nonexistent/python", "--json"])
+    r = out["cases"]["dambreak"]
+    assert r["particles"] == 512 and r["particle_steps_per_second"] > 0
+    assert set(r["stage_seconds_per_step"]) == {"predict", "neighbours", "density_constraint", "velocity_update"}
+    mem = r["memory"]
+    assert mem["peak_bytes"] >= mem["baseline_bytes"] > 0
+    assert mem["bytes_per_particle"] == pytest.approx((mem["peak_bytes"] - mem["baseline_bytes"]) / 512)
+    assert "skipped" in r["taichi"] and r["ratio_to_taichi"] is None
+
+
+def test_bench_scale_one_row_per_size():
+    out = _json(["bench", "scale", "--case", "dambreak", "--size", "300", "--size", "1000", "--steps", "1", "--json"])
+    rows = out["sizes"]
+    assert [row["target"] for row in rows] == [300, 1000]
+    assert [row["particles"] for row in rows] == [343, 1000]  # the nearest cube
+    for row in rows:
+        assert row["ns_per_particle_step"] == pytest.approx(1e9 / row["particle_steps_per_second"])
+        assert row["peak_bytes"] > 0 and row["bytes_per_particle"] is not None
+
+
+def test_bench_scale_runs_the_flame_and_refuses_bad_sizes():
+    out = _json(["bench", "scale", "--size", "2000", "--steps", "1", "--preroll", "5", "--json"])
+    (row,) = out["sizes"]
+    assert out["case"] == "large" and row["particles"] > 0 and "heat" in row["stage_seconds_per_step"]
+    from click.testing import CliRunner
+
+    from flamecli.cli import main
+
+    res = CliRunner().invoke(main, ["bench", "scale", "--size", "3"])
+    assert res.exit_code == 2 and "--size 3" in res.output
+
+
+def test_default_render_realtime_factor_is_wall_over_simulated_seconds():
+    from flamecli.render.bench import bench_default_render
+
+    d = bench_default_render(options=("--duration", "0.05", "--size", "16x16", "--preroll", "0.02",
+                                      "--renderer", "raymarch"))
+    assert d["simulated_seconds"] == pytest.approx(d["preroll_seconds"] + d["duration_seconds"])
+    assert d["duration_seconds"] == pytest.approx(d["frames"] / 30.0) and d["preroll_seconds"] > 0  # default fps
+    assert d["realtime_factor"] == pytest.approx(d["wall_seconds"] / d["simulated_seconds"])
+    assert d["compile_seconds"] == 0.0  # the warm-up compiled everything
+    assert d["renderer"] == "raymarch" and d["size"] == [16, 16]

@@ -9,6 +9,13 @@ over pixels lit in either image) from a fine reference (ray marcher, step 0.125 
 Frames: median (and best) over ``repeats`` rounds, the cases interleaved within each round
 so that a busy machine slows all alike, after one warm-up render each (which includes
 compilation and context creation, reported as ``first_frame_ms``).
+
+:func:`bench_default_render` times the whole of ``flame render --preset default`` with its
+default options (duration, fps, frame size, renderer ``auto``), run as the command in this
+process after a short warm-up render of the same preset (which compiles or loads every
+kernel and probes OpenGL, so compilation is excluded).  Its ``realtime_factor`` is that
+render's wall seconds over the simulated seconds it covers (pre-roll plus duration): at most
+1 means the user never waits longer than the flame lasts.
 """
 from __future__ import annotations
 
@@ -153,6 +160,52 @@ def bench_render(sizes: Sequence[tuple[int, int]] = ((256, 256), (512, 512)),
     return result
 
 
+def bench_default_render(sets: Sequence[str] = (), preset: str = "default", options: Sequence[str] = ()) -> dict:
+    """``flame render --preset PRESET`` with its default options (plus ``--set`` values, and
+    ``options``, other command options: for tests), timed after a warm-up; returns ``{"command", "wall_seconds", "simulated_seconds", "preroll_seconds",
+    "duration_seconds", "realtime_factor", "warmup_seconds", "frames", "size", "renderer",
+    "particles", "stage_seconds"}``."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from click.testing import CliRunner
+
+    from ..cli import main
+
+    extra = [a for kv in sets for a in ("--set", kv)]
+    runner = CliRunner()
+
+    def render(folder, *options):
+        args = ["render", "--preset", preset, "--out", str(folder), *options, *extra, "--json", "--quiet"]
+        t0 = time.perf_counter()
+        res = runner.invoke(main, args, catch_exceptions=False)
+        wall = time.perf_counter() - t0
+        if res.exit_code != 0:
+            from ..params import BadInput
+
+            raise BadInput(f"flame {' '.join(args)} failed (exit {res.exit_code}): {res.stderr.strip()[-500:]}")
+        return json.loads(res.stdout), wall
+
+    with tempfile.TemporaryDirectory(prefix="flamecli-bench-render-") as tmp:
+        # the same preset and renderer, a few small frames: compiles (or loads) every kernel
+        _, warm = render(Path(tmp) / "warm", "--duration", "0.1", "--size", "32x32")
+        manifest, wall = render(Path(tmp) / "run", *options)
+    seq = manifest["sequence"]
+    preroll = seq["preroll_steps"] * seq["dt"]
+    duration = seq["duration"] if seq["duration"] is not None else seq["steps"] * seq["dt"]
+    compile_s = manifest["simulation"]["compile_seconds"]
+    simulated = preroll + duration
+    wall_run = wall - compile_s  # nothing is left to compile after the warm-up; subtracted if anything was
+    return {"command": " ".join(["flame render --preset", preset, *options, *extra]),
+            "wall_seconds": wall_run, "compile_seconds": compile_s, "warmup_seconds": warm,
+            "preroll_seconds": preroll, "duration_seconds": duration, "simulated_seconds": simulated,
+            "realtime_factor": wall_run / simulated if simulated > 0 else None,
+            "frames": seq["frame_count"], "size": manifest["render"]["size"],
+            "renderer": manifest["renderer"]["name"], "particles": manifest["simulation"]["particles"],
+            "stage_seconds": manifest["stage_seconds"]}
+
+
 def format_bench(result: dict) -> str:
     """A short table of :func:`bench_render`'s result for the terminal."""
     lines = [f"render bench: {result['particles']} particles, grid {result['grid']['shape_xyz']} "
@@ -170,4 +223,12 @@ def format_bench(result: dict) -> str:
     lines.append(f"PNG encode: {enc}")
     frame = ", ".join(f"{k} {v:.1f} ms" for k, v in result["frame_ms"].items())
     lines.append(f"whole frame (splat + render + encode, medians): {frame}")
+    d = result.get("default")
+    if d:
+        st = d["stage_seconds"]
+        lines.append(f"{d['command']}: {d['wall_seconds']:.1f} s for {d['simulated_seconds']:.2f} simulated s "
+                     f"(pre-roll {d['preroll_seconds']:.2f} + {d['duration_seconds']:.2f}): realtime factor "
+                     f"{d['realtime_factor']:.2f}; {d['frames']} frames {d['size'][0]}x{d['size'][1]} "
+                     f"{d['renderer']}; pre-roll {st['preroll']:.1f} s, simulate {st['simulate']:.1f} s, "
+                     f"render {st['render']:.1f} s, encode {st['encode']:.1f} s")
     return "\n".join(lines)
