@@ -65,13 +65,23 @@ def _cpu_seconds(pid: int) -> float | None:
 
 
 def bench_start(root: Path, repeats: int) -> dict:
-    times, cpu = [], []
+    """``python -m flamecli serve`` (serve alone: the rest of the CLI is not imported), and,
+    alternating with it for a ratio on the same machine, ``python -m flamecli.cli serve``,
+    which imports the whole CLI first (numpy, numba, scipy), as ``flame serve`` did before."""
+    runs = {"serve": ([], []), "whole_cli": ([], [])}
     for i in range(repeats):
-        server = ServerProcess(root / f"start{i}", workers=2).start()
-        times.append(server.started_s)
-        cpu.append(_cpu_seconds(server.pid))
-        server.stop()
-    return {"seconds": times, "median_s": statistics.median(times), "server_cpu_seconds": cpu}
+        for name, (times, cpu) in runs.items():
+            server = ServerProcess(root / f"start-{name}{i}", workers=2)
+            if name == "whole_cli":
+                server.argv[server.argv.index("flamecli")] = "flamecli.cli"
+            server.start()
+            times.append(server.started_s)
+            cpu.append(_cpu_seconds(server.pid))
+            server.stop()
+    (times, cpu), (whole, whole_cpu) = runs["serve"], runs["whole_cli"]
+    return {"seconds": times, "median_s": statistics.median(times), "server_cpu_seconds": cpu,
+            "median_cpu_s": statistics.median(cpu), "whole_cli_seconds": whole,
+            "whole_cli_median_s": statistics.median(whole), "whole_cli_median_cpu_s": statistics.median(whole_cpu)}
 
 
 def bench_overhead(root: Path, repeats: int) -> dict:
