@@ -135,7 +135,9 @@ def prepare(scene, settings: Settings = Settings(), *, plan: str | Path | Mappin
     """Check everything (``BadInput``, naming the option) before a run of perhaps an hour."""
     from .measure import lifetime
 
-    scene = scene.with_changes(plugins={"mapper": "thesis"}, control=False)
+    # decision: the mapper is calibrated at resolution 1, whatever the preset renders at (the
+    # presets' 4 would make the hour four); the calibration is used at every resolution
+    scene = scene.with_changes(plugins={"mapper": "thesis"}, control=False, overrides={"resolution": 1.0})
     resolved = scene.resolve()
     if settings.grid_levels == 1:
         raise BadInput(f"--grid-levels {settings.grid_levels}: 0, or at least 2")

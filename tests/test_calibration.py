@@ -385,3 +385,12 @@ def test_refinement_with_a_knobs_own_levels(refine_on):
     assert table.shape == (3, 3, 5, 3) and np.all(table < 0)  # less buoyancy: more spread, everywhere
     node = {"volume": 0.5, "height": 1.0, "spread": 0.25, "turbulence": 0.0}
     assert cal._table_value(data["refine"]["levels"], table.tolist(), node) == pytest.approx(table[1, 2, 1, 0])
+
+
+def test_calibration_runs_at_resolution_one_whatever_the_preset_renders_at():
+    from flamecli.calibration_run import prepare
+    from flamecli.presets import load_preset
+
+    scene = load_preset("default")
+    assert scene.resolve()["resolution"] == 4.0, "the presets render at resolution 4"
+    assert prepare(scene).scene.resolve()["resolution"] == 1.0
