@@ -331,3 +331,39 @@ def test_a_job_over_the_wall_time_limit_is_stopped_and_failed(tmp_path):
         assert job["state"] == "failed"
         assert job["error"]["kind"] == "limit" and "0.5 s" in job["error"]["message"]
         assert c.get(f"/jobs/{job_id}/result").status_code == 404
+
+
+def test_the_server_imports_neither_numpy_nor_numba_before_it_listens(tmp_path):
+    """`python -m flamecli serve` runs serve alone: the rest of the CLI (numpy, numba, scipy)
+    is not imported before the server is up (python -X importtime lists every import, in
+    order, on stderr; the server's own line comes right before uvicorn starts)."""
+    import subprocess
+    import sys
+
+    from flamecli.serve.process import free_port, request, wait_for
+
+    port = free_port()
+    log = tmp_path / "stderr.txt"
+    with open(log, "wb") as err:
+        proc = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "flamecli", "serve", "--port", str(port),
+                                 "--data", str(tmp_path / "data"), "--workers", "0"], stderr=err,
+                                stdout=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+        try:
+            wait_for(lambda: _answers(request, port), 120, 0.1, "the server's first answer")
+        finally:
+            proc.terminate()
+            proc.wait(30)
+    text = log.read_text()
+    before = text[:text.index("flame serve: http://")]
+    imported = {line.rsplit("|", 1)[1].strip() for line in before.splitlines() if line.startswith("import time:")}
+    assert {"fastapi", "uvicorn", "flamecli.serve.app"} <= imported  # the list is the server's imports
+    heavy = sorted(m for m in imported if m.split(".")[0] in ("numpy", "numba", "scipy")
+                   or m in ("flamecli.cli", "flamecli.cli_look", "flamecli.look"))
+    assert heavy == []
+
+
+def _answers(request, port) -> bool:
+    try:
+        return request(port, "GET", "/health", timeout=2.0)[0] == 200
+    except OSError:
+        return False
