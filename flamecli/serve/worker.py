@@ -373,6 +373,10 @@ class _ForkedJob:
         os.close(out_fd)
         os.close(err_fd)
         self.pid = pid
+        try:  # a descriptor that becomes readable when the child ends: wait without polling
+            self._pidfd = os.pidfd_open(pid)
+        except (AttributeError, OSError):
+            self._pidfd = None
 
     def _child(self, out_fd: int, err_fd: int, nice: int) -> None:
         code = 1
@@ -406,15 +410,24 @@ class _ForkedJob:
                 os._exit(code)
 
     def wait(self, timeout: float | None = None) -> int:
+        import select
+
         deadline = None if timeout is None else time.monotonic() + timeout
         while self.returncode is None:
             pid, status = os.waitpid(self.pid, os.WNOHANG)
             if pid == self.pid:
                 self.returncode = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+                if self._pidfd is not None:
+                    os.close(self._pidfd)
+                    self._pidfd = None
                 break
-            if deadline is not None and time.monotonic() >= deadline:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
                 raise subprocess.TimeoutExpired(self.args, timeout)
-            time.sleep(0.005)
+            if self._pidfd is not None:
+                select.select([self._pidfd], [], [], left)
+            else:
+                time.sleep(0.005 if left is None else min(0.005, left))
         return self.returncode
 
 
