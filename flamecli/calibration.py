@@ -26,6 +26,7 @@ whose settings differ is reported (stderr and the run's report), never silently 
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -35,6 +36,7 @@ import numpy as np
 
 from .parallel import parallel_map
 from . import targets as tg
+from .errors import FlameWarning
 from .scene import CORE_PARAMS, KNOBS
 
 OWNER = {"cooling_rate": "height", "buoyancy": "spread", "vorticity": "turbulence"}
@@ -88,16 +90,44 @@ def default_path() -> Path:
     return Path(str(resources.files("flamecli") / "data" / "calibration.json"))
 
 
-def load(path: str | Path | None = None) -> dict[str, Any]:
-    from .params import BadInput
+class CalibrationWarning(FlameWarning):
+    """A calibration used for solver settings other than those it was fitted for."""
 
+
+def load(path: str | Path | None = None) -> dict[str, Any]:
+    """The calibration in ``path`` (default: the one shipped), checked; a fresh object."""
+    path, text = _read(path)
+    return _parse(path, text)
+
+
+def load_shared(path: str | Path | None = None) -> Mapping[str, Any]:
+    """:func:`load`, but the same object for the same file contents (read, not mutated, by
+    the calibrated mapper: a scene resolves without parsing the file again, and a file
+    rewritten in place is read anew)."""
+    path, text = _read(path)
+    return _parsed(str(path), text)
+
+
+def _read(path: str | Path | None) -> tuple[Path, str]:
     from .cli_common import read_text
+    from .params import BadInput
 
     path = Path(path) if path else default_path()
     if not path.exists():
         raise BadInput(f"calibration file {path} does not exist (make one with `flame calibrate --out FILE`)")
+    return path, read_text(path, "calibration file")
+
+
+@functools.lru_cache(maxsize=8)
+def _parsed(path: str, text: str) -> dict[str, Any]:
+    return _parse(Path(path), text)
+
+
+def _parse(path: Path, text: str) -> dict[str, Any]:
+    from .params import BadInput
+
     try:
-        data = json.loads(read_text(path, "calibration file"))
+        data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise BadInput(f"calibration file {path} is not valid JSON: {exc}") from None
     if not isinstance(data, dict):

@@ -188,7 +188,6 @@ def run(job: Job, workers, progress: Callable[[int], None] | None = None,
     report (``saturated_runs``, ``refine_residuals``, the ``before``/``after`` check rows).
     ``scratch`` is the folder where the workers can read the calibrations being refined."""
     import copy
-    import itertools
     import json
     import os
     import tempfile
@@ -211,11 +210,11 @@ def run(job: Job, workers, progress: Callable[[int], None] | None = None,
             data["grid"] = cal.grid_table(cal.grid_runs(scene, levels, workers, s.lifetimes, progress), levels)
     else:
         data = copy.deepcopy(data)  # the job's copy stays as it was
-    with tempfile.TemporaryDirectory(dir=scratch) as tmp:  # the workers read these
-        counter = itertools.count(1)
-
+    with tempfile.TemporaryDirectory(dir=scratch) as tmp:  # the workers read it
         def path_for(calibration_data):
-            path = os.path.join(tmp, f"calibration-{next(counter)}.json")  # a new name: no stale cache
+            # one name, rewritten before each stage (the stages run one after another; the
+            # calibrated mapper reads a file's current contents, calibration.load_shared)
+            path = os.path.join(tmp, "calibration.json")
             with open(path, "w") as fh:
                 json.dump(calibration_data, fh)
             return path

@@ -11,13 +11,14 @@ import os
 import signal
 import sys
 import tempfile
+import warnings
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import click
 
-from .errors import SimulationError
+from .errors import FlameWarning, SimulationError
 from .params import BadInput, Param
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -336,6 +337,13 @@ def _error(kind: str, message: str, stage: str | None = None, step: int | None =
     return {"kind": kind, "message": message, "stage": stage, "step": step}
 
 
+def _show_warning(others, message, category, filename, lineno, file=None, line=None) -> None:
+    if issubclass(category, FlameWarning):
+        warn(f"flamecli: warning: {message}")
+    else:
+        others(message, category, filename, lineno, file, line)
+
+
 def handle_errors(fn: Callable) -> Callable:
     """Map errors to exit codes: BadInput -> 2, SimulationError and OSError (kind ``io``,
     naming the path) -> 1, an interrupt -> 130 (kind ``interrupted``).  With ``--json`` the
@@ -346,7 +354,10 @@ def handle_errors(fn: Callable) -> Callable:
     def wrapper(*args, **kwargs):
         as_json = bool(kwargs.get("as_json"))
         try:
-            return fn(*args, **kwargs)
+            with warnings.catch_warnings():  # the library's own warnings, once each, on stderr
+                warnings.simplefilter("default", FlameWarning)
+                warnings.showwarning = functools.partial(_show_warning, warnings.showwarning)
+                return fn(*args, **kwargs)
         except BadInput as exc:
             _fail(as_json, _error("bad_input", str(exc)), EXIT_BAD_INPUT)
         except SimulationError as exc:

@@ -4,6 +4,11 @@ from __future__ import annotations
 from .params import BadInput  # noqa: F401  (re-exported: bad user input, exit code 2)
 
 
+class FlameWarning(UserWarning):
+    """Something a run should say but that does not stop it (the library warns with
+    :mod:`warnings`; the CLI prints each distinct one once on stderr)."""
+
+
 class Unstable(RuntimeError):
     """Raised by a stage whose result is unstable, non-finite or out of physical bounds.
 

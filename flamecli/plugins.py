@@ -8,9 +8,10 @@ its error; the others still work.
 """
 from __future__ import annotations
 
+import functools
 import importlib.metadata as md
 from dataclasses import dataclass
-from typing import Any, Mapping, Protocol, runtime_checkable
+from typing import Any, Iterable, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -186,8 +187,8 @@ class PluginInfo:
 class Registry:
     """All plugins found through entry points, by kind and name."""
 
-    def __init__(self, entries: list[PluginInfo]):
-        self._entries = entries
+    def __init__(self, entries: Iterable[PluginInfo]):
+        self._entries = tuple(entries)  # found once; a registry does not change
 
     @classmethod
     def discover(cls) -> "Registry":
@@ -261,12 +262,9 @@ def _check_interface(kind: str, name: str, plugin_cls: Any) -> None:
             raise TypeError(f"{kind} plugin params must be Param declarations")
 
 
-_REGISTRY: Registry | None = None
-
-
+@functools.cache
 def registry() -> Registry:
-    """The process-wide registry, discovered on first use (not at import)."""
-    global _REGISTRY
-    if _REGISTRY is None:
-        _REGISTRY = Registry.discover()
-    return _REGISTRY
+    """The default registry: the installed plugins, discovered on first use (not at import)
+    and the same immutable object afterwards.  Pass a :class:`Registry` of your own (to
+    ``Scene.resolve``, ``Simulation``) to use other plugins."""
+    return Registry.discover()

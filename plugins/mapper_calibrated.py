@@ -5,19 +5,16 @@ The emitter radius is open-loop (``2R = width* - spread*`` of the knobs' linear 
 which may go below the thesis's R_min) and the emission rate follows n ~ R^2 (eq. 2.48);
 cooling, buoyancy and vorticity come from the fitted curves with the knobs' interaction
 compensation.  A calibration fitted for other solver settings is reported, not silently
-used: a warning on stderr, and an error with ``calibrated.strict = true``.
+used: a :class:`~flamecli.calibration.CalibrationWarning` (the CLI prints it on stderr) and
+the run's ``warnings``, and an error with ``calibrated.strict = true``.
 """
 from __future__ import annotations
 
-import sys
+import warnings
 from typing import Any, Mapping
 
 from flamecli import calibration, targets
 from flamecli.params import BadInput, Param
-
-_CACHE: dict[str, dict] = {}
-_WARNED: set[str] = set()  # each distinct warning is printed once per process
-
 
 class CalibratedMapper:
     name = "calibrated"
@@ -32,11 +29,8 @@ class CalibratedMapper:
         self.file = file
         self.strict = strict
 
-    def calibration(self) -> dict[str, Any]:
-        key = self.file or str(calibration.default_path())
-        if key not in _CACHE:
-            _CACHE[key] = calibration.load(self.file or None)
-        return _CACHE[key]
+    def calibration(self) -> Mapping[str, Any]:
+        return calibration.load_shared(self.file or None)  # parsed once per file contents
 
     def physical(self, knobs: Mapping[str, float], fixed: Mapping[str, Any]) -> dict[str, Any]:
         cal = self.calibration()
@@ -48,9 +42,7 @@ class CalibratedMapper:
                        "--calibration FILE, or use --mapper thesis")
             if self.strict:
                 raise BadInput(message)
-            if message not in _WARNED:
-                _WARNED.add(message)
-                print(f"flamecli: warning: {message}", file=sys.stderr)
+            warnings.warn(message, calibration.CalibrationWarning, stacklevel=2)  # the CLI shows it once
             self.warnings.append(message)
         radius = targets.emitter_radius(knobs, fixed["domain_size"])
         out = calibration.evaluate(cal, knobs)

@@ -62,24 +62,52 @@ def test_fit_enforces_monotone_own_curves():
 
 
 def test_stale_calibration_is_reported(tmp_path, capsys, registry):
+    import warnings
+
     resolved = Scene().with_changes(plugins={"mapper": "thesis"}).resolve(registry)
     data = cal.fit(synthetic_runs(), cal.fingerprint(resolved.params), {"emission_per_area": 1.2e5})
     path = tmp_path / "cal.json"
     path.write_text(json.dumps(data))
     scene = Scene().with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": str(path)})
-    import flamecli_plugins.mapper_calibrated as mc
-
-    mc._WARNED.clear()
-    scene.resolve(registry)  # matching settings: silent
-    assert "warning" not in capsys.readouterr().err
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", cal.CalibrationWarning)
+        scene.resolve(registry)  # matching settings: silent
     stale = scene.with_changes(overrides={"conductivity": 3.0})
-    res = stale.resolve(registry)
-    err = capsys.readouterr().err
+    with pytest.warns(cal.CalibrationWarning) as caught:
+        res = stale.resolve(registry)
     # named in seconds, as the user set it (the default 0.1 in the thesis's time is 0.01 W/(m K))
-    assert "conductivity: calibrated for 0.01, scene has 3" in err
+    assert "conductivity: calibrated for 0.01, scene has 3" in str(caught[0].message)
     assert any("conductivity" in w for w in res.warnings)
+    assert capsys.readouterr().err == ""  # the library warns; only the CLI prints
     with pytest.raises(BadInput, match="conductivity"):
         stale.with_changes(overrides={"calibrated.strict": True}).resolve(registry)
+
+
+def test_a_calibration_rewritten_in_place_is_read_anew(tmp_path, registry):
+    """No stale cache: the mapper reads the file's current contents under the same name."""
+    resolved = Scene().with_changes(plugins={"mapper": "thesis"}).resolve(registry)
+    path = tmp_path / "cal.json"
+    scene = Scene().with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": str(path)})
+    seen = []
+    for rate in (1.2e5, 2.4e5):
+        data = cal.fit(synthetic_runs(), cal.fingerprint(resolved.params), {"emission_per_area": rate})
+        path.write_text(json.dumps(data))
+        seen.append(scene.resolve(registry)["emission_rate"])
+    assert seen[1] == pytest.approx(2 * seen[0])
+
+
+def test_the_cli_prints_a_stale_calibration_once(tmp_path):
+    from click.testing import CliRunner
+
+    from flamecli.cli import main
+
+    data = cal.load()
+    data["fingerprint"] = {**data["fingerprint"], "conductivity": 3.0}
+    path = tmp_path / "other.json"
+    path.write_text(json.dumps(data))
+    res = CliRunner().invoke(main, ["simulate", "--steps", "1", "--calibration", str(path), "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert res.stderr.count("flamecli: warning: calibration") == 1 and "conductivity" in res.stderr
 
 
 def test_missing_calibration_file_is_bad_input(registry):
