@@ -1,172 +1,22 @@
-"""Plugin kinds, their typed interfaces, and discovery through entry points.
+"""Plugin kinds and their discovery through entry points: the :class:`Registry`.
 
 Every plugin, built-in or third-party, is a class registered under an entry-point group
-``flamecli.<kind>``.  The class has a ``name``, a tuple ``params`` of
-:class:`~flamecli.params.Param` (its own keys, addressed as ``NAME.KEY``) and the
-methods of its kind's Protocol.  A plugin that fails to load is reported by name with
-its error; the others still work.
+``flamecli.<kind>``; what it must provide is in :mod:`flamecli.interfaces`.  A plugin that
+fails to load is reported by name with its error; the others still work.
 """
 from __future__ import annotations
 
 import functools
 import importlib.metadata as md
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Protocol, runtime_checkable
+from typing import Any, Iterable, Mapping
 
-import numpy as np
-
-from .params import BadInput, Param, ParamSpace
+# the interfaces, also importable from here as before (flamecli.interfaces declares them)
+from .interfaces import (_REQUIRED_METHODS, HeatProblem, HeatResult, Mapper, NeighbourList,  # noqa: F401
+                         NeighbourSearch, Observer, Renderer, ThermalSolver)
+from .params import BadInput, Param, ParamSpace, settings_of
 
 KINDS = ("neighbours", "thermal", "mapper", "renderer", "observer")
-
-
-# --------------------------------------------------------------------------- interfaces
-@dataclass
-class NeighbourList:
-    """Compressed rows: the neighbours of query ``i`` are ``indices[offsets[i]:offsets[i+1]]``.
-
-    Neighbours of i are all j != i with |x_i - x_j| < h, over *all* points (fluid and
-    boundary); only the first ``n_query`` points are queried.
-    """
-
-    offsets: np.ndarray  # int64, (n_query + 1,)
-    indices: np.ndarray  # int32, (offsets[-1],)
-
-    @property
-    def n_query(self) -> int:
-        return len(self.offsets) - 1
-
-    def row(self, i: int) -> np.ndarray:
-        return self.indices[self.offsets[i] : self.offsets[i + 1]]
-
-
-@runtime_checkable
-class NeighbourSearch(Protocol):
-    name: str
-    params: tuple[Param, ...]
-
-    def __init__(self, **settings: Any) -> None: ...
-
-    def find(self, points: np.ndarray, radius: float, n_query: int) -> NeighbourList:
-        """Neighbours within ``radius`` of each of ``points[:n_query]`` among all ``points``."""
-        ...
-
-
-@dataclass
-class HeatProblem:
-    """One heat step (eqs. 2.39-2.46): ``A T_new = T_old`` with ``A = I + L``.
-
-    ``L`` is the dt-scaled diffusion operator (rows sum to zero): ``L_pp = sum_q a_pq``,
-    ``L_pq = -a_pq`` with ``a_pq`` of eq. 2.44.  ``weights`` (particle masses) make
-    ``diag(weights) @ A`` symmetric positive definite, the form CG and AMG solve.
-    """
-
-    L: Any  # scipy.sparse.csr_matrix
-    weights: np.ndarray
-    T_old: np.ndarray
-    dt: float
-
-    def symmetric_system(self):
-        """``(S, b)`` with ``S = W (I + L)`` SPD and ``b = W T_old``."""
-        import scipy.sparse as sp
-
-        W = sp.diags(self.weights)
-        S = (W + W @ self.L).tocsr()
-        return S, self.weights * self.T_old
-
-
-@dataclass
-class HeatResult:
-    T: np.ndarray
-    iterations: int = 0
-    residual: float = 0.0
-    dt_lambda_max: float | None = None  # reported by explicit schemes
-
-
-@runtime_checkable
-class ThermalSolver(Protocol):
-    name: str
-    params: tuple[Param, ...]
-    implicit: bool
-
-    def __init__(self, **settings: Any) -> None: ...
-
-    def solve(self, problem: HeatProblem) -> HeatResult: ...
-
-
-@runtime_checkable
-class Mapper(Protocol):
-    """Maps the four visual parameters (each 0..1) to physical parameters."""
-
-    name: str
-    params: tuple[Param, ...]
-
-    def __init__(self, **settings: Any) -> None: ...
-
-    def physical(self, knobs: Mapping[str, float], fixed: Mapping[str, Any]) -> dict[str, Any]:
-        """Physical parameter values (declared names) derived from ``knobs``."""
-        ...
-
-
-@runtime_checkable
-class Renderer(Protocol):
-    """Draws a voxel volume (:class:`flamecli.render.Volume`) through a camera
-    (:class:`flamecli.render.Camera`, resolved) and a transfer function
-    (:class:`flamecli.render.Transfer`) at ``size = (width, height)``.
-
-    Returns premultiplied, linear-light RGBA float32 of shape ``(height, width, 4)``, row 0 at
-    the top, transparent background; the caller converts it to 8-bit sRGB with straight
-    alpha.  Every renderer must draw the same picture for the same inputs (the
-    emission-absorption model of :mod:`flamecli.render.colour`); only speed and the
-    discretisation error, set by the plugin's own quality parameters, may differ.
-    Renderers only read the volume: they never drive the simulation."""
-
-    name: str
-    params: tuple[Param, ...]
-
-    def __init__(self, **settings: Any) -> None: ...
-
-    def render(self, volume: Any, camera: Any, transfer: Any, size: tuple[int, int]) -> np.ndarray: ...
-
-    def close(self) -> None:
-        """Release contexts and buffers (the renderer may not be used afterwards)."""
-        ...
-
-
-@runtime_checkable
-class Observer(Protocol):
-    """Watches a running :class:`flamecli.solver.Simulation` from outside its step (the
-    feedback controller of ``--control``): ``prepare`` may set the run's ``params`` before
-    the floor and the particle store are built; ``observe`` is called after every step and
-    may change the parameters named in ``adjusts`` (their stages then stay enabled); it
-    never changes the particles.  ``report`` goes into the run's report under ``name``."""
-
-    name: str
-    params: tuple[Param, ...]
-    adjusts: tuple[str, ...]
-
-    def prepare(self, params: dict[str, Any], knobs: Mapping[str, float]) -> None: ...
-
-    def observe(self, sim: Any) -> None: ...
-
-    def report(self) -> dict[str, Any]: ...
-
-
-PROTOCOLS: dict[str, type] = {
-    "neighbours": NeighbourSearch,
-    "thermal": ThermalSolver,
-    "mapper": Mapper,
-    "renderer": Renderer,
-    "observer": Observer,
-}
-
-_REQUIRED_METHODS = {
-    "neighbours": ("find",),
-    "thermal": ("solve",),
-    "mapper": ("physical",),
-    "renderer": ("render",),
-    "observer": ("prepare", "observe", "report"),
-}
 
 
 # --------------------------------------------------------------------------- registry
@@ -237,11 +87,11 @@ class Registry:
         return space
 
     def create(self, kind: str, name: str, settings: Mapping[str, Any] | None = None):
-        """Instantiate plugin ``name`` with its own settings (keys without the prefix)."""
+        """Instantiate plugin ``name`` with its own settings (keys without the prefix): the
+        defaults of its ``params``, overridden by ``settings``; an unknown key is refused
+        with the same error for every plugin."""
         info = self.get(kind, name)
-        own = {p.name: p.default for p in getattr(info.cls, "params", ())}
-        own.update(settings or {})
-        return info.cls(**own)
+        return info.cls(**settings_of(name, getattr(info.cls, "params", ()), settings or {}))
 
 
 def _prefix(p: Param, plugin: str) -> Param:

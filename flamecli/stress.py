@@ -96,6 +96,9 @@ class _Probe:
         self.params = getattr(inner, "params", ())
         self.t_low, self.t_high = t_low, t_high
         self.power_iterations = power_iterations
+        from .plugins import registry
+
+        self.estimator = registry().create("thermal", "explicit", {"power_iterations": power_iterations})
         self.dt_lambda_max = 0.0  # largest power estimate (a lower bound of the true value)
         self.dt_lambda_bound = 0.0  # largest Gershgorin bound (an upper bound)
         self.t_min, self.t_max = math.inf, -math.inf
@@ -106,15 +109,10 @@ class _Probe:
         self.iterations = 0
 
     def solve(self, problem):
-        from . import heat
-
-        L = problem.L.tocsr()
-        data = np.ascontiguousarray(L.data, dtype=np.float64)
-        w = np.ascontiguousarray(problem.weights, dtype=np.float64)
-        bound = float(heat.gershgorin_max(L.indptr, L.indices, data))
+        # power <= true <= bound: below the largest estimate so far it cannot raise the max
+        bound, lam = self.estimator.spectral_bounds(problem, sharpen_above=self.dt_lambda_max)
         self.dt_lambda_bound = max(self.dt_lambda_bound, bound)
-        if bound > self.dt_lambda_max:  # power <= true <= bound: otherwise it cannot raise the max
-            lam = float(heat.power_lambda_max(L.indptr, L.indices, data, w, self.power_iterations))
+        if bound > self.dt_lambda_max:
             self.dt_lambda_max = max(self.dt_lambda_max, min(lam, bound))
         self.estimates += 1
         result = self.inner.solve(problem)

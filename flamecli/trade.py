@@ -212,13 +212,11 @@ def _integrate(solver, problem, T0: np.ndarray, steps: int, repeats: int):
 def _dt_lambda_max(problem) -> float:
     """``dt * lambda_max`` of the problem's operator as the explicit plugin estimates it: the
     Gershgorin bound, sharpened by 30 deterministic power iterations (from below)."""
-    from . import heat
+    from .plugins import registry
 
-    L = problem.L.tocsr()
-    data = np.ascontiguousarray(L.data, dtype=np.float64)
-    bound = float(heat.gershgorin_max(L.indptr, L.indices, data))
-    w = np.ascontiguousarray(problem.weights, dtype=np.float64)
-    return min(bound, float(heat.power_lambda_max(L.indptr, L.indices, data, w, 30)))
+    explicit = registry().create("thermal", "explicit", {"power_iterations": 30})
+    bound, estimate = explicit.spectral_bounds(problem, sharpen_above=-math.inf)
+    return min(bound, estimate)
 
 
 def _max_abs(a: np.ndarray, b: np.ndarray) -> float:

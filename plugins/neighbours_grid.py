@@ -29,9 +29,8 @@ import numpy as np
 
 from flamecli.jit import kernel
 from flamecli.params import Param
-from flamecli.plugins import NeighbourList
+from flamecli.interfaces import NeighbourList, check_query, empty_list, reject_settings
 
-from .neighbours_brute import check_query, empty_list, reject_settings
 
 _MAX_DIM = 1 << 20  # cells per axis; 2^60 cells in all still fit int64 cell ids
 _MARGIN = 1e-8  # relative growth of a cell over radius, far above the index rounding

@@ -13,9 +13,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from flamecli.params import Param
-from flamecli.plugins import NeighbourList
+from flamecli.interfaces import NeighbourList, check_query, empty_list, reject_settings
 
-from .neighbours_brute import check_query, empty_list, reject_settings
 
 # Widening of the tree's search radius, far above the tree's rounding of a distance.
 _WIDEN = 1e-9

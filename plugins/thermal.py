@@ -1,8 +1,9 @@
 """Thermal solvers for one heat step (thesis eqs. 2.39-2.46): none, explicit, cg, amg.
 
-Each takes a :class:`~flamecli.plugins.HeatProblem` (the dt-scaled operator ``L`` of
+Each takes a :class:`~flamecli.interfaces.HeatProblem` (the dt-scaled operator ``L`` of
 :func:`flamecli.heat.assemble`, particle masses as ``weights`` and ``T_old``) and returns a
-:class:`~flamecli.plugins.HeatResult`.  ``implicit`` solvers (cg, amg) take a backward-Euler
+:class:`~flamecli.interfaces.HeatResult`; the numerics are the plugins' own
+(plugins/thermal_kernels.py).  ``implicit`` solvers (cg, amg) take a backward-Euler
 step, ``(I + L) T_new = T_old``, unconditionally stable; ``explicit`` is the prior work's
 forward Euler step, stable only while ``dt * lambda_max <= 2``.
 """
@@ -10,10 +11,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from flamecli import heat
 from flamecli.errors import Unstable
+from flamecli.interfaces import HeatProblem, HeatResult
 from flamecli.params import Param, settings_of
-from flamecli.plugins import HeatProblem, HeatResult
+
+from . import thermal_kernels as tk
 
 _RTOL_HELP = "relative residual ||b - S T|| / ||b|| at which the solve stops"
 
@@ -83,11 +85,21 @@ class ExplicitThermal:
         self.allow_unstable = s["allow_unstable"]
         self.power_iterations = s["power_iterations"]
 
+    def spectral_bounds(self, problem: HeatProblem, sharpen_above: float = 2.0) -> tuple[float, float]:
+        """``(bound, estimate)`` of ``dt * lambda_max(L)``: the Gershgorin upper bound and, where
+        that exceeds ``sharpen_above``, the power-iteration estimate (from below; else the
+        bound itself)."""
+        indptr, indices, data, w, _ = _checked(problem)
+        bound = float(tk.gershgorin_max(indptr, indices, data))
+        if bound <= sharpen_above:
+            return bound, bound
+        return bound, float(tk.power_lambda_max(indptr, indices, data, w, self.power_iterations))
+
     def solve(self, problem: HeatProblem) -> HeatResult:
         indptr, indices, data, w, T_old = _checked(problem)
-        dt_lambda = heat.gershgorin_max(indptr, indices, data)
+        dt_lambda = tk.gershgorin_max(indptr, indices, data)
         if dt_lambda > 2.0:
-            dt_lambda = heat.power_lambda_max(indptr, indices, data, w, self.power_iterations)
+            dt_lambda = tk.power_lambda_max(indptr, indices, data, w, self.power_iterations)
             if dt_lambda > 2.0 and not self.allow_unstable:
                 raise Unstable(
                     f"explicit heat diffusion is unstable: dt*lambda_max = {dt_lambda:.3g} > 2"
@@ -101,7 +113,7 @@ class CGThermal:
     """Backward Euler (eqs. 2.42-2.46) by Jacobi-preconditioned conjugate gradients.
 
     Solves ``W (I + L) T = W T_old`` (SPD), warm-started from ``T_old``, in one numba call
-    (:func:`flamecli.heat.pcg_heat`); bit-identical for any thread count.  Not converging
+    (:func:`flamecli_plugins.thermal_kernels.pcg_heat`); bit-identical for any thread count.  Not converging
     within ``maxiter`` is not an error here: the result carries the residual and the host
     decides.
     """
@@ -121,7 +133,7 @@ class CGThermal:
 
     def solve(self, problem: HeatProblem) -> HeatResult:
         indptr, indices, data, w, T_old = _checked(problem)
-        T, iterations, residual = heat.pcg_heat(
+        T, iterations, residual = tk.pcg_heat(
             indptr, indices, data, w, T_old, self.rtol, self.maxiter
         )
         return HeatResult(T=T, iterations=int(iterations), residual=float(residual))

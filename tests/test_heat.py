@@ -21,7 +21,8 @@ from scipy.sparse.linalg import expm_multiply
 from flamecli import heat, jit
 from flamecli.errors import Unstable
 from flamecli.kernels import rest_spacing, support_radius
-from flamecli.plugins import HeatProblem, NeighbourList, ThermalSolver, registry
+from flamecli.interfaces import HeatProblem, NeighbourList, ThermalSolver
+from flamecli.plugins import registry
 
 MASS = 0.001  # kg, table 3.2
 RHO0 = 1.0  # kg/m^3

@@ -136,7 +136,7 @@ def test_every_built_in_is_registered_and_loads():
 
 @pytest.mark.parametrize("name", sorted(BUILT_IN))
 def test_unknown_setting_is_refused(name):
-    with pytest.raises(BadInput, match="takes no parameters"):
+    with pytest.raises(BadInput, match=f"unknown setting .leaf_size. for {name}; allowed: none"):
         BUILT_IN[name](leaf_size=3)
 
 

@@ -32,7 +32,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from flamecli.params import Param
-from flamecli.plugins import HeatResult
+from flamecli.interfaces import HeatResult
 
 
 class HalfStep:

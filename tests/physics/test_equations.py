@@ -19,7 +19,7 @@ from scipy.integrate import quad
 
 from flamecli import pbf
 from flamecli.kernels import poly6, spiky_grad_scale, support_radius, viscosity_laplacian
-from flamecli.plugins import NeighbourList
+from flamecli.interfaces import NeighbourList
 from flamecli.presets import load_preset
 from flamecli.solver import Simulation
 
