@@ -4,8 +4,9 @@ that needs, and the memory this machine (or ``--max-memory``) allows.
 The estimate is deliberately simple and errs high.  Live particles: the emission rate times a
 particle's lifetime (cooling from T0 to T_min), never more than the rate times the run's
 simulated seconds.  Memory per particle: its own arrays (state, predicted positions, PBF and
-vorticity work arrays: about 600 bytes) plus, per neighbour, the neighbour list and the heat
-matrix's entries (about 24 bytes).  Neighbours: ``n_max`` at rest density, times the square
+vorticity work arrays: about 600 bytes) plus, per neighbour, the neighbour list, the heat
+matrix's entries and the kernel weights the PBF and velocity stages keep per pair
+(:class:`flamecli.pbf.PairBuffers`, 16 bytes and a quarter for growth): about 44 bytes.  Neighbours: ``n_max`` at rest density, times the square
 root of how much denser than rest the emitter packs particles (rate / (pi R^2 * mean emission
 speed)); measured: 135 most (32 mean) at the default 30,000/s and 850 most (48 mean) at
 10^6/s, where this gives 121 and 698; 3 steps at 10^8/s took 20 GB (the estimate: 67 GB).
@@ -21,7 +22,7 @@ from .params import BadInput
 
 BASE_BYTES = 400 * 2 ** 20  # the interpreter, numba, numpy, scipy and compiled kernels
 PARTICLE_BYTES = 600
-NEIGHBOUR_BYTES = 24
+NEIGHBOUR_BYTES = 44
 BOUNDARY_BYTES = 100  # a floor particle: its position twice (the lattice, the predicted points), psi, the grid
 
 
