@@ -5,7 +5,7 @@ While the flame runs, a :class:`Controller` measures it every step, and every ``
 ``flame measure`` does (the median for the sizes, the mean for the swirl) and corrects one
 physical parameter per metric by integral action.  (A mean of the sizes would not do: the
 box's spikes from strays skew it, and with the mean the spread loop settled 1.6-2.3% of the
-spread's range below the measured median; `python docs/control_study.py`.)
+spread's range below the measured median; `python docs/studies/control_study.py`.)
 
 ====================  ======================  ==========================================
 metric (target)       parameter               update per control interval

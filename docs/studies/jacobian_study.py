@@ -4,7 +4,7 @@ open-loop flame's log ly, spread and swirl respond to log cooling, log buoyancy 
 (`calibration.measure_jacobian`, which `flame calibrate` runs before refining), against
 the diagonal the curves' secants give (`calibration.sensitivities`).
 
-    python docs/jacobian_study.py [CALIBRATION.json] [SEEDS]   # about 7 minutes on 2 cores
+    python docs/studies/jacobian_study.py [CALIBRATION.json] [SEEDS] [WORKERS]   # about 7 minutes on 2 cores
 """
 import sys
 
@@ -16,8 +16,9 @@ from flamecli.presets import load_preset
 if __name__ == "__main__":
     path = sys.argv[1] if len(sys.argv) > 1 else str(cal.default_path())
     seeds = int(sys.argv[2]) if len(sys.argv) > 2 else 4
+    workers = int(sys.argv[3]) if len(sys.argv) > 3 else 2
     data = cal.load(path)
-    measured = cal.measure_jacobian(data, load_preset("default"), seeds, 2, lambda _: path)
+    measured = cal.measure_jacobian(data, load_preset("default"), seeds, workers, lambda _: path)
     for knobs, matrix in zip(measured["points"], measured["matrices"]):
         secants = cal.jacobian({k: v for k, v in data.items() if k != "jacobian"}, knobs)
         print(f"knobs {tuple(knobs.values())}: rows d(log ly, spread, swirl), columns per unit of "

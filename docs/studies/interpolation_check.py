@@ -1,10 +1,10 @@
 """Reproduces the README's comparison of the grid's interpolation (section "Measuring,
-calibrating, controlling"): for every point of the three 11-point checks in docs/, the
+calibrating, controlling"): for every point of the three 11-point checks in docs/studies/, the
 change that quadratic (3-point Lagrange) or log-space interpolation of the shipped
 calibration's grid would make, converted to each metric by the sensitivities of
 `calibration.sensitivities`, and the measured errors against the targets with and without it.
 
-    python docs/interpolation_check.py   # seconds; reads docs/*.json
+    python docs/studies/interpolation_check.py   # seconds; reads docs/studies/*.json
 """
 import json
 import math
@@ -42,7 +42,13 @@ def log_space(grid, param, knobs):
 
 def evaluate(data, knobs, variant):
     if variant == "quadratic":
-        saved, cal._table_value = cal._table_value, quadratic
+        linear = cal._table_value
+
+        def grid_quadratic(levels, table, k):  # the grid's 3 levels; finer tables (the refinement's) stay linear
+            three = all(len(v) == 3 for v in cal.knob_levels(levels).values())
+            return quadratic(levels, table, k) if three else linear(levels, table, k)
+
+        saved, cal._table_value = cal._table_value, grid_quadratic
     else:
         saved, cal._grid_value = cal._grid_value, log_space
     try:
