@@ -822,8 +822,8 @@ def bench_scale(sizes, case, steps, preroll, threads, max_memory, as_json) -> No
 @declared_option("--particles", kind=int, default=1250, low=1, high=10_000_000, show_default=True,
                  help="Particles of the flame-like cloud.")
 @declared_option("--repeats", kind=int, default=10, low=1, high=10_000, show_default=True, help="Frames timed per case.")
-@click.option("--default/--no-default", "default_render", default=True, show_default=True,
-              help="Also time `flame render --preset default` with its default options (JSON key `default`; "
+@click.option("--default/--no-default", "default_render", default=True,
+              help="Also time `flame render --preset default` (on by default) with its default options (JSON key `default`; "
                    "`default.realtime_factor`: its wall seconds, compilation excluded, over the simulated seconds "
                    "it covers, pre-roll plus duration).")
 @click.option("--default-set", "default_sets", multiple=True, metavar="KEY=VALUE",
