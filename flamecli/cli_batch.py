@@ -258,7 +258,11 @@ def batch(file: str, out_dir: str | None, workers: int, cluster: str | None, ove
     jobs = load_batch(file)
     out = out_dir if out_dir is not None else Path(file).stem
     renders = any(job.kind == "render" for _, job in jobs)
-    ex = for_command(cluster, workers, warm_calls=[warm_render] if renders else [], quiet=quiet)
+    # a cluster's workers warm the kernels these jobs use (their neighbour search and thermal
+    # solver), not every solver there is
+    pairs = [(job.plugins.get("neighbours", "grid"), job.plugins.get("thermal", "cg")) for _, job in jobs]
+    ex = for_command(cluster, workers, warm=list(dict.fromkeys(pairs)), warm_calls=[warm_render] if renders else [],
+                     quiet=quiet)
     progress = Progress(len(jobs), "batch", quiet)
 
     def done(report):

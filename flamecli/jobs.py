@@ -92,6 +92,9 @@ class Job:
     options: Mapping[str, Any] = field(default_factory=dict)
     frames: int | None = None
     estimate: Mapping[str, Any] = field(default_factory=dict)
+    #: the plugins the job's scene runs ({"neighbours": "grid", "thermal": "cg", ...}): what a
+    #: cluster's workers warm before the jobs arrive (not part of :meth:`spec`)
+    plugins: Mapping[str, str] = field(default_factory=dict)
 
     def spec(self) -> dict[str, Any]:
         """The job as data again (what :func:`validate_job` accepts)."""
@@ -247,7 +250,8 @@ def validate_job(data: Any, limits: Limits | None = None, *, allow_paths: bool =
         threads = _int("threads", threads, 1, 1024)
 
     try:
-        resolved = scene.with_changes(knobs=knobs, overrides=sets, seed=seed, control=control).resolve(reg)
+        changed = scene.with_changes(knobs=knobs, overrides=sets, seed=seed, control=control)
+        resolved = changed.resolve(reg)
     except BadInput as exc:
         raise JobError("set" if sets else "preset", str(exc)) from None
     params = resolved.params
@@ -271,7 +275,8 @@ def validate_job(data: Any, limits: Limits | None = None, *, allow_paths: bool =
                        f"limit of {limits.max_particles:,}: lower volume or emission_rate")
     return Job(kind=kind, preset=preset, knobs=knobs, set=sets, seed=seed, control=control, threads=threads,
                options=options, frames=frames,
-               estimate={"simulated_seconds": seconds, "particles": round(particles)})
+               estimate={"simulated_seconds": seconds, "particles": round(particles)},
+               plugins=dict(changed.plugins))
 
 
 def _render_options(opts: dict, params, limits: Limits, allow_paths: bool, reg):
