@@ -70,7 +70,8 @@ def test_open_loop_radius_follows_targets():
 
 
 def test_control_scene_option_runs_the_controller_as_an_observer():
-    sim = Simulation(load_preset("default").with_changes(control=True)).run(80)
+    sim = Simulation(load_preset("default").with_changes(control=True, overrides={"resolution": 1.0}))
+    sim.run(int(1.5 * lifetime(sim.params) / sim.params["dt"]) + 1)  # it corrects after one lifetime
     assert "control" not in sim.stages_run and "vorticity" in sim.stages_run  # it may raise eps_vort from 0
     assert [o.name for o in sim.observers] == ["control"]
     assert set(sim.report()["control"]["loops"]) == {"ly", "spread", "turbulence_metric"}
