@@ -127,7 +127,9 @@ def check_flame(params: Mapping[str, Any], seconds: float, max_memory: int | Non
     """:func:`check` for a flame run of ``seconds`` simulated seconds."""
     n = flame_particles(params, seconds)
     if driver is None:
-        driver = f"emission_rate = {params['emission_rate']:g} 1/s"
+        F = float(params.get("resolution", 1.0))
+        given = params["emission_rate"] / F  # as set: explicit values are at resolution 1
+        driver = f"emission_rate = {given:g} 1/s" + (f" (x {F:g} at resolution {F:g})" if F != 1 else "")
         if params["cooling_rate"] <= 0:
             driver += " with cooling_rate = 0 (particles never burn out)"
     return check(n, neighbours(params), driver, max_memory, floor_particles(params))

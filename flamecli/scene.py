@@ -327,8 +327,10 @@ def resolve(scene: Scene, reg: Registry | None = None) -> Resolved:
         values[key] = value
         source[key] = "override"
     # every value so far is at resolution 1 (explicit ones too): the particles' scale last
+    # (the declared ranges hold for the values as given, at resolution 1: a rate at its
+    # maximum times F is still that flame; limits.py bounds what a run may cost)
     for key, value in to_resolution({k: values[k] for k in RESOLUTION_POWERS}, float(values["resolution"])).items():
-        values[key] = space[key].coerce(value)
+        values[key] = value
     _check_consistency(values)
     return Resolved(replace(scene, knobs=knobs), values, source, tuple(getattr(mapper, "warnings", ())))
 

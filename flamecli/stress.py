@@ -142,8 +142,11 @@ def case_scene(case: Mapping[str, Any]):
         overrides={"conductivity": case["k"], "dt": case["dt"]}, seed=case.get("seed", 0))
     f = case["emission_factor"]
     if f != 1:
-        resolved = scene.resolve()
-        scene = scene.with_changes(overrides={"emission_rate": resolved["emission_rate"] * f,
+        from .scene import to_resolution
+
+        resolved = scene.resolve()  # explicit values are at resolution 1: convert back first
+        rate = to_resolution({"emission_rate": resolved["emission_rate"]}, resolved["resolution"], inverse=True)
+        scene = scene.with_changes(overrides={"emission_rate": rate["emission_rate"] * f,
                                               "emitter_radius": resolved["emitter_radius"] * math.sqrt(f)})
     return scene
 

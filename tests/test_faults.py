@@ -79,7 +79,7 @@ BAD_INPUT = [
     # misleading messages, now plain
     (["simulate", "--set", "height=3"], "height is a visual knob (0..1), not a parameter: use --height 3"),
     # resources: a run that cannot fit is refused before any allocation, naming the parameter
-    (["simulate", "--set", "emission_rate=1e8"], "emission_rate = 1e+08 1/s: about"),
+    (["simulate", "--set", "emission_rate=1e8"], "emission_rate = 1e+08 1/s (x 4 at resolution 4): about"),
     (["simulate", "--set", "emission_rate=1e8", "--set", "cooling_rate=0"], "particles never burn out"),
     (["bench", "speed", "--case", "dambreak", "--particles", "40000000", "--max-memory", "8G"],
      "lower --particles"),
@@ -94,7 +94,7 @@ BAD_INPUT = [
     (["render", "--out", "{frames}", "--fps", "0"], "--fps = 0 is out of range: allowed (0, 240]"),
     (["render", "--out", "{frames}", "--every", "0"], "--every = 0 is out of range"),
     (["render", "--out", "/proc/flamecli-frames"], "cannot write --out '/proc/flamecli-frames'"),
-    (["render", "--out", "{frames}", "--set", "emission_rate=1e8"], "emission_rate = 1e+08 1/s: about"),
+    (["render", "--out", "{frames}", "--set", "emission_rate=1e8"], "emission_rate = 1e+08 1/s (x 4 at resolution 4): about"),
 ]
 
 
