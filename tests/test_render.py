@@ -461,7 +461,9 @@ def test_run_render_with_the_real_simulation(tmp_path):
 
     # a pre-roll of about 4 lifetimes (the command's default): the flame has settled, so it
     # stays inside the grid and the camera fitted after it
-    m = run_render(lambda: Simulation(load_preset("default")), steps=4, every=2, preroll=230,
+    # (at resolution 1, whose 10 ms step these step counts are for; the presets render at 4)
+    scene = load_preset("default").with_changes(overrides={"resolution": 1.0})
+    m = run_render(lambda: Simulation(scene), steps=4, every=2, preroll=230,
                    out_dir=tmp_path / "real", size=(48, 64), renderer="raymarch", quiet=True)
     assert [f["step"] for f in m["frames"]] == [232, 234]
     dt = m["sequence"]["dt"]  # 10 ms at the default time scale

@@ -144,6 +144,10 @@ AUTO_LONG_SIDE = 512
 #: The grid and the camera frame the box of this percentile (and 100 minus it) of the
 #: glowing gas's positions over the whole sequence.
 FRAME_PERCENTILE = 99.9
+#: ... grown by this fraction of its size on every side (decision: the flickering tip pokes
+#: above the percentile box for a frame or two; at resolution 4 the support radius alone, the
+#: old margin, left it touching the frame's top edge)
+FRAME_PAD = 0.05
 #: A render keeps every frame's particles (float32 positions and temperatures) so that the
 #: grid and the camera frame the whole sequence; refuse a render that would need more.
 SNAPSHOT_BYTES_LIMIT = 4 * 2 ** 30
@@ -312,6 +316,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         # glowing gas (a stray outside it is cut off, and warned about below)
         gas = np.concatenate(nonempty)
         box = np.percentile(gas, [100 - FRAME_PERCENTILE, FRAME_PERCENTILE], axis=0)
+        box = box + np.array([[-1.0], [1.0]]) * FRAME_PAD * (box[1] - box[0])
         # the camera frames the box out to the support radius, where the splat ends
         grid = VolumeGrid.fit(box, float(sim.h), rs.voxel_size, rs.margin, reach=1.0)
         if auto:

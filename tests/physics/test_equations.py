@@ -409,6 +409,7 @@ def test_xsph_stage_uses_eps_visc_and_ignores_the_floor():
     place(sim, x, v)
     find_neighbours_at_positions(sim)
     assert sim._nbrs.offsets[1] > 1  # the floor is among the neighbours
+    sim._density()  # the stage before it in the step: it keeps the pairs' weights for XSPH
     sim._xsph()
     f = 0.002 * float(W(((x[0] - x[1]) ** 2).sum()))
     np.testing.assert_allclose(sim.state.v, v + f * (v[::-1] - v), rtol=1e-12)
@@ -485,6 +486,7 @@ def test_vorticity_stage_spins_a_rotating_blob_up():
         sim = tiny_sim(vorticity=eps)
         place(sim, pts, v)
         find_neighbours_at_positions(sim)
+        sim._density()  # the stage before it in the step: it keeps the pairs' weights
         sim._vorticity()
         kicks.append(sim.state.v - v)
     L = np.cross(pts - [0.0, 1.0, 0.0], kicks[0])[:, 1].sum()
