@@ -11,13 +11,12 @@ with stable flames (see the README's "Visual parameters" section for the measure
   the body on top of that, by design;
 - ly 0.12 .. 0.50;
 - spread 0.004 .. 0.030 (the thesis's table 3.6 spans 0.005 .. 0.073 with its own solver);
-- swirl 0.8 .. 2.2 m/s (in the thesis's time): the low end sits just above the natural swirl
-  of the flames the other knobs make (0.50 .. 0.76 m/s at eps_vort = 0 with the stages of
-  flamecli/fire.py, over the knobs at 0.2 / 0.5 / 0.8), so the vorticity has room to
-  compensate yet is nearly off at turbulence 0: a calm, laminar flame (issue 11; it was
-  1.0, which kept a visible flicker at turbulence 0). Confinement becomes explosive above
-  eps_vort ~ 0.05 here. The puffing and curl-noise stages, which make the visible flicker,
-  follow the knob open-loop (plugins/mapper_calibrated.py); the swirl rises with them.
+- swirl 1.0 .. 2.2 m/s (in the thesis's time): the low end sits above the natural swirl of
+  the flames the other knobs make, so the vorticity has room to compensate; confinement
+  becomes explosive above eps_vort ~ 0.05 here. With the stages of flamecli/fire.py that
+  natural swirl is 0.50 .. 0.76 m/s (knobs at 0.2 / 0.5 / 0.8), so 0.8 would leave the
+  confinement nearly off at turbulence 0, a calm flame (docs/look.md, decision 8); that
+  change waits for the recalibration it needs (the shipped calibration holds 1.0).
 """
 from __future__ import annotations
 
@@ -35,7 +34,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "width": (0.06, 0.16),
     "ly": (0.12, 0.50),
     "spread": (0.004, 0.030),
-    "turbulence_metric": (0.8, 2.2),
+    "turbulence_metric": (1.0, 2.2),
 }
 
 
