@@ -121,7 +121,10 @@ def test_render_command_writes_frames_and_manifest(tmp_path):
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(["frame_00000.png", "frame_00001.png", "manifest.json", "particles.npz",
                             ".flamecli-render"])
-    assert [f["step"] for f in manifest["frames"]] == [32, 34]
+    # a 0.3 s pre-roll, then frames after 2 and 4 more steps (the step follows the
+    # resolution: 6.3 ms at the presets' 4)
+    pre = round(0.3 / manifest["sequence"]["dt"])
+    assert [f["step"] for f in manifest["frames"]] == [pre + 2, pre + 4]
     from PIL import Image
 
     im = Image.open(out / "frame_00000.png")

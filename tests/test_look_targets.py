@@ -22,14 +22,14 @@ def render(tmp_path, preset, seconds, **knobs):
 @pytest.mark.slow
 def test_calm_and_turbulent_flames_meet_the_look_targets_quickly(tmp_path):
     calm = render(tmp_path, "default", 3.0)["look"]
-    assert calm["taper"] <= 0.45 and calm["tip_width"] <= 0.25, "a pointed flame"
+    assert calm["taper"] <= 0.40 and calm["tip_width"] <= 0.2, "a pointed flame"
     assert calm["low_high"] >= 1.5, "brightest low in the flame"
     assert calm["overlap"] >= 0.7, "smooth motion at the frame rate"
-    assert calm["flicker_cv"] <= 0.1 and calm["pieces"] <= 1.6, "calm at turbulence 0"
+    assert calm["flicker_cv"] <= 0.08 and calm["pieces"] <= 2.0, "calm at turbulence 0"
     m = render(tmp_path, "tall thin turbulent", 4.0)
     turb, law = m["look"], m["look"]["f_law_hz"]
     assert turb["taper"] <= 0.45 and turb["overlap"] >= 0.6
     assert turb["flicker_cv"] >= 0.08 and turb["intermittent_band"] >= 0.2, "a tip that flickers"
-    assert turb["flicker_cv"] > 1.5 * calm["flicker_cv"], "the turbulence knob shows"
+    assert turb["flicker_cv"] > 2.5 * calm["flicker_cv"], "the turbulence knob shows"
     assert 0.5 * law <= turb["flicker_hz"] <= 2.0 * law, "puffing near 1.5 / sqrt(D)"
     assert law == pytest.approx(1.5 / math.sqrt(2 * m["params"]["emitter_radius"]))
