@@ -168,16 +168,23 @@ TIME_POWERS = {
 }
 
 
+def _scaled(values: Mapping[str, Any], powers: Mapping[str, float], factor: float,
+            inverse: bool) -> dict[str, Any]:
+    """``values`` with every key of ``powers`` multiplied by ``factor ** power`` (or divided,
+    ``inverse``); the others as they are."""
+    out = dict(values)
+    if factor == 1.0:
+        return out
+    for key, power in powers.items():
+        if key in out and not isinstance(out[key], bool):
+            out[key] = out[key] * factor ** (-power if inverse else power)
+    return out
+
+
 def to_time_scale(values: Mapping[str, Any], scale: float, inverse: bool = False) -> dict[str, Any]:
     """``values`` with every key of :data:`TIME_POWERS` converted from the thesis's time to
     ``scale`` (or back, ``inverse``)."""
-    out = dict(values)
-    if scale == 1.0:
-        return out
-    for key, power in TIME_POWERS.items():
-        if key in out and not isinstance(out[key], bool):
-            out[key] = out[key] * scale ** (-power if inverse else power)
-    return out
+    return _scaled(values, TIME_POWERS, scale, inverse)
 
 
 #: How each per-particle parameter converts under ``resolution`` F (value x F^power): with
@@ -204,13 +211,7 @@ RESOLUTION_POWERS = {
 def to_resolution(values: Mapping[str, Any], factor: float, inverse: bool = False) -> dict[str, Any]:
     """``values`` with every key of :data:`RESOLUTION_POWERS` converted from resolution 1 to
     ``factor`` (or back, ``inverse``)."""
-    out = dict(values)
-    if factor == 1.0:
-        return out
-    for key, power in RESOLUTION_POWERS.items():
-        if key in out and not isinstance(out[key], bool):
-            out[key] = out[key] * factor ** (-power if inverse else power)
-    return out
+    return _scaled(values, RESOLUTION_POWERS, factor, inverse)
 
 
 def to_scene_units(values: Mapping[str, Any], params: Mapping[str, Any], inverse: bool = False) -> dict[str, Any]:
