@@ -234,7 +234,7 @@ def test_listings_match_the_cli(client):
 
     runner = CliRunner()
     for path in ("presets", "params", "plugins"):
-        cli = json.loads(runner.invoke(main, [path, "--json"]).output)
+        cli = json.loads(runner.invoke(main, [path, "--json"]).stdout)  # a warning goes to stderr
         assert client.get(f"/{path}").json() == cli, path
     health = client.get("/health").json()
     assert health["status"] == "ok" and health["workers"] == {"configured": 0, "alive": 0}
