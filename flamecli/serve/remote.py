@@ -57,7 +57,9 @@ def read_control(run: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
-def _stop_group(proc: subprocess.Popen, grace: float = 2.0) -> None:
+def stop_group(proc: subprocess.Popen, grace: float = 2.0) -> None:
+    """Stop a job's whole process group: SIGTERM, then SIGKILL after ``grace`` seconds (also
+    the local workers' way, :mod:`.worker`)."""
     for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 10.0)):
         try:
             os.killpg(proc.pid, sig)
@@ -123,7 +125,7 @@ def run_task(payload: dict[str, Any]) -> dict[str, Any]:
             elif now - beat_seen > stall:
                 reason = "orphaned"  # the worker that submitted this is gone
             if reason is not None:
-                _stop_group(proc)
+                stop_group(proc)
                 report["stopped"] = reason
                 break
         stdout.seek(0)

@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from .db import JobStore
+from .remote import stop_group as _stop
 
 #: How much of stderr an error message keeps.
 STDERR_TAIL = 2000
@@ -429,20 +430,6 @@ class _ForkedJob:
             else:
                 time.sleep(0.005 if left is None else min(0.005, left))
         return self.returncode
-
-
-def _stop(proc: subprocess.Popen, grace: float = 2.0) -> None:
-    """Stop the job's whole process group: SIGTERM, then SIGKILL after ``grace`` seconds."""
-    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 10.0)):
-        try:
-            os.killpg(proc.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
-        try:
-            proc.wait(timeout=wait)
-            return
-        except subprocess.TimeoutExpired:
-            continue
 
 
 def main(argv: list[str] | None = None) -> None:
