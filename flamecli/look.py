@@ -309,11 +309,10 @@ def look_of_particle_snapshots(positions: Sequence[np.ndarray], temperatures: Se
     With ``radiance = (T_amb, T0)`` each disc weighs its gas's net radiance
     (:func:`net_radiance`; decision: the simulation's own glow, so the cooling top of a flame
     counts as little as it shines, whatever the renderer does with it); without, 1."""
-    pairs = [(np.asarray(x), np.asarray(t)) for x, t in zip(positions, temperatures)]
-    visible = [x[t > visible_temperature] for x, t in pairs]
-    weights = None
-    if radiance is not None:
-        weights = [net_radiance(t[t > visible_temperature], *radiance) for x, t in pairs]
+    masks = [np.asarray(t) > visible_temperature for t in temperatures]
+    visible = [np.asarray(x)[m] for x, m in zip(positions, masks)]
+    weights = None if radiance is None else [net_radiance(np.asarray(t)[m], *radiance)
+                                             for t, m in zip(temperatures, masks)]
     images = particle_images(visible, view, support_radius, weights)
     out = metrics_from_luminance(images, list(times)[:len(images)], emitter_radius)
     out["visible_temperature"] = float(visible_temperature)
