@@ -214,33 +214,70 @@ def evaluate(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> dict[str, fl
     (``cal["grid"]``), the interactions come from it: ``p = f(own) * G(knobs) / G(knobs,
     others at 0.5)`` (vorticity: ``f + G - G_0.5``), ``G`` multilinear in the other knobs and
     PCHIP along the own one (:func:`_apply_grid`); without one, from the separable
-    compensation factors."""
-    from scipy.interpolate import PchipInterpolator
+    compensation factors.  A refinement table multiplies (adds, for vorticity) last.
+
+    Each parameter is then held monotone in its own knob (:func:`_monotone`): a refinement
+    pass corrects each node by a measurement with a few seeds, and that noise must not make
+    a knob reverse its parameter between two nodes (decision: docs/reference.md,
+    "Monotone by construction")."""
 
     out = {}
-    grid = cal.get("grid")
     for param, curve in cal["curves"].items():
-        x, y = np.array(curve["x"]), np.array(curve["y"])
-        value = float(PchipInterpolator(x, y)(np.clip(knobs[curve["knob"]], x[0], x[-1])))
-        if grid is not None:
-            value = _apply_grid(grid, param, curve["knob"], knobs, value)
-        else:
-            for k, coef in cal["compensation"].get(param, {}).items():
-                c = float(np.polyval(coef, knobs[k] - 0.5))
-                value = value + c if param in ADDITIVE else value * max(0.05, c)
-        refine = cal.get("refine")
-        if refine is not None:
-            c = _table_value(refine["levels"], refine["corrections"][param], knobs)
-            value = value + c if param in ADDITIVE else value * float(np.exp(c))
-        out[param] = max(value, 0.0)
+        at = float(np.clip(knobs[curve["knob"]], 0.0, 1.0))
+        raw = _raw(cal, param, knobs, np.append(MONOTONE_GRID, at))
+        out[param] = max(_monotone(raw[:-1], raw[-1], at, INCREASING[param]), 0.0)
     return out
 
 
-def _apply_grid(grid: Mapping[str, Any], param: str, own: str, knobs: Mapping[str, float], value: float) -> float:
-    """The interaction correction at ``knobs``: at each grid level of the own knob, the grid's
-    value with the other knobs where they are against its value with them at 0.5
-    (multilinear in the other knobs), then interpolated smoothly (PCHIP) along the own knob,
-    so the own curve gets no kink at the grid's levels."""
+#: where :func:`evaluate` samples a parameter along its own knob to hold it monotone
+MONOTONE_GRID = np.linspace(0.0, 1.0, 257)
+
+
+def _monotone(on_grid: np.ndarray, value: float, knob: float, increasing: bool) -> float:
+    """``value`` (the parameter at ``knob``) clipped into the monotone envelope of ``on_grid``
+    (its values on :data:`MONOTONE_GRID`): the running extreme from knob 0 up to the grid
+    point below the knob, and from 1 down to the one above.  A parameter already monotone is
+    returned unchanged, bit for bit; any other is made monotone from one grid cell to the
+    next (within a cell, 1/256 of the knob, it stays between the cell's ends)."""
+    sign = 1.0 if increasing else -1.0
+    up = np.maximum.accumulate(sign * on_grid)  # the envelope from knob 0 ...
+    down = np.minimum.accumulate((sign * on_grid)[::-1])[::-1]  # ... and from knob 1
+    # the knob's cell: MONOTONE_GRID[i] <= knob <= MONOTONE_GRID[i + 1]
+    i = int(np.clip(np.searchsorted(MONOTONE_GRID, knob, side="right") - 1, 0, len(MONOTONE_GRID) - 2))
+    lo, hi = up[i], max(up[i], down[i + 1])
+    return float(sign * np.clip(sign * value, lo, hi))
+
+
+def _raw(cal: Mapping[str, Any], param: str, knobs: Mapping[str, float], own_values: np.ndarray) -> np.ndarray:
+    """``param`` before :func:`_monotone`, with its own knob at each of ``own_values`` and the
+    other knobs at ``knobs``."""
+    from scipy.interpolate import PchipInterpolator
+
+    curve = cal["curves"][param]
+    own = curve["knob"]
+    x, y = np.array(curve["x"]), np.array(curve["y"])
+    values = PchipInterpolator(x, y)(np.clip(own_values, x[0], x[-1]))
+    grid = cal.get("grid")
+    if grid is not None:
+        values = _apply_grid(grid, param, own, knobs, own_values, values)
+    else:
+        for k, coef in cal["compensation"].get(param, {}).items():
+            c = float(np.polyval(coef, knobs[k] - 0.5))
+            values = values + c if param in ADDITIVE else values * max(0.05, c)
+    refine = cal.get("refine")
+    if refine is not None:
+        c = _table_values(refine["levels"], refine["corrections"][param], knobs, own, own_values)
+        values = values + c if param in ADDITIVE else values * np.exp(c)
+    return np.asarray(values, float)
+
+
+def _apply_grid(grid: Mapping[str, Any], param: str, own: str, knobs: Mapping[str, float],
+                at: np.ndarray, value: np.ndarray) -> np.ndarray:
+    """The interaction correction of ``value``, the own curve's values with the own knob at
+    ``at`` and the others at ``knobs``: at each grid level of the own knob, the grid's value
+    with the other knobs where they are against its value with them at 0.5 (multilinear in
+    the other knobs), then interpolated smoothly (PCHIP) along the own knob, so the own
+    curve gets no kink at the grid's levels."""
     from scipy.interpolate import PchipInterpolator
 
     levels = np.array(grid["levels"], float)
@@ -249,9 +286,9 @@ def _apply_grid(grid: Mapping[str, Any], param: str, own: str, knobs: Mapping[st
         here = _grid_value(grid, param, {**knobs, own: level})
         there = _grid_value(grid, param, {**{k: 0.5 for k in knobs}, own: level})
         corrections.append(here - there if param in ADDITIVE else (here / there if there > 0 else 1.0))
-    at = float(np.clip(knobs[own], levels[0], levels[-1]))
-    c = float(PchipInterpolator(levels, corrections)(at)) if len(levels) > 2 else float(np.interp(at, levels, corrections))
-    return value + c if param in ADDITIVE else value * max(0.05, c)
+    at = np.clip(at, levels[0], levels[-1])
+    c = PchipInterpolator(levels, corrections)(at) if len(levels) > 2 else np.interp(at, levels, corrections)
+    return value + c if param in ADDITIVE else value * np.maximum(0.05, c)
 
 
 def _grid_value(grid: Mapping[str, Any], param: str, knobs: Mapping[str, float]) -> float:
@@ -269,12 +306,18 @@ def knob_levels(levels) -> dict[str, list[float]]:
 def _table_value(levels, table, knobs: Mapping[str, float]) -> float:
     """Multilinear interpolation of a table over every combination of the knobs at ``levels``
     (one list for every knob, or each knob's own)."""
+    return float(_table_values(levels, table, knobs, KNOBS[0], np.array([knobs[KNOBS[0]]]))[0])
+
+
+def _table_values(levels, table, knobs: Mapping[str, float], own: str, own_values: np.ndarray) -> np.ndarray:
+    """:func:`_table_value` with the knob ``own`` at each of ``own_values``."""
     from scipy.interpolate import RegularGridInterpolator
 
-
     axes = [np.array(v, float) for v in knob_levels(levels).values()]
-    point = [float(np.clip(knobs[k], a[0], a[-1])) for k, a in zip(KNOBS, axes)]
-    return float(RegularGridInterpolator(axes, np.array(table, float))(point)[0])
+    points = np.empty((len(own_values), len(KNOBS)))
+    for j, (k, a) in enumerate(zip(KNOBS, axes)):
+        points[:, j] = np.clip(own_values if k == own else knobs[k], a[0], a[-1])
+    return RegularGridInterpolator(axes, np.array(table, float))(points)
 
 
 def grid_runs(scene, levels, workers: int, lifetimes: float = SETTLE_LIFETIMES, progress=None):

@@ -205,6 +205,24 @@ def test_refinement_table_corrects_exactly_at_its_node():
     assert cal.evaluate(data, halfway)["vorticity"] == pytest.approx(no_refine["vorticity"] + 0.001)
 
 
+def test_a_refinement_that_reverses_a_knob_is_held_monotone():
+    """A noisy refinement table (x1.6 cooling at one node of height 0.5: more cooling, a
+    shorter flame, at a higher knob than 0) must not make the height knob reverse: the
+    mapper holds each parameter monotone in its own knob, and leaves it alone elsewhere."""
+    data = synthetic_grid_calibration()
+    tables = {p: np.zeros((3, 3, 3, 3)) for p in cal.OWNER}
+    tables["cooling_rate"][1, 1, 1, 1] = np.log(1.6)
+    data["refine"] = {"levels": [0.0, 0.5, 1.0], "corrections": {p: t.tolist() for p, t in tables.items()}}
+    line = [cal.evaluate(data, {**dict.fromkeys(KNOBS, 0.5), "height": float(v)})["cooling_rate"]
+            for v in np.linspace(0, 1, 41)]
+    raw = [cal._raw(data, "cooling_rate", dict.fromkeys(KNOBS, 0.5), np.array([v]))[0] for v in np.linspace(0, 1, 41)]
+    assert np.any(np.diff(raw) > 0)  # the table alone would reverse the knob ...
+    assert np.all(np.diff(line) <= 0)  # ... the mapper does not
+    assert line[0] == raw[0] and line[-1] == raw[-1]  # the ends, monotone already, are untouched
+    far = {"volume": 0.0, "height": 0.3, "spread": 1.0, "turbulence": 0.0}  # no reversal there
+    assert cal.evaluate(data, far)["cooling_rate"] == cal._raw(data, "cooling_rate", far, np.array([0.3]))[0]
+
+
 @pytest.fixture
 def refine_on(tmp_path, monkeypatch):
     """``refine_on(data, plant, **kw)``: one :func:`cal.refine` pass of ``data`` (default
