@@ -218,7 +218,7 @@ def evaluate(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> dict[str, fl
 
     Each parameter is then held monotone in its own knob (:func:`_monotone`): a refinement
     pass corrects each node by a measurement with a few seeds, and that noise must not make
-    a knob reverse its parameter between two nodes (decision: docs/reference.md,
+    a knob reverse its parameter between two nodes (decision: docs/calibration.md,
     "Monotone by construction")."""
 
     out = {}

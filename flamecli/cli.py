@@ -562,7 +562,7 @@ def _print_sweep(r):
               help="Seeds of each refinement measurement (the default window).")
 @click.option("--plan", "plan", type=click.Path(exists=True, dir_okay=False), default=None, metavar="FILE.toml",
               help="Refinement plan: which grid nodes the passes measure (levels, one knob's own levels, "
-                   "only some nodes, only new ones, full steps; see docs/reference.md). Default: every "
+                   "only some nodes, only new ones, full steps; see docs/calibration.md). Default: every "
                    "node at the levels so far.")
 @declared_option("--jacobian-seeds", kind=int, default=4, low=0, high=1000, show_default=True,
               help="Seeds of the Jacobian measurement before the first refinement pass (18 "
