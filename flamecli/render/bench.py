@@ -70,12 +70,13 @@ def bench_render(sizes: Sequence[tuple[int, int]] = ((256, 256), (512, 512)),
     settings = dict(settings or {})
     x, T = flame_cloud(particles, seed=seed)
     rs = resolve_settings(settings, FLAME_PARAMS, FLAME_SUPPORT_RADIUS)
-    grid = VolumeGrid.fit(x, FLAME_SUPPORT_RADIUS, rs.voxel_size, rs.margin)
-    splat_kw = dict(support_radius=FLAME_SUPPORT_RADIUS, particle_mass=FLAME_PARAMS["particle_mass"],
+    radius = FLAME_SUPPORT_RADIUS * rs.kernel_scale  # as `flame render` splats
+    grid = VolumeGrid.fit(x, radius, rs.voxel_size, rs.margin)
+    splat_kw = dict(support_radius=radius, particle_mass=FLAME_PARAMS["particle_mass"],
                     rest_density=FLAME_PARAMS["rest_density"], t_cool=rs.t_cool, t_hot=rs.t_hot)
     volume = splat_particles(grid, x, T, **splat_kw)  # compiles
     splat_ms = _median_ms(lambda: splat_particles(grid, x, T, **splat_kw), repeats)
-    transfer = Transfer(parse_ramp(ramp), rs.opacity)
+    transfer = Transfer(parse_ramp(ramp), rs.opacity, rs.exposure)
     reg = registry()
     result: dict[str, Any] = {
         "particles": particles, "grid": grid.as_dict(), "voxels": int(np.prod(grid.shape)),

@@ -261,9 +261,10 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         on_start(sim)
     values = {**dict(getattr(sim, "params", {}) or {}), **dict(settings or {})}
     rs = resolve_settings(values, sim.params, float(sim.h))
-    transfer = Transfer(colour_ramp, rs.opacity)
+    splat_radius = float(sim.h) * rs.kernel_scale  # the render's reconstruction kernel
+    transfer = Transfer(colour_ramp, rs.opacity, rs.exposure)
     # the temperature the picture makes visible (the look meter's particle silhouette)
-    t_vis = rs.visible_temperature or rs.t_cool + transfer.ramp.visible_fraction() * (rs.t_hot - rs.t_cool)
+    t_vis = rs.visible_temperature or rs.t_cool + transfer.visible_fraction() * (rs.t_hot - rs.t_cool)
     engine, engine_info = select_renderer(renderer, values, say=say)
     stage = {"preroll": 0.0, "simulate": 0.0, "splat": 0.0, "render": 0.0, "encode": 0.0,
              "export": 0.0, "preview": 0.0, "flipbook": 0.0}
@@ -318,11 +319,11 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         box = np.percentile(gas, [100 - FRAME_PERCENTILE, FRAME_PERCENTILE], axis=0)
         box = box + np.array([[-1.0], [1.0]]) * FRAME_PAD * (box[1] - box[0])
         # the camera frames the box out to the support radius, where the splat ends
-        grid = VolumeGrid.fit(box, float(sim.h), rs.voxel_size, rs.margin, reach=1.0)
+        grid = VolumeGrid.fit(box, splat_radius, rs.voxel_size, rs.margin, reach=1.0)
         if auto:
             width, height = auto_size(grid.content_lo, grid.content_hi, cam_spec)
         cam = fit_camera(cam_spec, grid.content_lo, grid.content_hi, (width, height))
-        splat_args = dict(support_radius=float(sim.h), particle_mass=float(sim.params["particle_mass"]),
+        splat_args = dict(support_radius=splat_radius, particle_mass=float(sim.params["particle_mass"]),
                           rest_density=float(sim.params["rest_density"]), t_cool=rs.t_cool, t_hot=rs.t_hot)
 
         session.begin(grid=grid, camera=cam, size=(width, height), settings=rs, transfer=transfer,
@@ -377,9 +378,9 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     t0 = time.perf_counter()
     look = look_of_frames(images, times, radius)
     glow = (float(sim.params["ambient_temperature"]), float(sim.params["emit_temperature"]))
-    look_particles = look_of_particle_snapshots(snaps_x, snaps_T, t_vis, cam.view((width, height)), float(sim.h),
+    look_particles = look_of_particle_snapshots(snaps_x, snaps_T, t_vis, cam.view((width, height)), splat_radius,
                                                 times, radius, glow)
-    save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, float(sim.h), glow)
+    save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, splat_radius, glow)
     stage["look"] = time.perf_counter() - t0
     del images, snaps_x, snaps_T, visible
     preview_name = None

@@ -278,14 +278,28 @@ def parse_ramp(value: Any, base_dir: str | Path | None = None) -> Ramp:
 
 @dataclass(frozen=True)
 class Transfer:
-    """Ramp plus opacity scale: the whole transfer function (see the module docstring)."""
+    """Ramp, opacity scale and exposure: the whole transfer function (see the module
+    docstring).  ``exposure`` multiplies the emitted light (the ramp's colour, not its
+    opacity): a flame is a light source, and where its light is brighter than the picture's
+    white a channel saturates, red and green first, so the hot core looks yellow-white
+    and the cooler rim orange and red, as a photograph of a flame does (FIRE.md, colour)."""
 
     ramp: Ramp
     opacity: float  # extinction per metre at rest density, 1/m
+    exposure: float = 1.0
 
     @property
     def lut(self) -> np.ndarray:
-        return self.ramp.lut
+        if self.exposure == 1.0:
+            return self.ramp.lut
+        lut = self.ramp.lut.copy()
+        lut[:, :3] *= np.float32(self.exposure)
+        return lut
+
+    def visible_fraction(self, threshold: float = 0.1) -> float:
+        """The ramp's t where the exposed gas's light reaches ``threshold`` of its peak at
+        exposure 1: more light, more of the cooler gas visible (:meth:`Ramp.visible_fraction`)."""
+        return self.ramp.visible_fraction(threshold / max(self.exposure, 1e-12))
 
     def describe(self) -> dict:
-        return {"ramp": self.ramp.describe(), "opacity_per_m": self.opacity}
+        return {"ramp": self.ramp.describe(), "opacity_per_m": self.opacity, "exposure": self.exposure}

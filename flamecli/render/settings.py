@@ -25,6 +25,13 @@ RENDER_PARAMS: tuple[Param, ...] = (
     Param("opacity", 8.0, "extinction per metre of flame gas at rest density: a path of length L "
           "through gas at density rho has alpha 1 - exp(-opacity (rho/rho0) L)", "1/m", 0.0, 1e4,
           group="render"),
+    Param("exposure", 2.5, "light multiplier of the emitted colour (not of the opacity): above 1 "
+          "the hot core saturates to yellow-white as in a photograph of a flame; 1: the ramp's "
+          "colours as they are", "", 0.0, 100.0, group="render"),
+    Param("kernel_scale", 1.3, "radius of the kernel that splats each particle into the render "
+          "grid, in SPH support radii: above 1 the glow of neighbouring particles merges into one "
+          "field (no visible particle lumps), at the price of a softer tip; 1: the SPH kernel "
+          "itself (eq. 2.14)", "", 0.25, 4.0, group="render"),
     Param("t_cool", 0.0, "temperature at the ramp's cool end; 0: the burnout temperature T_min",
           "K", 0.0, 1e5, group="render"),
     Param("visible_temperature", 0.0, "particles hotter than this are what the picture shows "
@@ -48,6 +55,8 @@ class RenderSettings:
     t_cool: float
     t_hot: float
     visible_temperature: float
+    exposure: float
+    kernel_scale: float
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -60,7 +69,9 @@ def resolve_settings(values: Mapping[str, Any], sim_params: Mapping[str, Any],
     space = render_space()
     given = {k: v for k, v in values.items() if k.startswith("render.")}
     merged = {**space.defaults(), **space.validate(given)}
-    voxel = merged["render.voxel_size"] or support_radius / VOXELS_PER_SUPPORT_RADIUS
+    # the field is smooth on the scale of the splat's radius (the support radius times
+    # render.kernel_scale): h / 4 of that radius keeps the trilinear field as accurate
+    voxel = merged["render.voxel_size"] or support_radius * merged["render.kernel_scale"] / VOXELS_PER_SUPPORT_RADIUS
     t_cool = merged["render.t_cool"] or float(sim_params.get("burnout_temperature", 650.0))
     t_hot = merged["render.t_hot"] or float(sim_params.get("emit_temperature", 1000.0))
     if not t_hot > t_cool:
@@ -68,4 +79,5 @@ def resolve_settings(values: Mapping[str, Any], sim_params: Mapping[str, Any],
                        f"render.t_cool = {t_cool:g} K")
     t_vis = merged["render.visible_temperature"]  # 0: the render derives it from the ramp
     return RenderSettings(float(voxel), float(merged["render.margin"]), float(merged["render.opacity"]),
-                          float(t_cool), float(t_hot), float(t_vis))
+                          float(t_cool), float(t_hot), float(t_vis),
+                          float(merged["render.exposure"]), float(merged["render.kernel_scale"]))
