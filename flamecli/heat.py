@@ -28,7 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .jit import kernel
-from .kernels import viscosity_laplacian
+from .kernels import viscosity_coef, viscosity_laplacian_c
 from .interfaces import HeatProblem, NeighbourList
 
 
@@ -125,6 +125,7 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid):
     indices = np.empty(nnz, dtype=np.int32)
     data = np.empty(nnz, dtype=np.float64)
     coef = dt * mass / c
+    lap_c = viscosity_coef(h)  # eq. 2.16's constant, once (not per pair)
     # pass 2: columns (sorted), then values in column order
     for p in nb.prange(n):
         start = indptr[p]
@@ -160,7 +161,7 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid):
             a = 0.0
             if ksum != 0.0:
                 hk = 4.0 * (kp * kq) / ksum  # harmonic-mean conductivity of eq. 2.39
-                a = coef * hk * viscosity_laplacian(r, h) * (inv_rho[p] * inv_rho[q])  # eq. 2.44
+                a = coef * hk * viscosity_laplacian_c(r, h, lap_c) * (inv_rho[p] * inv_rho[q])  # eq. 2.44
             data[jj] = -a
             diag += a
         data[diag_at] = diag

@@ -58,11 +58,24 @@ def spiky_grad_scale(r: float, h: float) -> float:
 
 
 @nb.njit(**_JIT)
-def viscosity_laplacian(r: float, h: float) -> float:
-    """eq. 2.16: lap W(r, h) = 45 / (pi h^6) (h - |r|), for |r| < h."""
+def viscosity_coef(h: float) -> float:
+    return 45.0 / (math.pi * h ** 6)
+
+
+@nb.njit(**_JIT)
+def viscosity_laplacian_c(r: float, h: float, coef: float) -> float:
+    """Viscosity Laplacian with its constant precomputed (``coef = viscosity_coef(h)``): the
+    form the heat assembly's loop uses (LLVM did not hoist ``h ** 6`` and the division out of
+    that loop: 25% of the assembly at 1k particles; docs/speed.md)."""
     if r >= h:
         return 0.0
-    return 45.0 / (math.pi * h ** 6) * (h - r)
+    return coef * (h - r)
+
+
+@nb.njit(**_JIT)
+def viscosity_laplacian(r: float, h: float) -> float:
+    """eq. 2.16: lap W(r, h) = 45 / (pi h^6) (h - |r|), for |r| < h."""
+    return viscosity_laplacian_c(r, h, viscosity_coef(h))
 
 
 def support_radius(mass: float, rest_density: float, n_max: int) -> float:

@@ -1,6 +1,9 @@
 """The kernels rewritten for speed against the direct kernels they replace (bit-identical, on
 a cloud with floor boundary particles), and the speed benchmarks at tiny sizes so that the
 commands cannot rot.  Nothing here times anything: speed is measured by ``flame bench``."""
+import math
+
+import numba as nb
 import numpy as np
 import pytest
 
@@ -113,6 +116,69 @@ def test_pair_buffers_grow_and_reuse():
     assert np.shares_memory(w, w2) and buf.nbytes == size
     buf.take(100)
     assert buf.nbytes >= 2 * 100 * 8
+
+
+@nb.njit
+def _heat_csr_before(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n):
+    """The heat assembly as it was before eq. 2.16's constant was hoisted out of its pair loop
+    (eq. 2.16 written out per pair), serially: the reference the kernel must equal."""
+    inv_rho = 1.0 / rho[:n]
+    indptr = np.zeros(n + 1, dtype=np.int32)
+    for p in range(n):
+        count = 1
+        for jj in range(offsets[p], offsets[p + 1]):
+            count += nbr_indices[jj] < n
+        indptr[p + 1] = indptr[p] + count
+    indices = np.empty(indptr[n], dtype=np.int32)
+    data = np.empty(indptr[n])
+    coef = dt * mass / c
+    for p in range(n):
+        cols = [p]
+        for jj in range(offsets[p], offsets[p + 1]):
+            if nbr_indices[jj] < n:
+                cols.append(nbr_indices[jj])
+        cols.sort()
+        diag = 0.0
+        diag_at = 0
+        for m in range(len(cols)):
+            q = cols[m]
+            at = indptr[p] + m
+            indices[at] = q
+            if q == p:
+                diag_at = at
+                continue
+            dx = x[p, 0] - x[q, 0]
+            dy = x[p, 1] - x[q, 1]
+            dz = x[p, 2] - x[q, 2]
+            r = math.sqrt(dx * dx + dy * dy + dz * dz)
+            ksum = k[p] + k[q]
+            a = 0.0
+            if ksum != 0.0:
+                hk = 4.0 * (k[p] * k[q]) / ksum
+                lap = 45.0 / (math.pi * h ** 6) * (h - r) if r < h else 0.0  # eq. 2.16, per pair
+                a = coef * hk * lap * (inv_rho[p] * inv_rho[q])
+            data[at] = -a
+            diag += a
+        data[diag_at] = diag
+    return data, indices, indptr
+
+
+def test_heat_assembly_equals_the_per_pair_constant_form(case, monkeypatch):
+    from flamecli.heat import assemble_csr
+
+    pts, n, psi, _, nb = case
+    rng = np.random.default_rng(5)
+    x = pts[:n].copy()
+    rho = RHO0 * rng.uniform(0.8, 1.2, n)
+    k = rng.uniform(0.0, 0.5, n)
+    k[::7] = 0.0  # pairs whose conductivities sum to zero
+    args = (x, rho, k, M, 1000.0, H, 0.01, nb.offsets, nb.indices, n)
+    want = _heat_csr_before(*args)
+    assert np.count_nonzero(want[0]) > n  # real off-diagonal entries
+    for threshold in (0, 10 ** 12):  # the parallel compilation, then the serial one
+        monkeypatch.setattr(jit, "PARALLEL_MIN", threshold)
+        for a, b in zip(assemble_csr(*args), want):
+            np.testing.assert_array_equal(a, b)
 
 
 # --------------------------------------------------------------------------- the benchmarks, tiny
