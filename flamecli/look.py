@@ -293,8 +293,9 @@ def particle_images(snapshots: Sequence[np.ndarray], view, radius: float,
 
 
 def net_radiance(T: np.ndarray, ambient: float, hot: float) -> np.ndarray:
-    """A gas particle's glow relative to the hottest gas's: (T^4 - T_amb^4) / (T0^4 - T_amb^4)
-    (Stefan-Boltzmann), clipped to [0, 1]."""
+    """A gas particle's glow relative to the hottest gas's: (T^4 - T_c^4) / (T0^4 - T_c^4)
+    (Stefan-Boltzmann), clipped to [0, 1]; ``flame render`` passes the ramp's cool end (the
+    burnout temperature) as ``ambient``, as the blackbody ramp's opacity does."""
     T = np.asarray(T, dtype=np.float64)
     return np.clip((T ** 4 - ambient ** 4) / (hot ** 4 - ambient ** 4), 0.0, 1.0)
 

@@ -75,3 +75,16 @@ def test_render_settings_follow_the_kernel():
 
     with pytest.raises(BadInput, match="kernel_scale"):
         resolve_settings({"render.kernel_scale": 0.0}, {}, 0.2)
+
+
+def test_the_glow_fades_to_nothing_at_burnout():
+    """The blackbody ramp's opacity is the radiance above the burnout temperature: zero at the
+    ramp's cool end, where a particle is removed (no blink), T^4-like above it."""
+    from flamecli.render.colour import GAS_RANGE_K
+
+    lut = blackbody_ramp().lut
+    assert lut[0, 3] == 0.0 and lut[-1, 3] == pytest.approx(1.0)
+    assert np.all(np.diff(lut[:, 3]) > 0)
+    lo, hi = GAS_RANGE_K
+    mid = 0.5 * (lo + hi)
+    assert blackbody_ramp().at(0.5)[3] == pytest.approx((mid ** 4 - lo ** 4) / (hi ** 4 - lo ** 4), rel=1e-3)

@@ -377,7 +377,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     radius = float(sim.params.get("emitter_radius", 0.0)) or None
     t0 = time.perf_counter()
     look = look_of_frames(images, times, radius)
-    glow = (float(sim.params["ambient_temperature"]), float(sim.params["emit_temperature"]))
+    glow = (rs.t_cool, rs.t_hot)  # as the ramp's opacity: nothing at the cool end (burnout)
     look_particles = look_of_particle_snapshots(snaps_x, snaps_T, t_vis, cam.view((width, height)), splat_radius,
                                                 times, radius, glow)
     save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, splat_radius, glow)

@@ -34,14 +34,16 @@ LUT_SIZE = 256
 BLACKBODY_RANGE_K = (1000.0, 4500.0)
 #: The blackbody ramp's colour is the black body's chromaticity (largest channel 1: the eye
 #: adapts to the flame's own white, Nguyen, Fedkiw & Jensen 2002) and its opacity multiplier
-#: the gas's net radiance against the ambient, ``(T^4 - T_amb^4) / (T_hot^4 - T_amb^4)``
+#: the gas's radiance above the burnout temperature, ``(T^4 - T_min^4) / (T_hot^4 - T_min^4)``
 #: (Stefan-Boltzmann, FIRE.md: the hot core dominates the picture); emission
 #: and absorption in proportion (Kirchhoff), so thin gas glows in proportion to its radiance
-#: and thick gas shows the black body's colour.  Decision: cool gas is transparent, not a
-#: dark smoke.
-#: The gas temperatures (K) the ramp's t spans (the default T_min and T0), and the ambient.
+#: and thick gas shows the black body's colour.  Decisions: cool gas is transparent, not a
+#: dark smoke; and the glow fades to nothing at T_min, where the simulation removes a
+#: particle, so that no particle blinks out while it shines (against the ambient, 300 K, a
+#: particle at T_min still glowed at 17% of the hottest gas's radiance, and at exposure 2.5
+#: the burnout of each one was a visible blink: docs/look.md, decision 11).
+#: The gas temperatures (K) the ramp's t spans (the default T_min and T0).
 GAS_RANGE_K = (650.0, 1000.0)
-GAS_AMBIENT_K = 300.0
 
 #: The thesis's ramp (section 2.6, fig. 2.22, whose exact colours are not in the text):
 #: red when cooler, through orange and yellow-white, towards blue when hotter. sRGB stops.
@@ -185,10 +187,10 @@ def blackbody_ramp() -> Ramp:
     kelvin = k_lo + t * (k_hi - k_lo)
     rgb = blackbody_rgb(kelvin)
     gas = GAS_RANGE_K[0] + t * (GAS_RANGE_K[1] - GAS_RANGE_K[0])
-    radiance = (gas ** 4 - GAS_AMBIENT_K ** 4) / (GAS_RANGE_K[1] ** 4 - GAS_AMBIENT_K ** 4)
+    radiance = (gas ** 4 - GAS_RANGE_K[0] ** 4) / (GAS_RANGE_K[1] ** 4 - GAS_RANGE_K[0] ** 4)
     lut = np.concatenate([rgb, radiance[:, None]], axis=1).astype(np.float32)
     return Ramp("blackbody", lut, {"kind": "builtin", "kelvin": list(BLACKBODY_RANGE_K),
-                                   "opacity": "gas net radiance (T^4 - T_amb^4) / (T_hot^4 - T_amb^4)",
+                                   "opacity": "gas radiance above burnout (T^4 - T_min^4) / (T_hot^4 - T_min^4)",
                                    "gas_kelvin": list(GAS_RANGE_K)})
 
 
