@@ -142,7 +142,9 @@ FPS_RANGE = (0.0, 240.0)  # (exclusive, inclusive]
 #: ``--size auto``: the longer side in pixels; the other follows the flame's aspect.
 AUTO_LONG_SIDE = 512
 #: The grid and the camera frame the box of this percentile (and 100 minus it) of the
-#: glowing gas's positions over the whole sequence.
+#: glowing gas's positions over the whole sequence, but for its top, the highest glowing gas
+#: (decision: the tip is the flame's intermittent tongues, the highest 0.1% of its gas, and
+#: the percentile flattened them against the frame's top edge).
 FRAME_PERCENTILE = 99.9
 #: ... grown by this fraction of its size on every side (decision: the flickering tip pokes
 #: above the percentile box for a frame or two; at resolution 4 the support radius alone, the
@@ -317,6 +319,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         # glowing gas (a stray outside it is cut off, and warned about below)
         gas = np.concatenate(nonempty)
         box = np.percentile(gas, [100 - FRAME_PERCENTILE, FRAME_PERCENTILE], axis=0)
+        box[1, 1] = gas[:, 1].max()  # the top: the highest glowing gas of the sequence (the tip)
         box = box + np.array([[-1.0], [1.0]]) * FRAME_PAD * (box[1] - box[0])
         # the camera frames the box out to the support radius, where the splat ends
         grid = VolumeGrid.fit(box, splat_radius, rs.voxel_size, rs.margin, reach=1.0)
