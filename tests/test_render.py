@@ -221,6 +221,29 @@ def test_raymarch_is_deterministic_across_thread_counts():
     assert np.array_equal(many, RaymarchRenderer(step=1.0).render(vol, cam, tr, SIZE))
 
 
+@pytest.mark.parametrize("step", [1.0, 0.37])
+def test_raymarch_equals_its_previous_kernel_bit_for_bit(step):
+    """The sample loop's unsigned indices and its skip of samples with 8 empty interpolation
+    corners change no pixel: today's marcher equals the one before (tests/raymarch_before.py)."""
+    import importlib.util
+    from pathlib import Path
+
+    from flamecli.render.raymarch import raymarch
+
+    spec = importlib.util.spec_from_file_location("raymarch_before", Path(__file__).with_name("raymarch_before.py"))
+    before = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(before)
+    tr = Transfer(blackbody_ramp(), 6.0)
+    volumes = [_flame_volume(), _flame_volume(voxel_fraction=2), hot_sphere(voxel=0.05)]
+    cameras = [Camera(), Camera(elevation=60.0, azimuth=35.0), Camera(elevation=-30.0, azimuth=-120.0)]
+    for vol in volumes:
+        for camera in cameras:
+            view = _fitted(vol, camera, (72, 96)).view((72, 96))
+            want = before.raymarch(vol, view, tr, step)
+            assert (want[..., 3] > 0.05).any()
+            np.testing.assert_array_equal(raymarch(vol, view, tr, step), want)
+
+
 # --------------------------------------------------------------------------- volume and colour
 def test_splat_conserves_mass_and_weights_temperature_by_density():
     x, _ = flame_cloud(1250, seed=2)

@@ -6,7 +6,10 @@ occupied box; a ray that misses it costs one slab test.  The clipped segment is 
 result converges as ``step -> 0``), with trilinear interpolation of ``(rho, rho t)`` and the
 transfer function of :mod:`flamecli.render.colour` (thesis section 2.6's emission-absorption
 compositing, after Cabral 1994).  Samples in empty ``BLOCK``-voxel blocks are skipped: the
-march jumps to the first sample past the block, so skipping changes no result.
+march jumps to the first sample past the block, so skipping changes no result; inside an
+occupied block, a sample whose 8 interpolation corners are all empty (a per-voxel map) is
+skipped before its 16 reads (about 30% of the default flame's samples in occupied blocks),
+which changes no result either (its density is exactly 0).
 Front-to-back "over" compositing in linear space stops once the accumulated alpha exceeds
 ``1 - 1/1024`` (what is left could change a channel by less than half an 8-bit step).
 
@@ -25,8 +28,11 @@ import numpy as np
 
 from .camera import View
 from .colour import Transfer
-from .volume import BLOCK, BLOCK_SHIFT, Volume, block_occupancy
+from .volume import BLOCK, BLOCK_SHIFT, Volume, block_occupancy, corner_occupancy
 
+#: Array reads in the sample loop take unsigned indices: numba then drops the check for
+#: negative (wrap-around) indices (every index there is >= 0; 6% of a frame).
+_U = np.uint64
 #: Early ray termination threshold (see the module docstring).
 OPAQUE = 1.0 - 1.0 / 1024.0
 #: Rows are dealt out in this many interleaved chunks (chunk c: rows c, c + 64, ...), since
@@ -35,7 +41,7 @@ ROW_CHUNKS = 64
 
 
 @nb.njit(parallel=True, fastmath=True, error_model="numpy", cache=True)
-def _march(flat, shape, blocks, origin, voxel, lo, hi, eye, fwd, right, up, tan_x, tan_y,
+def _march(flat, shape, blocks, corners, origin, voxel, lo, hi, eye, fwd, right, up, tan_x, tan_y,
            step, lut, opacity, out):  # pragma: no cover - compiled
     height, width = out.shape[0], out.shape[1]
     # ``flat``: padded (nz + 2, ny + 2, nx + 2, 2) float64, C order; voxel i sits at index i + 1
@@ -44,6 +50,9 @@ def _march(flat, shape, blocks, origin, voxel, lo, hi, eye, fwd, right, up, tan_
     sy2 = 2 * px_
     sz2 = 2 * px_ * py_
     nlut = lut.shape[0] // 4
+    bnx = blocks.shape[2]
+    bny = blocks.shape[1]
+    bflat = blocks.ravel()
     inv_voxel = 1.0 / voxel
     # the eye in padded continuous index space: voxel i's centre at i + 1
     ox = (eye[0] - origin[0]) * inv_voxel + 0.5
@@ -99,7 +108,7 @@ def _march(flat, shape, blocks, origin, voxel, lo, hi, eye, fwd, right, up, tan_
                         bx = ix >> BLOCK_SHIFT
                         by = iy >> BLOCK_SHIFT
                         bz = iz >> BLOCK_SHIFT
-                        if blocks[bz, by, bx] == 0:
+                        if bflat[_U((bz * bny + by) * bnx + bx)] == 0:
                             # jump to the first sample past the empty block's far side
                             t_exit = 1e30
                             if d0 > 1e-12:
@@ -117,29 +126,31 @@ def _march(flat, shape, blocks, origin, voxel, lo, hi, eye, fwd, right, up, tan_
                             k = max(k + 1, int(math.ceil((t_exit - t0) / ds - 0.5 - 1e-6)))
                             continue
                         k += 1
+                        if corners[_U((iz * py_ + iy) * px_ + ix)] == 0:
+                            continue  # all 8 interpolation corners empty: rho is exactly 0
                         fx = ux - ix
                         fy = uy - iy
                         fz = uz - iz
                         # trilinear interpolation of both channels (interleaved in memory)
                         b00 = ((iz * py_ + iy) * px_ + ix) * 2
                         b10 = b00 + sy2
-                        c00 = flat[b00] + fx * (flat[b00 + 2] - flat[b00])
-                        c01 = flat[b10] + fx * (flat[b10 + 2] - flat[b10])
+                        c00 = flat[_U(b00)] + fx * (flat[_U(b00 + 2)] - flat[_U(b00)])
+                        c01 = flat[_U(b10)] + fx * (flat[_U(b10 + 2)] - flat[_U(b10)])
                         b00 += sz2
                         b10 += sz2
-                        c10 = flat[b00] + fx * (flat[b00 + 2] - flat[b00])
-                        c11 = flat[b10] + fx * (flat[b10 + 2] - flat[b10])
+                        c10 = flat[_U(b00)] + fx * (flat[_U(b00 + 2)] - flat[_U(b00)])
+                        c11 = flat[_U(b10)] + fx * (flat[_U(b10 + 2)] - flat[_U(b10)])
                         c0 = c00 + fy * (c01 - c00)
                         c1 = c10 + fy * (c11 - c10)
                         rho = c0 + fz * (c1 - c0)
                         if rho <= 1e-12:
                             continue
-                        e10 = flat[b00 + 1] + fx * (flat[b00 + 3] - flat[b00 + 1])
-                        e11 = flat[b10 + 1] + fx * (flat[b10 + 3] - flat[b10 + 1])
+                        e10 = flat[_U(b00 + 1)] + fx * (flat[_U(b00 + 3)] - flat[_U(b00 + 1)])
+                        e11 = flat[_U(b10 + 1)] + fx * (flat[_U(b10 + 3)] - flat[_U(b10 + 1)])
                         b00 -= sz2
                         b10 -= sz2
-                        e00 = flat[b00 + 1] + fx * (flat[b00 + 3] - flat[b00 + 1])
-                        e01 = flat[b10 + 1] + fx * (flat[b10 + 3] - flat[b10 + 1])
+                        e00 = flat[_U(b00 + 1)] + fx * (flat[_U(b00 + 3)] - flat[_U(b00 + 1)])
+                        e01 = flat[_U(b10 + 1)] + fx * (flat[_U(b10 + 3)] - flat[_U(b10 + 1)])
                         e0 = e00 + fy * (e01 - e00)
                         e1 = e10 + fy * (e11 - e10)
                         rt = e0 + fz * (e1 - e0)
@@ -148,12 +159,12 @@ def _march(flat, shape, blocks, origin, voxel, lo, hi, eye, fwd, right, up, tan_
                         l0 = min(int(u), nlut - 2)
                         fu = u - l0
                         l4 = 4 * l0
-                        ca = lut[l4 + 3] + fu * (lut[l4 + 7] - lut[l4 + 3])
+                        ca = lut[_U(l4 + 3)] + fu * (lut[_U(l4 + 7)] - lut[_U(l4 + 3)])
                         alpha = 1.0 - math.exp(-opacity * rho * ca * ds)
                         w = (1.0 - acc) * alpha
-                        cr += w * (lut[l4] + fu * (lut[l4 + 4] - lut[l4]))
-                        cg += w * (lut[l4 + 1] + fu * (lut[l4 + 5] - lut[l4 + 1]))
-                        cb += w * (lut[l4 + 2] + fu * (lut[l4 + 6] - lut[l4 + 2]))
+                        cr += w * (lut[_U(l4)] + fu * (lut[_U(l4 + 4)] - lut[_U(l4)]))
+                        cg += w * (lut[_U(l4 + 1)] + fu * (lut[_U(l4 + 5)] - lut[_U(l4 + 1)]))
+                        cb += w * (lut[_U(l4 + 2)] + fu * (lut[_U(l4 + 6)] - lut[_U(l4 + 2)]))
                         acc += w
                         if acc > OPAQUE:
                             break
@@ -163,14 +174,15 @@ def _march(flat, shape, blocks, origin, voxel, lo, hi, eye, fwd, right, up, tan_
                 out[row, col, 3] = acc
 
 
-def _padded(volume: Volume) -> tuple[np.ndarray, np.ndarray]:
-    """The volume as float64 with a one-voxel edge-repeating border, and its block map
-    (both cached on the volume: a frame is usually drawn once, a benchmark many times)."""
+def _padded(volume: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The volume as float64 with a one-voxel edge-repeating border, its block map and its
+    corner map (all cached on the volume: a frame is usually drawn once, a benchmark many
+    times)."""
     cached = getattr(volume, "_raymarch_cache", None)
     if cached is None:
         padded = np.pad(volume.data.astype(np.float64), ((1, 1), (1, 1), (1, 1), (0, 0)), mode="edge")
-        blocks = block_occupancy(padded[..., 0] > 0)
-        cached = (padded.reshape(-1), blocks)
+        filled = padded[..., 0] > 0
+        cached = (padded.reshape(-1), block_occupancy(filled), corner_occupancy(filled).reshape(-1))
         volume._raymarch_cache = cached
     return cached
 
@@ -183,8 +195,8 @@ def raymarch(volume: Volume, view: View, transfer: Transfer, step_voxels: float)
     if not step_voxels > 0:
         raise ValueError(f"ray-march step must be positive, got {step_voxels!r}")
     g = volume.grid
-    flat, blocks = _padded(volume)
-    _march(flat, np.asarray(g.shape, dtype=np.int64), blocks, g.lo, g.voxel,
+    flat, blocks, corners = _padded(volume)
+    _march(flat, np.asarray(g.shape, dtype=np.int64), blocks, corners, g.lo, g.voxel,
            np.asarray(volume.occupied_lo, float), np.asarray(volume.occupied_hi, float),
            view.eye, view.forward, view.right, view.up, view.tan_x, view.tan_y,
            float(step_voxels) * g.voxel, np.ascontiguousarray(transfer.lut, dtype=np.float64).reshape(-1),

@@ -127,9 +127,10 @@ class Volume:
         return bool(np.all(self.occupied_hi <= self.occupied_lo))
 
 
-def block_occupancy(filled: np.ndarray, block: int = BLOCK) -> np.ndarray:
-    """``blocks[bz, by, bx]`` is 1 where a sample whose lower interpolation corner lies in the
-    block can touch a filled voxel: the block's voxels and the next one along each axis."""
+def corner_occupancy(filled: np.ndarray) -> np.ndarray:
+    """``corners[z, y, x]`` is 1 where a sample whose lower interpolation corner is voxel
+    ``(x, y, z)`` can touch a filled voxel: that voxel or the next one along any axes (its
+    2 x 2 x 2 interpolation corners), as uint8."""
     m = filled.copy()
     for axis in range(3):
         shifted = np.zeros_like(m)
@@ -139,6 +140,13 @@ def block_occupancy(filled: np.ndarray, block: int = BLOCK) -> np.ndarray:
         dst[axis] = slice(0, -1)
         shifted[tuple(dst)] = m[tuple(src)]
         m |= shifted
+    return m.astype(np.uint8)
+
+
+def block_occupancy(filled: np.ndarray, block: int = BLOCK) -> np.ndarray:
+    """``blocks[bz, by, bx]`` is 1 where a sample whose lower interpolation corner lies in the
+    block can touch a filled voxel: the block's voxels and the next one along each axis."""
+    m = corner_occupancy(filled)
     pads = [(0, (-s) % block) for s in m.shape]
     m = np.pad(m, pads)
     nz, ny, nx = (s // block for s in m.shape)
