@@ -42,7 +42,7 @@ def _frame_volume(manifest, frame, n=300, seed=0, period=200):
     s = manifest["render"]["settings"]
     p = manifest["params"]
     return splat_particles(_grid(manifest), x.astype(np.float32).astype(np.float64),
-                           T.astype(np.float32).astype(np.float64), support_radius=0.193,
+                           T.astype(np.float32).astype(np.float64), support_radius=0.193 * s["kernel_scale"],
                            particle_mass=p["particle_mass"], rest_density=p["rest_density"],
                            t_cool=s["t_cool"], t_hot=s["t_hot"])
 
@@ -82,7 +82,10 @@ def test_exr_vdb_ply_beside_the_frames_listed_in_the_manifest(tmp_path):
         eps = 1e-3 * rgba[..., :3] + 1e-5  # half float
         c = rgba[..., :3]
         assert np.all(((c >= lo - eps) & (c <= hi + eps))[unclipped])
-        assert np.all(np.abs(c[a8 == 0]) <= 0.6 / 255)  # transparent in the PNG: alpha below half a step
+        # transparent in the PNG: alpha below half a step, and the light at most the
+        # exposure times it (a flame's light may exceed its opacity: render.exposure)
+        exposure = m["render"]["transfer"]["exposure"]
+        assert exposure > 1 and np.all(np.abs(c[a8 == 0]) <= exposure * 0.6 / 255)
 
         # VDB: the renderer's own volume, grid by grid and voxel by voxel (tinyvdb, leaf by
         # leaf: its grid-level view stops at 64 leaves under one internal node)
