@@ -63,9 +63,13 @@ KEYS = ("frames", "height_px", "taper", "tip_width", "flicker_cv", "intermittent
 
 
 # --------------------------------------------------------------------------- pixels
+_C8 = np.arange(256, dtype=np.float64) / 255.0
+#: sRGB decoding of every 8-bit value, by the formula below (a table: one look-up a channel)
+_SRGB8_LINEAR = np.where(_C8 <= 0.04045, _C8 / 12.92, ((_C8 + 0.055) / 1.055) ** 2.4)
+
+
 def srgb8_to_linear(c8: np.ndarray) -> np.ndarray:
-    c = np.asarray(c8, dtype=np.float64) / 255.0
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return _SRGB8_LINEAR[np.asarray(c8, dtype=np.uint8)]
 
 
 def luminance(rgba8: np.ndarray) -> np.ndarray:
@@ -320,19 +324,26 @@ def look_of_particle_snapshots(positions: Sequence[np.ndarray], temperatures: Se
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _draw_discs(image, row, col, rad, weight):  # pragma: no cover - compiled
     H, W = image.shape
     for p in range(len(row)):
         r0, c0, rp = row[p], col[p], rad[p]
         i0, i1 = max(int(math.floor(r0 - rp)), 0), min(int(math.ceil(r0 + rp)), H - 1)
-        j0, j1 = max(int(math.floor(c0 - rp)), 0), min(int(math.ceil(c0 + rp)), W - 1)
+        inv = 1.0 / (rp * rp)
         for i in range(i0, i1 + 1):
+            di2 = (i - r0) ** 2
+            rest = rp * rp - di2
+            if rest < 0.0:
+                continue
+            half = math.sqrt(rest)  # the disc's columns on this row
+            j0, j1 = max(int(math.floor(c0 - half)), 0), min(int(math.ceil(c0 + half)), W - 1)
             for j in range(j0, j1 + 1):
-                q2 = ((i - r0) ** 2 + (j - c0) ** 2) / (rp * rp)
+                q2 = (di2 + (j - c0) ** 2) * inv
                 if q2 <= 1.0:
                     # the projected poly6 kernel: int (h^2 - r^2 - z^2)^3 dz ~ (1 - q^2)^(7/2)
-                    image[i, j] += weight[p] * (1.0 - q2) ** 3.5
+                    t = 1.0 - q2
+                    image[i, j] += weight[p] * (t * t * t * math.sqrt(t))
 
 
 def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
