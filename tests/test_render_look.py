@@ -70,7 +70,7 @@ def test_render_settings_follow_the_kernel():
     rs = resolve_settings({"render.kernel_scale": 2.0}, {}, 0.2)
     assert rs.kernel_scale == 2.0 and rs.voxel_size == pytest.approx(0.2 * 2.0 / 4)
     defaults = resolve_settings({}, {}, 0.2)
-    assert defaults.exposure == 2.5 and defaults.kernel_scale == 1.3
+    assert defaults.exposure == 2.5 and defaults.kernel_scale == 1.15
     from flamecli.params import BadInput
 
     with pytest.raises(BadInput, match="kernel_scale"):

@@ -28,7 +28,7 @@ RENDER_PARAMS: tuple[Param, ...] = (
     Param("exposure", 2.5, "light multiplier of the emitted colour (not of the opacity): above 1 "
           "the hot core saturates to yellow-white as in a photograph of a flame; 1: the ramp's "
           "colours as they are", "", 0.0, 100.0, group="render"),
-    Param("kernel_scale", 1.3, "radius of the kernel that splats each particle into the render "
+    Param("kernel_scale", 1.15, "radius of the kernel that splats each particle into the render "
           "grid, in SPH support radii: above 1 the glow of neighbouring particles merges into one "
           "field (no visible particle lumps), at the price of a softer tip; 1: the SPH kernel "
           "itself (eq. 2.14)", "", 0.25, 4.0, group="render"),
