@@ -66,14 +66,14 @@ def _cpu_seconds(pid: int) -> float | None:
 
 def bench_start(root: Path, repeats: int) -> dict:
     """``python -m flamecli serve`` (serve alone: the rest of the CLI is not imported), and,
-    alternating with it for a ratio on the same machine, ``python -m flamecli.cli serve``,
+    alternating with it for a ratio on the same machine, ``python -m flamecli.cli.flame serve``,
     which imports the whole CLI first (numpy, numba, scipy), as ``flame serve`` did before."""
     runs = {"serve": ([], []), "whole_cli": ([], [])}
     for i in range(repeats):
         for name, (times, cpu) in runs.items():
             server = ServerProcess(root / f"start-{name}{i}", workers=2)
             if name == "whole_cli":
-                server.argv[server.argv.index("flamecli")] = "flamecli.cli"
+                server.argv[server.argv.index("flamecli")] = "flamecli.cli.flame"
             server.start()
             times.append(server.started_s)
             cpu.append(_cpu_seconds(server.pid))
@@ -85,7 +85,7 @@ def bench_start(root: Path, repeats: int) -> dict:
 
 
 def bench_overhead(root: Path, repeats: int) -> dict:
-    from flamecli.jobs import job_argv, validate_job
+    from flamecli.runs.jobs import job_argv, validate_job
 
     direct, served, dispatch = [], [], []
     # the job's process at the direct run's niceness, so that only the service's own work differs
@@ -216,7 +216,7 @@ def bench_cluster(root: Path, jobs: int) -> dict:
 
 
 def screenshot(path: str) -> None:
-    """The page after a finished render, in headless chromium (as tests/test_serve_page.py)."""
+    """The page after a finished render, in headless chromium (as tests/serve/test_serve_page.py)."""
     import shutil
 
     from selenium import webdriver

@@ -12,13 +12,13 @@ Names are imported on first use, so ``import flamecli`` (and ``flame --help``) s
 __version__ = "0.1.0"
 
 _API = {
-    "load_preset": ("flamecli.presets", "load_preset"),
-    "list_presets": ("flamecli.presets", "list_presets"),
-    "Scene": ("flamecli.scene", "Scene"),
+    "load_preset": ("flamecli.config.presets", "load_preset"),
+    "list_presets": ("flamecli.config.presets", "list_presets"),
+    "Scene": ("flamecli.config.scene", "Scene"),
     "Simulation": ("flamecli.solver", "Simulation"),
     "registry": ("flamecli.plugins", "registry"),
-    "flame_size": ("flamecli.measure", "flame_size"),
-    "BadInput": ("flamecli.params", "BadInput"),
+    "flame_size": ("flamecli.lab.measure", "flame_size"),
+    "BadInput": ("flamecli.config.params", "BadInput"),
     "SimulationError": ("flamecli.errors", "SimulationError"),
 }
 

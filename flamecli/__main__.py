@@ -1,4 +1,4 @@
 """``python -m flamecli`` is the ``flame`` command."""
-from .cli import main
+from .cli.flame import main
 
 main()

@@ -1,7 +1,7 @@
 """Errors with a kind, so the CLI can map them to exit codes and JSON error objects."""
 from __future__ import annotations
 
-from .params import BadInput  # noqa: F401  (re-exported: bad user input, exit code 2)
+from .config.params import BadInput  # noqa: F401  (re-exported: bad user input, exit code 2)
 
 
 class FlameWarning(UserWarning):

@@ -3,7 +3,7 @@ data they exchange (:class:`NeighbourList`, :class:`HeatProblem`, :class:`HeatRe
 the helpers of the contracts they share.
 
 Every plugin is a class with a ``name``, a tuple ``params`` of
-:class:`~flamecli.params.Param` (its own keys, addressed as ``NAME.KEY``) and the methods
+:class:`~flamecli.config.params.Param` (its own keys, addressed as ``NAME.KEY``) and the methods
 of its kind's Protocol; the host (:class:`flamecli.plugins.Registry`) builds its settings
 from those ``params`` alone and refuses unknown keys with one error for every plugin.
 
@@ -23,7 +23,7 @@ from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from .params import Param, settings_of
+from .config.params import Param, settings_of
 
 @dataclass
 class NeighbourList:
@@ -182,7 +182,7 @@ def empty_list(n_query: int) -> NeighbourList:
 
 def reject_settings(plugin: str, settings: Mapping[str, Any]) -> None:
     """For a plugin without parameters: any setting is refused, with the error every plugin
-    gives for an unknown key (:func:`flamecli.params.settings_of`)."""
+    gives for an unknown key (:func:`flamecli.config.params.settings_of`)."""
     settings_of(plugin, (), settings)
 
 

@@ -5,7 +5,7 @@ A stray has fewer than 10% of ``N_max`` fluid neighbours; the particle itself an
 floor boundary particles do not count (decision, METHOD.md section 9 item 10: "10% of
 N_max" is then 3 neighbours at the default N_max = 30).  Pure functions of arrays and
 parameters (``snapshot`` reads a running simulation's ``state`` and ``params``): the solver,
-the controller and the measurement runs of :mod:`flamecli.measure` all read them, and this
+the controller and the measurement runs of :mod:`flamecli.lab.measure` all read them, and this
 module imports none of them.
 """
 from __future__ import annotations

@@ -14,7 +14,7 @@ from typing import Any, Iterable, Mapping
 # the interfaces, also importable from here as before (flamecli.interfaces declares them)
 from .interfaces import (_REQUIRED_METHODS, HeatProblem, HeatResult, Mapper, NeighbourList,  # noqa: F401
                          NeighbourSearch, Observer, Renderer, ThermalSolver)
-from .params import BadInput, Param, ParamSpace, settings_of
+from .config.params import BadInput, Param, ParamSpace, settings_of
 
 KINDS = ("neighbours", "thermal", "mapper", "renderer", "observer")
 

@@ -67,8 +67,7 @@ from typing import Any, Callable, Mapping
 import click
 import numpy as np
 
-from .cli_common import declared_option
-from .params import BadInput
+from .config.params import BadInput
 
 #: Seconds :meth:`Recorder.close` waits for rerun to flush and close before giving up (the
 #: process then exits without it; the partial file stays under its partial name).
@@ -76,55 +75,7 @@ CLOSE_TIMEOUT = 10.0
 
 #: rerun's own default viewer address (``rerun`` listens there).
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
-_URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
-
-# --------------------------------------------------------------------------- options
-RERUN_OPTIONS = [
-    click.option("--rerun", "rerun", type=click.Path(dir_okay=False), default=None, metavar="FILE.rrd",
-                 help="Record the run to a rerun file (particles, floor, emitter, scene, per-step "
-                      "statistics and timings). Written under a temporary name and renamed when the "
-                      "run ends normally."),
-    click.option("--rerun-connect", "rerun_connect", is_flag=False, flag_value=DEFAULT_URL, default=None,
-                 metavar="[URL]",
-                 help=f"Stream the run to a running rerun viewer (default URL {DEFAULT_URL}); "
-                      "start one with `rerun`."),
-    declared_option("--rerun-size-every", dest="rerun_size_every", kind=int, default=1, low=0, high=1_000_000,
-                    show_default=True, metavar="N",
-                    help="Log the flame's size every N steps (each costs a neighbour search; 0: never)."),
-]
-
-RERUN_KEYS = ("rerun", "rerun_connect", "rerun_size_every")
-
-
-def rerun_options(fn: Callable) -> Callable:
-    """Click decorator adding ``--rerun FILE.rrd``, ``--rerun-connect [URL]`` and
-    ``--rerun-size-every N`` (keyword arguments ``rerun``, ``rerun_connect``,
-    ``rerun_size_every``)."""
-    for option in reversed(RERUN_OPTIONS):
-        fn = option(fn)
-    return fn
-
-
-def pop_rerun_options(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Remove the rerun options from a command's keyword arguments and return them."""
-    return {k: kwargs.pop(k) for k in RERUN_KEYS if k in kwargs}
-
-
-def check_rerun_options(opts: Mapping[str, Any]) -> None:
-    """Refuse bad rerun options before the run starts: a file name not ending in .rrd, a
-    path that cannot be written (probed), a viewer URL of the wrong scheme."""
-    path = opts.get("rerun")
-    if path:
-        if Path(path).suffix != ".rrd":
-            raise BadInput(f"--rerun {str(path)!r}: the file name must end in .rrd")
-        from .cli_common import probe_writable
-
-        probe_writable(path, "--rerun")
-    url = opts.get("rerun_connect")
-    if url and not str(url).startswith(_URL_SCHEMES):
-        raise BadInput(f"--rerun-connect {url!r}: the URL must start with {', '.join(_URL_SCHEMES)} "
-                       f"(e.g. {DEFAULT_URL})")
-
+URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 def recorder_from_options(opts: Mapping[str, Any], sim=None) -> "Recorder | None":
     """The recorder the rerun options ask for, or ``None`` (then rerun is not even imported).
@@ -218,15 +169,15 @@ class Recorder:
             self.path = Path(path)
             if self.path.suffix != ".rrd":
                 raise BadInput(f"--rerun {str(path)!r}: the file name must end in .rrd")
-            from .cli_common import probe_writable
+            from .io import probe_writable
 
             probe_writable(self.path, "--rerun")  # /proc and full disks fail here, before the run
             self.temp_path = self.path.with_name(f"{self.path.stem}.partial-{os.getpid()}.rrd")
         if connect:
             self.url = DEFAULT_URL if connect is True else str(connect)
-            if not self.url.startswith(_URL_SCHEMES):
+            if not self.url.startswith(URL_SCHEMES):
                 raise BadInput(f"--rerun-connect {self.url!r}: the URL must start with "
-                               f"{', '.join(_URL_SCHEMES)} (e.g. {DEFAULT_URL})")
+                               f"{', '.join(URL_SCHEMES)} (e.g. {DEFAULT_URL})")
         start = time.perf_counter()
         try:
             import rerun as rr  # only here: no rerun import while recording is off
@@ -258,7 +209,7 @@ class Recorder:
             return
         start = time.perf_counter()
         rr, rs = self._rr, self.stream
-        from .presets import to_toml
+        from .config.presets import to_toml
 
         p = sim.params
         try:
@@ -267,7 +218,7 @@ class Recorder:
             preset = f"# scene not representable as TOML: {exc}\n"
         rs.log("scene/preset", rr.TextDocument(f"```toml\n{preset}```", media_type=rr.MediaType.MARKDOWN),
                static=True)
-        from .cli_common import clean_json
+        from .io import clean_json
 
         params = json.dumps(clean_json(dict(p)), indent=2, sort_keys=True)
         rs.log("scene/params", rr.TextDocument(f"```json\n{params}\n```", media_type=rr.MediaType.MARKDOWN),

@@ -1,5 +1,5 @@
 """The flame solver: one step in the thesis's order (section 2, fig. 2.2), each stage a
-function over the struct-of-arrays :class:`~flamecli.state.ParticleState`.
+function over the struct-of-arrays :class:`~flamecli.sph.state.ParticleState`.
 
 A stage whose parameter switches it off (``vorticity = 0``, ``conductivity = 0``, no floor,
 ``xsph = 0``, ``pbf_iterations = 0``) is not run at all; ``stages_run`` says which ran.
@@ -16,13 +16,13 @@ from typing import Any, Callable
 import numba
 import numpy as np
 
-from . import fire, jit, pbf
+from .sph import fire, jit, pbf
 from .errors import SimulationError, Unstable
-from .kernels import poly6, rest_spacing, support_radius
+from .sph.kernels import poly6, rest_spacing, support_radius
 from .metrics import flame_size
 from .plugins import HeatProblem, Registry, registry as default_registry
-from .scene import Resolved, Scene
-from .state import ParticleState
+from .config.scene import Resolved, Scene
+from .sph.state import ParticleState
 
 STAGES = (
     "emission",  # eqs. 2.1, 2.47-2.48
@@ -302,7 +302,7 @@ class Simulation:
             raise Unstable("vorticity confinement made velocities non-finite")
 
     def _heat(self) -> None:
-        from .heat import assemble
+        from .sph.heat import assemble
 
         p = self.params
         s = self.state
@@ -461,7 +461,7 @@ def _set_threads(threads: int | None) -> int:
     available = numba.config.NUMBA_NUM_THREADS
     n = available if threads is None else int(threads)
     if not 1 <= n <= available:
-        from .params import BadInput
+        from .config.params import BadInput
 
         raise BadInput(f"--threads {threads} is out of range: allowed [1, {available}]")
     numba.set_num_threads(n)

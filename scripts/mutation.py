@@ -7,7 +7,7 @@ breaks.  For each one the script copies the project's source into a scratch dire
 touching the working tree), applies the mutant there, and runs the physics tests on the copy:
 
 * ``tests/physics`` (one test per equation) and the kernel and PBF tests always, and the
-  heat tests for mutants of ``heat.py`` and ``plugins/thermal.py``;
+  heat tests for mutants of ``heat.py`` and ``plugins/thermal/solvers.py``;
 * with ``NUMBA_DISABLE_JIT=1`` by default: the kernels run as plain Python, so a mutant
   costs no compilation (mutmut 3 skips decorated functions, and every kernel here is one).
   ``--jit`` compiles instead, with a separate ``NUMBA_CACHE_DIR`` inside each copy, so no copy
@@ -44,8 +44,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 COPIED = ("flamecli", "plugins", "presets", "tests", "pyproject.toml")
-BASE_TESTS = ("tests/physics", "tests/test_kernels.py", "tests/test_pbf.py")
-HEAT_TESTS = ("tests/test_heat.py",)
+BASE_TESTS = ("tests/physics", "tests/sph/test_kernels.py", "tests/sph/test_pbf.py")
+HEAT_TESTS = ("tests/sph/test_heat.py",)
 #: Results of every run, merged by mutant id, so that ``--only`` reruns update the report.
 RESULTS = Path(__file__).with_suffix(".results.json")
 DEFAULT_REPORT = ROOT / "docs" / "mutation.md"
@@ -64,12 +64,12 @@ class Mutant:
 
     @property
     def tests(self) -> tuple[str, ...]:
-        if self.path in ("flamecli/heat.py", "plugins/thermal.py"):
+        if self.path in ("flamecli/sph/heat.py", "plugins/thermal/solvers.py"):
             return BASE_TESTS + HEAT_TESTS
         return BASE_TESTS
 
 
-P, K, HT, TH, S = "flamecli/pbf.py", "flamecli/kernels.py", "flamecli/heat.py", "plugins/thermal.py", "flamecli/solver.py"
+P, K, HT, TH, S = "flamecli/sph/pbf.py", "flamecli/sph/kernels.py", "flamecli/sph/heat.py", "plugins/thermal/solvers.py", "flamecli/solver.py"
 
 MUTANTS: tuple[Mutant, ...] = (
     # ---- kernels, eqs. 2.14-2.16
@@ -239,8 +239,8 @@ def environment(copy: Path, jit: bool) -> dict[str, str]:
 
 
 def check_imports_from(copy: Path, env: dict[str, str]) -> None:
-    code = ("import flamecli, flamecli.pbf, flamecli_plugins.thermal as t, flamecli_presets as pr;"
-            "print(flamecli.pbf.__file__); print(t.__file__); print(pr.__file__)")
+    code = ("import flamecli, flamecli.sph.pbf, flamecli_plugins.thermal.solvers as t, flamecli_presets as pr;"
+            "print(flamecli.sph.pbf.__file__); print(t.__file__); print(pr.__file__)")
     out = subprocess.run([sys.executable, "-c", code], cwd=copy, env=env, capture_output=True, text=True,
                          check=True).stdout.split()
     for path in out:
@@ -286,7 +286,7 @@ def write_report(path: Path, rows: list[dict], args, baseline: dict | None) -> N
         f"scratch directory (source: the commit named in each row); the tests then run on the copy, kernels " + mode + ".",
         "Tests run: " + ("`" + args.tests + "`" if args.tests else
                          "`" + " ".join(BASE_TESTS) + "`, plus `" + " ".join(HEAT_TESTS) +
-                         "` for mutants of heat.py and plugins/thermal.py") +
+                         "` for mutants of heat.py and plugins/thermal/solvers.py") +
         ", with `-x` (the first failing test is named below). Every one of them is part of the fast",
         "suite (`-m \"not slow\"`), so a mutant killed here is killed by the fast suite.",
         "",
@@ -300,11 +300,11 @@ def write_report(path: Path, rows: list[dict], args, baseline: dict | None) -> N
         *[f"Rows from {', '.join(sorted({r['rev'] for r in rows if r.get('baseline') == note}))}: "
           f"unmutated copy {note}." for note in sorted({r["baseline"] for r in rows if r.get("baseline")})],
         "",
-        "Scope: the mutants cover the PBF and velocity stages (`flamecli/pbf.py`), the SPH kernels",
-        "(`flamecli/kernels.py`), the heat operator's assembly (`flamecli/heat.py`), the explicit",
-        "scheme (`plugins/thermal.py`) and the solver's own stages (`flamecli/solver.py`: emission,",
+        "Scope: the mutants cover the PBF and velocity stages (`flamecli/sph/pbf.py`), the SPH kernels",
+        "(`flamecli/sph/kernels.py`), the heat operator's assembly (`flamecli/sph/heat.py`), the explicit",
+        "scheme (`plugins/thermal/solvers.py`) and the solver's own stages (`flamecli/solver.py`: emission,",
         "the external force's call, the floor, cooling, deletion). Not mutated here: the CG/AMG",
-        "solvers' internals (guarded by tests/test_heat.py's agreement with a dense solve), the",
+        "solvers' internals (guarded by tests/sph/test_heat.py's agreement with a dense solve), the",
         "neighbour searches (guarded by their bit-for-bit agreement with brute force), measurement,",
         "control, mappers and rendering.",
         "",

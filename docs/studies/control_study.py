@@ -9,10 +9,10 @@ import argparse
 
 import numpy as np
 
-from flamecli import targets as tg
+from flamecli.config import targets as tg
 from flamecli.metrics import lifetime, snapshot
-from flamecli.parallel import parallel_map
-from flamecli.presets import load_preset
+from flamecli.runs.parallel import parallel_map
+from flamecli.config.presets import load_preset
 from flamecli.solver import Simulation
 
 A = {"volume": 0.5, "height": 0.8, "spread": 0.5, "turbulence": 0.5}

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from flamecli import calibration as cal
-from flamecli import targets as tg
-from flamecli.scene import KNOBS
+from flamecli.lab import calibration as cal
+from flamecli.config import targets as tg
+from flamecli.config.scene import KNOBS
 
 HERE = Path(__file__).parent
 CHECKS = {"default": ("sweep_default_11.json", {"volume": 0.0, "height": 0.5, "spread": 0.0, "turbulence": 0.0}),

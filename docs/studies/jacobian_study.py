@@ -10,8 +10,8 @@ import sys
 
 import numpy as np
 
-from flamecli import calibration as cal
-from flamecli.presets import load_preset
+from flamecli.lab import calibration as cal
+from flamecli.config.presets import load_preset
 
 if __name__ == "__main__":
     path = sys.argv[1] if len(sys.argv) > 1 else str(cal.default_path())

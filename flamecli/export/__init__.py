@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, Sequence, runtime_checkable
 
-from ..params import BadInput
+from ..config.params import BadInput
 
 #: ``--format``: how frames are written; png is the default and always available.
 FRAME_FORMATS = ("png", "exr")
@@ -68,7 +68,7 @@ class ExportContext:
     grid: Any = None  # flamecli.render.volume.VolumeGrid
     camera: Any = None  # flamecli.render.camera.Camera, resolved (distance and target fitted)
     size: tuple[int, int] | None = None  # (width, height) pixels
-    settings: Any = None  # flamecli.render.settings.RenderSettings
+    settings: Any = None  # flamecli.config.render.RenderSettings
     transfer: Any = None  # flamecli.render.colour.Transfer
     engine: Any = None  # the renderer plugin instance (render(volume, camera, transfer, size))
     frames: list[dict] | None = None  # the manifest's frame entries (step, time, sim_time, ...)

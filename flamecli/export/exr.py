@@ -94,7 +94,7 @@ class ExrExporter(Exporter):
     name = "exr"
 
     def __init__(self, channels=()) -> None:
-        from ..params import BadInput
+        from ..config.params import BadInput
 
         self.extra = tuple(channels or ())
         unknown = [c for c in self.extra if c not in EXTRA_CHANNELS]

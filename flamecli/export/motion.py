@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..params import BadInput
+from ..config.params import BadInput
 from . import Exporter
 
 MOTION_IMAGE = "flipbook_motion.png"

@@ -1,4 +1,4 @@
-"""The exporters of one render, as :func:`flamecli.render.cli.run_render` drives them.
+"""The exporters of one render, as :func:`flamecli.render.run.run_render` drives them.
 
 ``ExportSession.from_options`` parses ``--format``, ``--export`` and ``--motion-vectors`` and
 checks every library before the simulation starts; ``begin`` once the grid and camera are
@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..params import BadInput
+from ..config.params import BadInput
 from . import EXPORTERS, ExportContext, FrameExporter, frame_name, make_exporters, parse_exports, parse_formats
 
 

@@ -303,7 +303,7 @@ class VdbExporter(Exporter):
 
     def __init__(self, compression: str = "zip", velocity: bool = True) -> None:
         if compression not in COMPRESSIONS:
-            from ..params import BadInput
+            from ..config.params import BadInput
 
             raise BadInput(f"VDB compression {compression!r}: expected one of {', '.join(COMPRESSIONS)}")
         self.compression = compression

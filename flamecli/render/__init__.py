@@ -11,7 +11,7 @@ Nothing here imports OpenGL or compiles a kernel at import time.
 """
 from .camera import Camera, View, fit_camera
 from .colour import Ramp, Transfer, blackbody_ramp, parse_ramp, ramp_from_png, ramp_from_stops, thesis_ramp, to_srgb8
-from .settings import RENDER_PARAMS, RenderSettings, render_space, resolve_settings
+from ..config.render import RENDER_PARAMS, RenderSettings, render_space, resolve_settings
 from .volume import Volume, VolumeGrid, splat_particles, volume_from_fields
 
 __all__ = [

@@ -29,7 +29,7 @@ import numpy as np
 
 from .camera import Camera, fit_camera
 from .colour import Transfer, parse_ramp, to_srgb8
-from .settings import resolve_settings
+from ..config.render import resolve_settings
 from .synthetic import FLAME_PARAMS, FLAME_SUPPORT_RADIUS, flame_cloud
 from .volume import VolumeGrid, splat_particles
 
@@ -83,7 +83,7 @@ def bench_render(sizes: Sequence[tuple[int, int]] = ((256, 256), (512, 512)),
         "splat_ms": splat_ms, "reference_step": REFERENCE_STEP, "cases": [], "encode_ms": {},
         "frame_ms": {},
     }
-    from ..params import ParamSpace
+    from ..config.params import ParamSpace
 
     def own(name: str) -> dict:
         cls = reg.get("renderer", name).cls
@@ -159,52 +159,6 @@ def bench_render(sizes: Sequence[tuple[int, int]] = ((256, 256), (512, 512)),
                 if close:
                     close()
     return result
-
-
-def bench_default_render(sets: Sequence[str] = (), preset: str = "default", options: Sequence[str] = ()) -> dict:
-    """``flame render --preset PRESET`` with its default options (plus ``--set`` values, and
-    ``options``, other command options: for tests), timed after a warm-up; returns ``{"command", "wall_seconds", "simulated_seconds", "preroll_seconds",
-    "duration_seconds", "realtime_factor", "warmup_seconds", "frames", "size", "renderer",
-    "particles", "stage_seconds"}``."""
-    import json
-    import tempfile
-    from pathlib import Path
-
-    from click.testing import CliRunner
-
-    from ..cli import main
-
-    extra = [a for kv in sets for a in ("--set", kv)]
-    runner = CliRunner()
-
-    def render(folder, *options):
-        args = ["render", "--preset", preset, "--out", str(folder), *options, *extra, "--json", "--quiet"]
-        t0 = time.perf_counter()
-        res = runner.invoke(main, args, catch_exceptions=False)
-        wall = time.perf_counter() - t0
-        if res.exit_code != 0:
-            from ..params import BadInput
-
-            raise BadInput(f"flame {' '.join(args)} failed (exit {res.exit_code}): {res.stderr.strip()[-500:]}")
-        return json.loads(res.stdout), wall
-
-    with tempfile.TemporaryDirectory(prefix="flamecli-bench-render-") as tmp:
-        # the same preset and renderer, a few small frames: compiles (or loads) every kernel
-        _, warm = render(Path(tmp) / "warm", "--duration", "0.1", "--size", "32x32")
-        manifest, wall = render(Path(tmp) / "run", *options)
-    seq = manifest["sequence"]
-    preroll = seq["preroll_steps"] * seq["dt"]
-    duration = seq["duration"] if seq["duration"] is not None else seq["steps"] * seq["dt"]
-    compile_s = manifest["simulation"]["compile_seconds"]
-    simulated = preroll + duration
-    wall_run = wall - compile_s  # nothing is left to compile after the warm-up; subtracted if anything was
-    return {"command": " ".join(["flame render --preset", preset, *options, *extra]),
-            "wall_seconds": wall_run, "compile_seconds": compile_s, "warmup_seconds": warm,
-            "preroll_seconds": preroll, "duration_seconds": duration, "simulated_seconds": simulated,
-            "realtime_factor": wall_run / simulated if simulated > 0 else None,
-            "frames": seq["frame_count"], "size": manifest["render"]["size"],
-            "renderer": manifest["renderer"]["name"], "particles": manifest["simulation"]["particles"],
-            "stage_seconds": manifest["stage_seconds"]}
 
 
 def format_bench(result: dict) -> str:

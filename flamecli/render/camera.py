@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from ..params import BadInput
+from ..config.params import BadInput
 
 #: Fraction of the image the fitted flame fills on its tighter axis.
 FIT_FILL = 0.9

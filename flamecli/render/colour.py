@@ -25,7 +25,7 @@ from typing import Any, Sequence
 import numba as nb
 import numpy as np
 
-from ..params import BadInput
+from ..config.params import BadInput
 
 LUT_SIZE = 256
 

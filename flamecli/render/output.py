@@ -30,8 +30,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ..cli_common import clean_json
-from ..params import BadInput
+from ..io import clean_json
+from ..config.params import BadInput
 
 MARKER = ".flamecli-render"
 FRAME_PATTERN = "frame_{:05d}.png"

@@ -17,7 +17,7 @@ import sys
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
-from ..params import BadInput
+from ..config.params import BadInput
 from ..plugins import Registry, registry as default_registry
 
 PROBE_TIMEOUT_S = 60.0
@@ -26,7 +26,7 @@ PROBE_TIMEOUT_S = 60.0
 # so the probe tests exactly what rendering needs.
 _PROBE_CODE = r"""
 import json, sys
-from flamecli_plugins.render_gl import GLRenderer
+from flamecli_plugins.renderers.gl import GLRenderer
 print("FLAMECLI_GL_PROBE " + json.dumps(GLRenderer(platform=sys.argv[1]).check()))
 """
 
@@ -88,7 +88,7 @@ def probe_gl(platforms: tuple[str, ...] | None = None, timeout: float = PROBE_TI
 
 def _settings_for(info_cls: type, settings: Mapping[str, Any]) -> dict[str, Any]:
     """The plugin's own settings from prefixed keys (``gl.slices``), validated."""
-    from ..params import ParamSpace
+    from ..config.params import ParamSpace
 
     name = info_cls.name
     space = ParamSpace.of(info_cls.params, prefix=name)

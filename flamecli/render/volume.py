@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numba as nb
 import numpy as np
 
-from ..params import BadInput
+from ..config.params import BadInput
 
 #: Voxels per side of an empty-space-skipping block (see :func:`block_occupancy`).
 #: How far beyond the outermost particles (in support radii) the default camera frames.

@@ -60,7 +60,7 @@ class ServeConfig:
     #: Jobs' processes run this much nicer than the server and its workers, so that the API
     #: answers (and the workers renew their leases) first on a machine the renders fill.
     job_nice: int = 5
-    limits: Any = None  # flamecli.jobs.Limits; None: its defaults
+    limits: Any = None  # flamecli.runs.jobs.Limits; None: its defaults
     #: A Dask scheduler's address, or ``local[:N]``: the workers' jobs run there (issue 17).
     cluster: str | None = None
 
@@ -119,10 +119,10 @@ def _errors(*codes: int) -> dict:
 
 def job_body_schema(limits) -> dict:
     """The request body of ``POST /jobs`` as JSON Schema, from the same declarations that
-    validate it (the knobs' ranges, the operator's limits); :func:`flamecli.jobs.validate_job`
+    validate it (the knobs' ranges, the operator's limits); :func:`flamecli.runs.jobs.validate_job`
     is the full check (and names the field when it fails)."""
-    from ..jobs import KINDS, OPTION_KEYS
-    from ..scene import KNOB_PARAMS
+    from ..runs.jobs import KINDS, OPTION_KEYS
+    from ..config.scene import KNOB_PARAMS
 
     number = {"type": "number"}
     option_types = {
@@ -190,7 +190,7 @@ class WorkerPool:
         #: a few CPU seconds) start after that, so that they do not slow the server's start
         self.start_when = start_when
         if config.cluster:
-            from ..distributed import parse_cluster
+            from ..runs.distributed import parse_cluster
 
             kind, where = parse_cluster(config.cluster)
             if kind == "local":
@@ -298,7 +298,7 @@ class _Service:
     @property
     def limits(self):
         if self._limits is None:
-            from ..jobs import Limits
+            from ..runs.jobs import Limits
 
             self._limits = Limits()
         return self._limits
@@ -480,7 +480,7 @@ def create_app(data_dir: str | os.PathLike, config: ServeConfig | None = None, *
         return await run_in_threadpool(_submit, data)
 
     def _submit(data: Any) -> dict:
-        from ..jobs import JobError, validate_job
+        from ..runs.jobs import JobError, validate_job
 
         try:
             job = validate_job(data, svc.limits)
@@ -572,16 +572,16 @@ def create_app(data_dir: str | os.PathLike, config: ServeConfig | None = None, *
     @app.get("/presets")
     def presets() -> dict[str, Any]:
         """What `flame presets --json` shows."""
-        from ..presets import list_presets
+        from ..config.presets import list_presets
 
         return {"presets": list_presets()}
 
     @app.get("/params")
     def params() -> dict[str, Any]:
         """What `flame params --json` shows."""
-        from ..cli_common import clean_json
+        from ..io import clean_json
         from ..plugins import registry
-        from ..scene import KNOB_SPACE, full_space
+        from ..config.scene import KNOB_SPACE, full_space
 
         space = full_space(registry())
         return clean_json({"params": [p.as_dict() for p in KNOB_SPACE] + [p.as_dict() for p in space]})
@@ -589,7 +589,7 @@ def create_app(data_dir: str | os.PathLike, config: ServeConfig | None = None, *
     @app.get("/plugins")
     def plugins() -> dict[str, Any]:
         """What `flame plugins --json` shows."""
-        from ..cli_common import clean_json
+        from ..io import clean_json
         from ..plugins import KINDS, registry
 
         out: dict[str, list] = {kind: [] for kind in KINDS}
@@ -638,7 +638,7 @@ def create_app(data_dir: str | os.PathLike, config: ServeConfig | None = None, *
 def _warm() -> None:
     """Import the validators and load the plugin registry once, so the first POST is quick."""
     try:
-        from ..jobs import validate_job
+        from ..runs.jobs import validate_job
 
         validate_job({"kind": "render"})
     except Exception:

@@ -9,8 +9,9 @@ from pathlib import Path
 
 import click
 
-from ..cli_common import declared_option, handle_errors, probe_folder
-from ..params import BadInput
+from ..cli.options import declared_option, handle_errors
+from ..io import probe_folder
+from ..config.params import BadInput
 
 DEFAULT_PORT = 8750
 MIN_TOKEN_CHARS = 16
@@ -48,7 +49,7 @@ def check_cluster(cluster: str | None) -> str | None:
     import os
     import socket
 
-    from ..distributed import CONNECT_TIMEOUT, ENV_CLUSTER, parse_cluster
+    from ..runs.distributed import CONNECT_TIMEOUT, ENV_CLUSTER, parse_cluster
 
     if cluster is None:
         cluster = os.environ.get(ENV_CLUSTER) or None
@@ -148,7 +149,7 @@ def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, 
     except ImportError as exc:
         raise BadInput(f"flame serve needs FastAPI and uvicorn ({exc.name} is missing): "
                        f"pip install 'flamecli[serve]'") from None
-    from ..jobs import Limits
+    from ..runs.jobs import Limits
     from .app import ServeConfig, create_app
 
     config = ServeConfig(workers=workers, token=token, max_queued=max_queued, max_body_bytes=max_body,
@@ -186,7 +187,7 @@ def register(main: click.Group) -> None:
 def run_alone() -> None:
     """``flame serve`` without the rest of the ``flame`` group (and its numpy and numba
     imports): a group of this one command, with the group's error handling; exits."""
-    from ..cli_common import FlameGroup
+    from ..cli.options import FlameGroup
 
     group = FlameGroup(name="flame", commands={"serve": serve},
                        context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})

@@ -1,7 +1,7 @@
 """The job store: one SQLite database (standard library, WAL mode) under ``--data``, shared
 by the server and its worker processes.
 
-A job is a row: its spec (the validated :class:`~flamecli.jobs.Job` as JSON), its state
+A job is a row: its spec (the validated :class:`~flamecli.runs.jobs.Job` as JSON), its state
 (``queued`` -> ``running`` -> ``done`` | ``failed``; ``cancelled`` from either of the
 first two) and, while running, a *lease*: the worker that claimed it and when the claim
 runs out.  A worker renews its lease while the job runs; a job whose lease ran out (its

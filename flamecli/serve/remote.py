@@ -80,7 +80,7 @@ def run_task(payload: dict[str, Any]) -> dict[str, Any]:
     (seconds), ``nice``, ``threads`` (the operator's cap, or None)."""
     from dataclasses import replace
 
-    from ..jobs import job_argv, validate_job
+    from ..runs.jobs import job_argv, validate_job
     from .worker import _job_process_setup, unlimited_limits
 
     start = time.monotonic()
@@ -144,7 +144,7 @@ def connect(address: str, timeout: float):
     """A Dask client of ``address`` (BadInput naming it when no scheduler answers)."""
     import distributed
 
-    from ..params import BadInput
+    from ..config.params import BadInput
 
     try:
         return distributed.Client(address, timeout=timeout, set_as_default=False)
@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> None:
 
     import distributed
 
-    from ..dask_worker import cores
+    from ..runs.dask_worker import cores
 
     ap = argparse.ArgumentParser(prog="python -m flamecli.serve.remote")
     ap.add_argument("--local", type=int, default=None)

@@ -49,7 +49,7 @@ SERVE_PLUGIN = "flamecli-serve-worker-setup"
 
 def unlimited_limits():
     """A job's limits were checked on submission: when it runs, it is checked for sense only."""
-    from ..jobs import Limits
+    from ..runs.jobs import Limits
 
     return Limits(max_side=10 ** 6, max_frames=10 ** 12, max_duration=math.inf, max_particles=10 ** 15,
                   max_seeds=10 ** 6)
@@ -135,8 +135,8 @@ class Worker:
         """With a cluster: connect, and set its workers up (threads, numba cache, one tiny
         render to warm it) before the first job; registered under one name, so that the
         server's other workers find it done."""
-        from ..cli_batch import warm_render
-        from ..dask_worker import WorkerSetup
+        from ..cli.batch import warm_render
+        from ..runs.dask_worker import WorkerSetup
         from .remote import connect
 
         timeout = float(os.environ.get("FLAMECLI_CLUSTER_TIMEOUT") or CLUSTER_TIMEOUT)
@@ -182,7 +182,7 @@ class Worker:
 
     # ---------------------------------------------------------------- one job
     def run_job(self, job: dict, heartbeat: _Heartbeat | None = None) -> None:
-        from ..jobs import job_args, validate_job
+        from ..runs.jobs import job_args, validate_job
 
         job_id = job["id"]
         out, run = job_dir(self.data, job_id), run_dir(self.data, job_id)
@@ -337,8 +337,8 @@ def _warm() -> None:
     """Import the validators, the plugin registry and the command line before the first
     claim: a job then starts as a fork of this process with all of it loaded."""
     try:
-        from .. import cli  # noqa: F401  (the job's command; its numba kernels load in the job)
-        from ..jobs import validate_job
+        from ..cli import flame as cli  # noqa: F401  (the job's command; its numba kernels load in the job)
+        from ..runs.jobs import validate_job
 
         validate_job({"kind": "render"})
     except Exception:
@@ -393,7 +393,7 @@ class _ForkedJob:
             for fd in (null, out_fd, err_fd):
                 os.close(fd)
             sys.argv = ["flame", *self.args]
-            from ..cli import main
+            from ..cli.flame import main
 
             main.main(self.args, prog_name="flame")
             code = 0

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from flamecli import pbf
-from flamecli.kernels import poly6, spiky_grad_scale, support_radius, viscosity_laplacian
+from flamecli.sph import pbf
+from flamecli.sph.kernels import poly6, spiky_grad_scale, support_radius, viscosity_laplacian
 from flamecli.interfaces import NeighbourList
-from flamecli.presets import load_preset
+from flamecli.config.presets import load_preset
 from flamecli.solver import Simulation
 
 M, RHO0 = 0.001, 1.0  # table 3.2

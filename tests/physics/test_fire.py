@@ -1,4 +1,4 @@
-"""The stages beyond the thesis (flamecli/fire.py), each on a hand-made case whose answer is
+"""The stages beyond the thesis (flamecli/sph/fire.py), each on a hand-made case whose answer is
 known independently of the code, and each switched off by a zero parameter."""
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from flamecli import fire, pbf
-from flamecli.kernels import support_radius
-from flamecli.presets import load_preset
-from flamecli.scene import TIME_POWERS, Scene, to_time_scale
+from flamecli.sph import fire, pbf
+from flamecli.sph.kernels import support_radius
+from flamecli.config.presets import load_preset
+from flamecli.config.scene import TIME_POWERS, Scene, to_time_scale
 from flamecli.solver import STAGES, Simulation
-from flamecli_plugins.neighbours_brute import BruteNeighbours
+from flamecli_plugins.neighbours.brute import BruteNeighbours
 
 M, RHO0 = 0.001, 1.0
 H = support_radius(M, RHO0, 30)

@@ -1,0 +1,486 @@
+"""The body of ``flame render``: option parsing helpers and :func:`run_render`.
+
+The click command itself lives with the other commands (``flamecli/cli/flame.py``) and stays a
+thin layer: it builds a simulation factory from the scene options and passes the parsed
+options here.  Everything a user can get wrong raises :class:`~flamecli.config.params.BadInput`
+with the option, the value and what was expected.
+
+A sequence: ``preroll`` steps (not rendered; the flame establishes itself), then
+``--duration`` simulated seconds at ``--fps`` frames per second: frame ``k`` is the state
+``k / fps`` seconds after the pre-roll (the nearest step; ``frames[].time`` in the manifest
+is the actual time after the pre-roll, ``frames[].sim_time`` the simulation's clock), so
+playing the frames at ``--fps`` shows the flame at its simulated speed.  ``--steps`` and
+``--every`` are the expert override (frame ``i`` after ``(i + 1) * every`` steps).  The
+voxel grid and the camera are fitted once, to the flame's extent over the whole sequence.
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from .. import __version__
+from ..export.session import ExportSession
+from ..config.params import BadInput
+from . import output
+from .camera import Camera, box_corners, fit_camera
+from .colour import Transfer, parse_ramp, to_srgb8
+from .select import select_renderer
+from ..config.render import resolve_settings
+from .volume import VolumeGrid, splat_particles
+
+MANIFEST_FORMAT = "flamecli.render/1"
+SIZE_LIMITS = (8, 8192)
+#: Warn when more than this fraction of the particles falls outside the fitted grid.
+CLIP_WARN_FRACTION = 0.005
+
+
+# --------------------------------------------------------------------------- parsing
+def parse_size(text: Any) -> tuple[int, int]:
+    """``--size WxH`` (e.g. ``512x512``) -> ``(width, height)``."""
+    if isinstance(text, (tuple, list)) and len(text) == 2:
+        w, h = text
+    else:
+        parts = str(text).lower().replace(" ", "").split("x")
+        if len(parts) != 2 or not all(p.isdigit() for p in parts):
+            raise BadInput(f"--size {text!r}: expected WIDTHxHEIGHT in pixels, e.g. 512x512")
+        w, h = (int(p) for p in parts)
+    lo, hi = SIZE_LIMITS
+    if not (lo <= int(w) <= hi and lo <= int(h) <= hi):
+        raise BadInput(f"--size {text!r}: width and height must each be in [{lo}, {hi}] pixels")
+    return int(w), int(h)
+
+
+_CAMERA_KEYS = ("distance", "elevation", "azimuth", "fov")
+
+
+def parse_camera(text: Any) -> Camera:
+    """``--camera distance=6,elevation=10,azimuth=30,fov=30`` -> :class:`Camera`; any subset
+    of the keys, the rest default (distance ``auto``: fit the flame into the picture)."""
+    if isinstance(text, Camera):
+        return text
+    if text is None or text == "":
+        return Camera()
+    if isinstance(text, Mapping):
+        items = dict(text)
+    else:
+        items = {}
+        for part in str(text).split(","):
+            if not part.strip():
+                continue
+            if "=" not in part:
+                raise BadInput(f"--camera {text!r}: expected KEY=VALUE pairs separated by commas "
+                               f"(keys: {', '.join(_CAMERA_KEYS)}), e.g. distance=6,elevation=10")
+            key, value = (s.strip() for s in part.split("=", 1))
+            if key in items:
+                raise BadInput(f"--camera {text!r}: {key!r} is given twice")
+            items[key] = value
+    unknown = set(items) - set(_CAMERA_KEYS)
+    if unknown:
+        raise BadInput(f"--camera {text!r}: unknown key(s) {', '.join(sorted(unknown))}; "
+                       f"allowed: {', '.join(_CAMERA_KEYS)}")
+    values: dict[str, Any] = {}
+    for key, value in items.items():
+        if key == "distance" and str(value).lower() == "auto":
+            values[key] = None
+            continue
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise BadInput(f"--camera {key}={value!r} is not a number"
+                           + (" (or 'auto')" if key == "distance" else "")) from None
+        if not math.isfinite(number):
+            raise BadInput(f"--camera {key}={value!r} is not finite")
+        values[key] = number
+    try:
+        return Camera(**values)
+    except BadInput as exc:
+        raise BadInput(f"--camera {text!r}: {exc}") from None
+
+
+def parse_flipbook(text: Any) -> tuple[int, int] | None:
+    """``--flipbook COLSxROWS`` (e.g. ``8x4``) -> ``(cols, rows)``; None/empty: no sheet."""
+    if text is None or text == "":
+        return None
+    if isinstance(text, (tuple, list)) and len(text) == 2:
+        cols, rows = text
+    else:
+        parts = str(text).lower().replace(" ", "").split("x")
+        if len(parts) != 2 or not all(p.isdigit() for p in parts):
+            raise BadInput(f"--flipbook {text!r}: expected COLSxROWS, e.g. 8x4")
+        cols, rows = (int(p) for p in parts)
+    if not (1 <= int(cols) <= 256 and 1 <= int(rows) <= 256):
+        raise BadInput(f"--flipbook {text!r}: columns and rows must each be in [1, 256]")
+    return int(cols), int(rows)
+
+
+def parse_preview(text: Any) -> str | None:
+    """``--preview gif|apng`` (or none)."""
+    if text is None or text == "" or str(text).lower() == "none":
+        return None
+    kind = str(text).lower()
+    if kind not in output.PREVIEWS:
+        raise BadInput(f"--preview {text!r}: expected one of {', '.join(output.PREVIEWS)} (or none)")
+    return kind
+
+
+def _positive_int(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise BadInput(f"{name} {value!r}: expected an integer >= {minimum}")
+    return int(value)
+
+
+# --------------------------------------------------------------------------- the run
+#: Defaults of the time-based schedule (``--duration``, ``--fps``) and their allowed ranges.
+DEFAULT_DURATION_S = 4.0
+DEFAULT_FPS = 30.0
+DURATION_RANGE_S = (0.0, 600.0)  # (exclusive, inclusive]
+FPS_RANGE = (0.0, 240.0)  # (exclusive, inclusive]
+#: ``--size auto``: the longer side in pixels; the other follows the flame's aspect.
+AUTO_LONG_SIDE = 512
+#: The grid and the camera frame the box of this percentile (and 100 minus it) of the
+#: glowing gas's positions over the whole sequence, but for its top, the highest glowing gas
+#: (decision: the tip is the flame's intermittent tongues, the highest 0.1% of its gas, and
+#: the percentile flattened them against the frame's top edge).
+FRAME_PERCENTILE = 99.9
+#: ... grown by this fraction of its size on every side (decision: the flickering tip pokes
+#: above the percentile box for a frame or two; at resolution 4 the support radius alone, the
+#: old margin, left it touching the frame's top edge)
+FRAME_PAD = 0.05
+#: A render keeps every frame's particles (float32 positions and temperatures) so that the
+#: grid and the camera frame the whole sequence; refuse a render that would need more.
+SNAPSHOT_BYTES_LIMIT = 4 * 2 ** 30
+
+
+def _number_in(name: str, value: Any, low: float, high: float, unit: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise BadInput(f"{name} {value!r} is not a number (allowed ({low:g}, {high:g}] {unit})") from None
+    if not (math.isfinite(number) and low < number <= high):
+        raise BadInput(f"{name} {value!r} is out of range: allowed ({low:g}, {high:g}] {unit}")
+    return number
+
+
+def frame_schedule(dt: float, *, duration: Any = None, fps: Any = DEFAULT_FPS, steps: Any = None,
+                   every: Any = None) -> list[int]:
+    """The step (counted after the pre-roll) each frame shows.
+
+    Time-based (the default): ``round(duration * fps)`` frames, frame ``k`` at ``k / fps``
+    simulated seconds after the pre-roll, rounded to the nearest step (frame 0 is the state
+    right after the pre-roll).  Expert override: ``steps`` and/or ``every`` given, frame
+    ``i`` shows the state ``(i + 1) * every`` steps after the pre-roll, ``steps // every``
+    frames."""
+    fps = _number_in("--fps", fps, *FPS_RANGE, "frames per second")
+    if steps is not None or every is not None:
+        every = _positive_int("--every", 1 if every is None else every, 1)
+        steps = _positive_int("--steps", every if steps is None else steps, 1)
+        if steps // every < 1:
+            raise BadInput(f"--steps {steps} with --every {every} renders no frame: --steps must be at least --every")
+        return [(i + 1) * every for i in range(steps // every)]
+    duration = _number_in("--duration", DEFAULT_DURATION_S if duration is None else duration,
+                          *DURATION_RANGE_S, "seconds")
+    n = max(1, int(round(duration * fps)))
+    return [int(round(k / (fps * dt))) for k in range(n)]
+
+
+def auto_size(lo, hi, camera: Camera, long_side: int = AUTO_LONG_SIDE) -> tuple[int, int]:
+    """A frame size whose aspect follows the box ``[lo, hi]`` as the camera sees it: the
+    longer side ``long_side`` pixels, the other rounded to a multiple of 8."""
+    _, right, up = camera.basis()
+    corners = box_corners(lo, hi)
+    w = float(np.ptp(corners @ right))
+    h = float(np.ptp(corners @ up))
+    if not (w > 0 and h > 0):
+        return long_side, long_side
+    lo_px, hi_px = SIZE_LIMITS
+    if h >= w:
+        return max(lo_px, min(hi_px, 8 * max(1, round(long_side * w / h / 8)))), long_side
+    return long_side, max(lo_px, min(hi_px, 8 * max(1, round(long_side * h / w / 8))))
+
+
+def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, every: int | None = None,
+               duration: float | None = None, preroll: int = 100, out_dir: str | Path,
+               size: Any = "auto", renderer: str = "auto", ramp: Any = "blackbody", camera: Any = None,
+               fps: float = DEFAULT_FPS, preview: Any = None, flipbook: Any = None, overwrite: bool = False,
+               quiet: bool = False, settings: Mapping[str, Any] | None = None,
+               ramp_base_dir: str | Path | None = None, on_start: Callable | None = None,
+               step_callback: Callable | None = None, on_frame: Callable | None = None,
+               formats: Any = None, exports: Any = None, motion_vectors: bool = False,
+               vdb_compression: str = "zip", vdb_velocity: bool = True, exr_channels: Any = ()) -> dict:
+    """Simulate and render a sequence into ``out_dir``; returns the manifest (also written
+    to ``out_dir/manifest.json``, last).
+
+    The frames are ``--duration`` seconds at ``--fps`` (see :func:`frame_schedule`; ``steps``
+    and ``every`` override).  The whole sequence is simulated first, keeping each frame's
+    particles, so that the voxel grid and the camera frame the flame's extent over the whole
+    sequence (a tip that flickers higher later is never cut off); then every frame is
+    rendered with that one grid, camera and exposure.  ``size`` ``auto`` follows the flame's
+    aspect (longer side :data:`AUTO_LONG_SIDE`).
+
+    ``settings`` holds prefixed parameter values (``render.opacity``, ``gl.slices``,
+    ``raymarch.step``) on top of those in the simulation's resolved ``params``.
+    ``ramp`` is a built-in name, a PNG strip path or a list of ``[t, r, g, b]`` stops.
+    Hooks (for recording the run): ``on_start(sim)`` once the simulation exists,
+    ``step_callback(sim)`` after every step, ``on_frame(rgba8, frame)`` after every frame
+    (``frame`` is the manifest's entry: file, step, time, particles).
+
+    Exports (:mod:`flamecli.export`, docs/exports.md): ``formats`` ``png`` (default), ``exr``
+    or both; ``exports`` ``vdb``, ``ply`` or both; ``motion_vectors`` (with ``flipbook``); each
+    file is listed in its frame's ``files`` with format and channels (``vdb_compression``
+    ``zip`` or ``none``; ``vdb_velocity`` adds a velocity grid; ``exr_channels``: extra EXR
+    channels ``temperature``, ``Z``).  A missing library is a
+    ``BadInput`` naming the extra to install, raised before the simulation starts.
+    """
+    from .look import (
+        PARTICLES_FILE,
+        look_of_frames,
+        look_of_particle_snapshots,
+        save_particles,
+    )
+
+    t_start = time.perf_counter()
+    preroll = _positive_int("--preroll", preroll, 0)
+    auto = size is None or str(size).lower() == "auto"
+    width, height = (0, 0) if auto else parse_size(size)
+    cam_spec = parse_camera(camera)
+    sheet = parse_flipbook(flipbook)
+    preview_kind = parse_preview(preview)
+    # the exporters' libraries are checked here, before anything is simulated
+    session = ExportSession.from_options(formats, exports, motion_vectors, flipbook=sheet, preview=preview_kind,
+                                         vdb_compression=vdb_compression, vdb_velocity=vdb_velocity,
+                                         exr_channels=exr_channels)
+    fps = _number_in("--fps", fps, *FPS_RANGE, "frames per second")
+    colour_ramp = parse_ramp(ramp, base_dir=ramp_base_dir)
+    say = output.stderr_say(quiet)
+
+    sim = sim_factory()
+    schedule = frame_schedule(float(sim.dt), duration=duration, fps=fps, steps=steps, every=every)
+    n_frames = len(schedule)
+    if sheet is not None:
+        output.flipbook_frames(n_frames, *sheet)  # too few frames fails now, not after the run
+    out = output.prepare_out_dir(out_dir, overwrite)
+    session.start(out, n_frames, sheet)
+    if on_start is not None:
+        on_start(sim)
+    values = {**dict(getattr(sim, "params", {}) or {}), **dict(settings or {})}
+    rs = resolve_settings(values, sim.params, float(sim.h))
+    splat_radius = float(sim.h) * rs.kernel_scale  # the render's reconstruction kernel
+    transfer = Transfer(colour_ramp, rs.opacity, rs.exposure)
+    # the temperature the picture makes visible (the look meter's particle silhouette)
+    t_vis = rs.visible_temperature or rs.t_cool + transfer.visible_fraction() * (rs.t_hot - rs.t_cool)
+    engine, engine_info = select_renderer(renderer, values, say=say)
+    stage = {"preroll": 0.0, "simulate": 0.0, "splat": 0.0, "render": 0.0, "encode": 0.0,
+             "export": 0.0, "preview": 0.0, "flipbook": 0.0}
+    frames: list[dict] = []
+    clip_warned = False
+    from ..io import Progress
+
+    try:
+        t0 = time.perf_counter()
+        if preroll:
+            sim.run(preroll, callback=step_callback)
+        stage["preroll"] = time.perf_counter() - t0
+        time_after_preroll = float(sim.time)
+        start_step = int(sim.step_index)
+        if sim.state.n == 0:
+            raise BadInput(f"no particles after a pre-roll of {preroll} steps: increase --preroll")
+        estimate = 16 * int(sim.state.n) * n_frames
+        if estimate > SNAPSHOT_BYTES_LIMIT:
+            raise BadInput(f"{n_frames} frames of about {sim.state.n:,} particles need about "
+                           f"{estimate / 2 ** 30:.1f} GiB to keep while the sequence is framed "
+                           f"(limit {SNAPSHOT_BYTES_LIMIT / 2 ** 30:.0f} GiB): shorten --duration or lower --fps")
+        # pass 1: simulate the whole sequence, keeping each frame's particles
+        snaps_x: list[np.ndarray] = []
+        snaps_T: list[np.ndarray] = []
+        progress = Progress(n_frames, "simulating", quiet=quiet)
+        try:
+            for offset in schedule:
+                t0 = time.perf_counter()
+                sim.run(start_step + offset - int(sim.step_index), callback=step_callback)
+                stage["simulate"] += time.perf_counter() - t0
+                snaps_x.append(np.asarray(sim.state.x, dtype=np.float32).copy())
+                snaps_T.append(np.asarray(sim.state.T, dtype=np.float32).copy())
+                frames.append({"file": output.FRAME_PATTERN.format(len(frames)), "step": int(sim.step_index),
+                               "time": float(sim.time) - time_after_preroll, "sim_time": float(sim.time),
+                               "particles": int(sim.state.n)})
+                t0 = time.perf_counter()
+                session.particles(len(frames) - 1, frames[-1], sim)  # PLY files; motion keeps velocities
+                stage["export"] += time.perf_counter() - t0
+                progress.update(1)
+        finally:
+            progress.close()
+        # the grid and the camera hold the gas that glows (hotter than the visible
+        # temperature): a cold particle flung far away must not shrink the flame in the picture
+        visible = [x[t > t_vis] for x, t in zip(snaps_x, snaps_T)]
+        nonempty = [x for x in visible if len(x)] or [x for x in snaps_x if len(x)]
+        if not nonempty:
+            raise BadInput("the flame has no particles in any frame: nothing to render")
+        # the grid and the camera frame the flame's extent over the whole sequence (fitted
+        # once), less the rarest outliers: the box of the 0.1 to 99.9th percentile of the
+        # glowing gas (a stray outside it is cut off, and warned about below)
+        gas = np.concatenate(nonempty)
+        box = np.percentile(gas, [100 - FRAME_PERCENTILE, FRAME_PERCENTILE], axis=0)
+        box[1, 1] = gas[:, 1].max()  # the top: the highest glowing gas of the sequence (the tip)
+        box = box + np.array([[-1.0], [1.0]]) * FRAME_PAD * (box[1] - box[0])
+        # the camera frames the box out to the support radius, where the splat ends
+        grid = VolumeGrid.fit(box, splat_radius, rs.voxel_size, rs.margin, reach=1.0)
+        if auto:
+            width, height = auto_size(grid.content_lo, grid.content_hi, cam_spec)
+        cam = fit_camera(cam_spec, grid.content_lo, grid.content_hi, (width, height))
+        splat_args = dict(support_radius=splat_radius, particle_mass=float(sim.params["particle_mass"]),
+                          rest_density=float(sim.params["rest_density"]), t_cool=rs.t_cool, t_hot=rs.t_hot)
+
+        session.begin(grid=grid, camera=cam, size=(width, height), settings=rs, transfer=transfer,
+                      engine=engine, frames=frames)
+        # pass 2: render every frame with the one grid, camera and transfer
+        progress = Progress(n_frames, "rendering", quiet=quiet)
+        images: list[np.ndarray] = []
+        try:
+            for i, frame in enumerate(frames):
+                t1 = time.perf_counter()
+                x, T = snaps_x[i].astype(np.float64), snaps_T[i].astype(np.float64)
+                volume = splat_particles(grid, x, T, **splat_args)
+                frame["clipped_particles"] = volume.clipped
+                t2 = time.perf_counter()
+                image = engine.render(volume, cam, transfer, (width, height))
+                t3 = time.perf_counter()
+                rgba8 = to_srgb8(image)
+                if session.png:
+                    output.write_png(out / frame["file"], rgba8)
+                images.append(rgba8)
+                t4 = time.perf_counter()
+                session.frame(i, frame, image, volume)  # EXR from the float image, VDB from the voxels
+                stage["export"] += time.perf_counter() - t4
+                if on_frame is not None:
+                    on_frame(rgba8, frame)
+                stage["splat"] += t2 - t1
+                stage["render"] += t3 - t2
+                stage["encode"] += t4 - t3
+                xv = visible[i]
+                cut = int(np.any((xv < grid.lo) | (xv > grid.hi), axis=1).sum()) if len(xv) else 0
+                if not clip_warned and len(xv) and cut > CLIP_WARN_FRACTION * len(xv) + 1:
+                    clip_warned = True
+                    output.stderr_warn(
+                        f"flame render: frame {i} (step {frame['step']}): {cut} of {len(xv)} visible "
+                        f"particles are outside the render grid and are cut off; raise render.margin")
+                progress.update(1)
+        finally:
+            progress.close()
+        runtime_info = dict(getattr(engine, "info", {}) or {})
+        t0 = time.perf_counter()
+        exports_meta = session.end()  # the motion-vector sheet
+        stage["export"] += time.perf_counter() - t0
+    finally:
+        close = getattr(engine, "close", None)
+        if close is not None:
+            close()
+
+    span = frames[-1]["time"] - frames[0]["time"]
+    seconds_per_frame = span / (n_frames - 1) if n_frames > 1 else (frames[0]["time"] or float(sim.dt))
+    times = [f["time"] for f in frames]
+    radius = float(sim.params.get("emitter_radius", 0.0)) or None
+    t0 = time.perf_counter()
+    look = look_of_frames(images, times, radius)
+    glow = (rs.t_cool, rs.t_hot)  # as the ramp's opacity: nothing at the cool end (burnout)
+    look_particles = look_of_particle_snapshots(snaps_x, snaps_T, t_vis, cam.view((width, height)), splat_radius,
+                                                times, radius, glow)
+    save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, splat_radius, glow)
+    stage["look"] = time.perf_counter() - t0
+    del images, snaps_x, snaps_T, visible
+    preview_name = None
+    if preview_kind:
+        t0 = time.perf_counter()
+        preview_name = output.write_preview(out, [f["file"] for f in frames], preview_kind, fps).name
+        stage["preview"] = time.perf_counter() - t0
+    sheet_meta = None
+    if sheet is not None:
+        t0 = time.perf_counter()
+        sheet_meta = output.write_flipbook(out, frames, *sheet, fps=fps,
+                                           simulated_seconds_per_frame=seconds_per_frame,
+                                           warn=output.stderr_warn, motion_vectors=exports_meta.get("motion"))
+        stage["flipbook"] = time.perf_counter() - t0
+    stage["total"] = time.perf_counter() - t_start
+
+    scene = sim.scene.to_preset()
+    scene.setdefault("plugins", {})["renderer"] = engine_info["name"]  # as resolved, not "auto"
+    simulated = frames[-1]["time"] + seconds_per_frame
+    manifest = {
+        "format": MANIFEST_FORMAT,
+        "flamecli_version": __version__,
+        "scene": scene,
+        "seed": _seed(sim),
+        "params": dict(sim.params),
+        "plugins": _plugin_versions(sim, engine_info),
+        "renderer": {**engine_info, "info": runtime_info},
+        "render": {
+            "size": [width, height],
+            "camera": cam.as_dict(),
+            "transfer": transfer.describe(),
+            "settings": rs.as_dict(),
+            "grid": grid.as_dict(),
+            "colour": "8-bit sRGB RGBA, straight (un-premultiplied) alpha, transparent background",
+        },
+        "sequence": {"preroll_steps": preroll, "time_after_preroll": time_after_preroll,
+                     "dt": float(sim.dt), "frame_count": n_frames,
+                     "duration": None if steps is not None or every is not None else n_frames / fps,
+                     "steps": int(sim.step_index) - start_step,
+                     "every": None if n_frames < 2 else (schedule[1] - schedule[0])},
+        "fps": fps,
+        "simulated_seconds_per_frame": seconds_per_frame,
+        "simulated_seconds_per_playback_second": seconds_per_frame * fps,
+        "frames": frames,
+        "particles_file": PARTICLES_FILE,
+        "look": {**look, "particles": look_particles},
+        "preview": preview_name,
+        "exports": exports_meta,
+        "flipbook": None if sheet_meta is None else {"image": output.FLIPBOOK_IMAGE,
+                                                     "sidecar": output.FLIPBOOK_JSON,
+                                                     "cols": sheet[0], "rows": sheet[1]},
+        "stage_seconds": stage,
+        "realtime_factor": stage["total"] / simulated if simulated > 0 else None,
+        "ms_per_frame": {k: 1e3 * stage[k] / n_frames for k in ("simulate", "splat", "render", "encode")},
+        "simulation": _report(sim),
+    }
+    output.write_json(out / output.MANIFEST, manifest)
+    return manifest
+
+
+def _seed(sim) -> int | None:
+    scene = getattr(sim, "scene", None)
+    for value in (getattr(scene, "seed", None), getattr(sim, "seed", None)):
+        if value is not None:
+            return int(value)
+    return None
+
+
+def _report(sim) -> dict:
+    report = getattr(sim, "report", None)
+    try:
+        return dict(report()) if callable(report) else {}
+    except Exception as exc:  # the manifest must still be written
+        return {"error": f"{type(exc).__name__}: {exc}"}
+
+
+def _plugin_versions(sim, engine_info: dict) -> dict:
+    """Name and version of every plugin the run used."""
+    from ..plugins import registry
+
+    used: dict[str, Any] = {}
+    plugins = dict(getattr(getattr(sim, "scene", None), "plugins", {}) or {})
+    plugins.pop("renderer", None)
+    reg = registry()
+    for kind, name in plugins.items():
+        try:
+            info = reg.get(kind, name)
+            used[kind] = {"name": name, "distribution": info.origin, "version": info.version}
+        except BadInput:
+            used[kind] = {"name": name, "distribution": None, "version": None}
+    used["renderer"] = {"name": engine_info["name"], "requested": engine_info["requested"],
+                        "distribution": engine_info["distribution"],
+                        "version": engine_info["distribution_version"],
+                        "plugin_version": engine_info["plugin_version"]}
+    return used

@@ -1,0 +1,168 @@
+"""Heat diffusion between flame particles, thesis eqs. 2.39-2.46 (Hochstetter 2017).
+
+eq. 2.39, per-particle conductivity k, viscosity-kernel Laplacian (eq. 2.16)::
+
+    dT_p/dt = 1/(rho_p c) sum_q 4 k_p k_q/(k_p + k_q) m/rho_q (T_q - T_p) lapW(|x_p - x_q|, h)
+
+Both time discretisations are written with one dt-scaled operator ``L`` (rows sum to zero):
+
+* explicit, eq. 2.40-2.41:        T^{n+1} = (I - L) T^n
+* backward Euler, eqs. 2.42-2.46: (I + L) T^{n+1} = T^n   (the thesis's ``A = I - D``, ``D = -L``)
+
+with ``L_pq = -a_pq``, ``L_pp = sum_q a_pq`` and ``a_pq`` of eq. 2.44.  All particles share one
+mass, so ``a_pq = a_qp`` and ``m (I + L)`` is symmetric positive definite: the form CG and AMG
+solve.  This module assembles ``L`` (the host's part: it knows the particles); the thermal
+plugins own the numerics that solve with it (plugins/thermal/kernels.py: Jacobi-preconditioned
+CG, the Gershgorin bound, power iteration).
+
+The assembly kernel is compiled twice by :func:`flamecli.sph.jit.kernel` (serial below
+``jit.PARALLEL_MIN`` rows, parallel above) and writes disjoint rows, so results are
+bit-identical whatever the thread count, schedule or threshold.
+"""
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+import scipy.sparse as sp
+
+from .jit import kernel
+from .kernels import viscosity_coef, viscosity_laplacian_c
+from ..interfaces import HeatProblem, NeighbourList
+
+
+
+# --------------------------------------------------------------------------- assembly
+def assemble(
+    x: np.ndarray,
+    rho: np.ndarray,
+    k: np.ndarray | float,
+    mass: float,
+    heat_capacity: float,
+    h: float,
+    dt: float,
+    nbrs: NeighbourList,
+    n_fluid: int,
+    T_old: np.ndarray | None = None,
+) -> HeatProblem:
+    """The backward-Euler heat problem of the ``n_fluid`` fluid particles (eqs. 2.42-2.46).
+
+    ``x``, ``rho`` and ``k`` (an array or one value) cover at least the fluid particles
+    (positions, SPH densities, conductivities); ``nbrs`` lists, for at least the first
+    ``n_fluid`` points, neighbours over all points, fluid first and then floor boundary
+    particles (indices >= n_fluid).  Boundary entries are never read, so ``x`` may hold the
+    fluid particles only.  All particles share one ``mass``.
+
+    **The floor is adiabatic** (a project decision; the thesis is silent): boundary neighbours
+    (``j >= n_fluid``) are skipped, so the boundary neither has nor exchanges heat and
+    ``sum_p m c T_p`` is conserved exactly by the implicit step.
+
+    Returns ``HeatProblem(L, weights, T_old, dt)`` with ``L`` an ``n_fluid x n_fluid``
+    ``scipy.sparse.csr_matrix`` in canonical form (sorted columns, diagonal stored in every
+    row, int32 indices) and ``weights = mass * ones``.  ``T_old`` is stored as given; when it
+    is omitted it is an empty array and must be set before solving
+    (``problem.T_old = T[:n_fluid]``); the solvers check its length.
+    """
+    n = int(n_fluid)
+    if nbrs.n_query < n:
+        raise ValueError(f"neighbour list covers {nbrs.n_query} points, fewer than n_fluid = {n}")
+    if len(x) < n or len(rho) < n:
+        raise ValueError(f"x ({len(x)}) and rho ({len(rho)}) must cover the {n} fluid particles")
+    if not (dt > 0.0 and mass > 0.0 and heat_capacity > 0.0 and h > 0.0):
+        raise ValueError("dt, mass, heat_capacity and h must be positive")
+    k_arr = np.broadcast_to(np.asarray(k, dtype=np.float64), (n,)) if np.ndim(k) == 0 else k
+    if len(k_arr) < n:
+        raise ValueError(f"k ({len(k_arr)}) must cover the {n} fluid particles")
+    if int(nbrs.offsets[n]) + n > np.iinfo(np.int32).max:
+        raise ValueError("heat operator too large for int32 CSR indices")
+    data, indices, indptr = assemble_csr(
+        np.ascontiguousarray(x, dtype=np.float64),
+        np.ascontiguousarray(rho, dtype=np.float64),
+        np.ascontiguousarray(k_arr, dtype=np.float64),
+        float(mass),
+        float(heat_capacity),
+        float(h),
+        float(dt),
+        nbrs.offsets,
+        nbrs.indices,
+        n,
+    )
+    L = sp.csr_matrix((data, indices, indptr), shape=(n, n))
+    L.has_canonical_format = True  # sorted, no duplicates: true by construction, not re-checked
+    T = np.empty(0) if T_old is None else np.asarray(T_old, dtype=np.float64)
+    return HeatProblem(L=L, weights=np.full(n, float(mass)), T_old=T, dt=float(dt))
+
+
+@kernel
+def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid):
+    """CSR arrays ``(data, indices, indptr)`` of ``L`` (see :func:`assemble`), rows in parallel.
+
+    eq. 2.44 with the thesis's typos read as intended (``Delta`` is dt, ``C`` is c)::
+
+        a_pq = dt/(rho_p c) * 4 k_p k_q/(k_p + k_q) * m/rho_q * lapW(|x_p - x_q|, h)
+
+    evaluated as ``(dt m / c) * hk * lapW * (1/rho_p * 1/rho_q)`` with
+    ``hk = 4 (k_p k_q)/(k_p + k_q)``: every product is commutative in p and q, so
+    ``a_pq == a_qp`` holds bit for bit and ``m (I + L)`` is exactly symmetric.
+    """
+    n = n_fluid
+    inv_rho = np.empty(n)
+    # pass 1: row lengths (fluid neighbours + the diagonal)
+    length = np.empty(n, dtype=np.int32)
+    for p in nb.prange(n):
+        inv_rho[p] = 1.0 / rho[p]
+        count = 1
+        for jj in range(offsets[p], offsets[p + 1]):
+            if nbr_indices[jj] < n:
+                count += 1
+        length[p] = count
+    indptr = np.empty(n + 1, dtype=np.int32)
+    indptr[0] = 0
+    for p in range(n):
+        indptr[p + 1] = indptr[p] + length[p]
+    nnz = indptr[n]
+    indices = np.empty(nnz, dtype=np.int32)
+    data = np.empty(nnz, dtype=np.float64)
+    coef = dt * mass / c
+    lap_c = viscosity_coef(h)  # eq. 2.16's constant, once (not per pair)
+    # pass 2: columns (sorted), then values in column order
+    for p in nb.prange(n):
+        start = indptr[p]
+        m = start
+        indices[m] = p
+        m += 1
+        for jj in range(offsets[p], offsets[p + 1]):
+            q = nbr_indices[jj]
+            if q < n:  # boundary neighbours skipped: adiabatic floor
+                # insertion sort: neighbour rows are short (~30-40) and often already sorted
+                pos = m
+                while pos > start and indices[pos - 1] > q:
+                    indices[pos] = indices[pos - 1]
+                    pos -= 1
+                indices[pos] = q
+                m += 1
+        kp = k[p]
+        xp, yp, zp = x[p, 0], x[p, 1], x[p, 2]
+        # unsigned entry and column indices: no wraparound checks (see _row_dot)
+        diag_at = np.uint64(start)
+        diag = 0.0
+        for jj in range(np.uint64(start), np.uint64(indptr[p + 1])):
+            q = np.uint64(indices[jj])
+            if q == p:
+                diag_at = jj
+                continue
+            dx = xp - x[q, 0]
+            dy = yp - x[q, 1]
+            dz = zp - x[q, 2]
+            r = math.sqrt(dx * dx + dy * dy + dz * dz)
+            kq = k[q]
+            ksum = kp + kq
+            a = 0.0
+            if ksum != 0.0:
+                hk = 4.0 * (kp * kq) / ksum  # harmonic-mean conductivity of eq. 2.39
+                a = coef * hk * viscosity_laplacian_c(r, h, lap_c) * (inv_rho[p] * inv_rho[q])  # eq. 2.44
+            data[jj] = -a
+            diag += a
+        data[diag_at] = diag
+    return data, indices, indptr

@@ -1,0 +1,1 @@
+"""Built-in mappers from the knobs to physical parameters (``flamecli.mapper``)."""

@@ -1,0 +1,1 @@
+"""Built-in neighbour searches (entry-point group ``flamecli.neighbours``)."""

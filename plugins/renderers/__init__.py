@@ -1,0 +1,1 @@
+"""Built-in renderers (entry-point group ``flamecli.renderer``)."""

@@ -1,0 +1,1 @@
+"""Built-in thermal solvers and their numerics (entry-point group ``flamecli.thermal``)."""

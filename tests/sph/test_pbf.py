@@ -1,0 +1,84 @@
+"""Position Based Fluids (eqs. 2.33-2.36): the constraint iterations on a compressed block,
+and the thesis-literal relaxation factor against the mass-consistent one (METHOD.md 9.2)."""
+import numpy as np
+import pytest
+
+from flamecli.sph import pbf
+from flamecli.sph.kernels import poly6, support_radius
+from flamecli_plugins.neighbours.brute import BruteNeighbours
+
+M, RHO0 = 0.001, 1.0
+H = support_radius(M, RHO0, 30)
+
+
+def block(compression=0.85, side=8):
+    s = 0.1 * compression
+    t = np.arange(side) * s
+    g = np.stack(np.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3)
+    return g + np.array([0.0, 1.0, 0.0])
+
+
+def iterate(pts, relaxation, iterations):
+    n = len(pts)
+    pts = pts.copy()
+    nbrs = BruteNeighbours().find(pts, H, n)
+    rho, lam, c, dp = np.empty(n), np.empty(n), np.empty(n), np.empty((n, 3))
+    errors, deltas = [], []
+    for _ in range(iterations):
+        pbf.constraint_lambda(pts, n, nbrs.offsets, nbrs.indices, M, np.zeros(0), H, RHO0, 1e-6, rho, lam, c)
+        errors.append(np.abs(c).mean())
+        pbf.constraint_delta(pts, n, nbrs.offsets, nbrs.indices, M, np.zeros(0), H, RHO0, lam, relaxation, 0.0,
+                             poly6((0.2 * H) ** 2, H), dp)
+        deltas.append(dp.copy())
+        pbf.apply_delta(pts, n, dp)
+    return np.array(errors), deltas, pts
+
+
+@pytest.mark.parametrize("relaxation", [0.001, 0.3, 0.5])
+@pytest.mark.parametrize("compression,side", [(0.85, 8), (0.9, 12)])
+def test_iterations_reduce_density_error_monotonically(relaxation, compression, side):
+    errors, _, _ = iterate(block(compression, side), relaxation, 10)
+    assert errors[0] > 0.2  # the block really is compressed
+    assert np.all(np.diff(errors) < 0), errors
+
+
+def test_mass_consistent_factor_holds_density_near_rest():
+    # relaxation 1 (mass-consistent PBF) removes most of the compression in one Jacobi
+    # iteration; Jacobi then overshoots at the free surface (each pair is corrected from
+    # both sides), so monotone decrease is only guaranteed for relaxation <= 0.5 (above)
+    errors, _, _ = iterate(block(), 1.0, 4)
+    assert errors[1] < 0.4 * errors[0]
+    assert errors.max() == errors[0]
+
+
+# The thesis-literal factor against eqs. 2.33-2.36 as printed, typed independently of the
+# code: tests/physics/test_equations.py::test_pbf_thesis_literal_equations_as_printed.
+
+
+def test_thesis_literal_factor_leaves_density_nearly_unchanged():
+    # METHOD.md 9.2: the literal reading makes every correction 1,000 times smaller, PBF is nearly off
+    errors, _, _ = iterate(block(), M, 5)
+    assert errors[-1] < errors[0]  # still the right direction
+    assert (errors[0] - errors[-1]) / errors[0] < 0.01
+
+
+def test_corrections_repel_compressed_particles():
+    pts = block(0.6, side=4)
+    _, deltas, out = iterate(pts, 1.0, 1)
+    centre = pts.mean(axis=0)
+    # each particle moves away from the block's centre
+    outward = np.einsum("ij,ij->i", deltas[0], pts - centre)
+    assert (outward >= -1e-15).all() and (outward > 0).mean() > 0.9
+
+
+def test_boundary_volume_of_a_regular_layer():
+    s = 0.1
+    t = np.arange(-10, 11) * s
+    gx, gz = np.meshgrid(t, t, indexing="ij")
+    layer = np.stack([gx.ravel(), np.zeros(gx.size), gz.ravel()], 1)
+    vol = pbf.boundary_volumes(layer, H)
+    centre = vol[len(vol) // 2]
+    # eq. 2.17: V_b = 1 / sum_b' W; hand sum for the centre particle
+    d2 = ((layer - layer[len(layer) // 2]) ** 2).sum(1)
+    assert centre == pytest.approx(1.0 / sum(poly6(r2, H) for r2 in d2 if r2 < H * H))
+    assert vol.max() > centre  # edge particles have fewer neighbours, so more volume
