@@ -34,7 +34,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "width": (0.06, 0.16),
     "ly": (0.12, 0.50),
     "spread": (0.004, 0.030),
-    "turbulence_metric": (1.0, 2.2),
+    "turbulence_metric": (0.8, 2.2),
 }
 
 

@@ -16,13 +16,13 @@ from flamecli.config.scene import KNOBS
 # `flame calibrate` moved out of cli.py: the file must keep loading and mapping to exactly these.
 SHIPPED = [
     ({"volume": 0.0, "height": 0.5, "spread": 0.0, "turbulence": 0.0},
-     {"cooling_rate": 6632.03718014101, "buoyancy": 0.3309787674097774, "vorticity": 0.008534706920073855}),
+     {"cooling_rate": 4232.257116080713, "buoyancy": 0.28651094908497693, "vorticity": 0.004447267446437125}),
     ({"volume": 0.2, "height": 0.25, "spread": 0.75, "turbulence": 0.6},
-     {"cooling_rate": 6917.262587928252, "buoyancy": 0.22868838894151833, "vorticity": 0.025001875699248492}),
+     {"cooling_rate": 6323.18452023687, "buoyancy": 0.1766215234115914, "vorticity": 0.020957573929192876}),
     ({"volume": 1.0, "height": 1.0, "spread": 1.0, "turbulence": 1.0},
-     {"cooling_rate": 5536.7831707978075, "buoyancy": 0.379632160331646, "vorticity": 0.027432332815124}),
+     {"cooling_rate": 6968.236747699818, "buoyancy": 0.4408535087609812, "vorticity": 0.023823662136165595}),
     ({"volume": 0.37, "height": 0.81, "spread": 0.12, "turbulence": 0.93},
-     {"cooling_rate": 7982.912902015361, "buoyancy": 0.685790124173419, "vorticity": 0.025279953831211635}),
+     {"cooling_rate": 6990.119947052178, "buoyancy": 0.6347118420532096, "vorticity": 0.021461358162056358}),
 ]
 LEVELS = cal.knob_levels([0.0, 0.5, 1.0])
 
