@@ -272,6 +272,10 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     transfer = Transfer(colour_ramp, rs.opacity, rs.exposure)
     # the temperature the picture makes visible (the look meter's particle silhouette)
     t_vis = rs.visible_temperature or rs.t_cool + transfer.visible_fraction() * (rs.t_hot - rs.t_cool)
+    # the camera frames all the gas that glows at all (1% of the hottest gas's light), not
+    # only what the look meter counts as visible: the faint glow above the visible tip must
+    # not touch the frame's edge
+    t_frame = min(t_vis, rs.t_cool + transfer.visible_fraction(0.01) * (rs.t_hot - rs.t_cool))
     engine, engine_info = select_renderer(renderer, values, say=say)
     stage = {"preroll": 0.0, "simulate": 0.0, "splat": 0.0, "render": 0.0, "encode": 0.0,
              "export": 0.0, "preview": 0.0, "flipbook": 0.0}
@@ -313,9 +317,9 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
                 progress.update(1)
         finally:
             progress.close()
-        # the grid and the camera hold the gas that glows (hotter than the visible
-        # temperature): a cold particle flung far away must not shrink the flame in the picture
-        visible = [x[t > t_vis] for x, t in zip(snaps_x, snaps_T)]
+        # the grid and the camera hold the gas that glows (hotter than t_frame): a cold
+        # particle flung far away must not shrink the flame in the picture
+        visible = [x[t > t_frame] for x, t in zip(snaps_x, snaps_T)]
         nonempty = [x for x in visible if len(x)] or [x for x in snaps_x if len(x)]
         if not nonempty:
             raise BadInput("the flame has no particles in any frame: nothing to render")

@@ -287,9 +287,10 @@ def test_interrupted_parallel_map_ends_its_workers_at_once():
     from flamecli.runs.parallel import parallel_map
 
     workers = []
+    before = set(mp.active_children())  # children of earlier tests are not this pool's
 
     def interrupt():
-        workers.extend(mp.active_children())
+        workers.extend(set(mp.active_children()) - before)
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):

@@ -200,7 +200,8 @@ def test_largest_dt_stays_finite_and_within_the_temperature_bounds():
     default.run(int(round(1.2 / default.dt)))
     v = np.linalg.norm(default.state.v[: default.state.n], axis=1)
     # (the report's cfl_max also holds the start-up's density projection, about 1-2)
-    assert v.max() * default.dt / default.h < 0.5 < r["cfl_max"], "the default step keeps CFL under 0.5"
+    # the stated bound: 0.6 (docs/look.md, decision 2; the default flame: 0.49-0.51)
+    assert v.max() * default.dt / default.h < 0.6 < r["cfl_max"], "the default step keeps CFL under 0.6"
 
 
 @pytest.mark.parametrize("exponent", [1.0, 2.0])
