@@ -89,7 +89,10 @@ def _encode(p, table, scale, out):  # pragma: no cover - compiled
     h, w = p.shape[0], p.shape[1]
     for i in range(h):
         for j in range(w):
-            a = min(max(p[i, j, 3], 0.0), 1.0)
+            # a flame is a light source: where its light exceeds its opacity (exposure > 1)
+            # the alpha is raised to the brightest channel's light, so that the PNG over
+            # black shows the light rendered, not the light clipped to the opacity
+            a = min(max(p[i, j, 3], p[i, j, 0], p[i, j, 1], p[i, j, 2], 0.0), 1.0)
             a8 = int(a * 255.0 + 0.5)
             if a8 == 0:
                 out[i, j, 0] = out[i, j, 1] = out[i, j, 2] = out[i, j, 3] = 0
@@ -102,7 +105,9 @@ def _encode(p, table, scale, out):  # pragma: no cover - compiled
 
 
 def to_srgb8(premultiplied: np.ndarray) -> np.ndarray:
-    """Premultiplied linear RGBA (H, W, 4) -> 8-bit sRGB RGBA with straight alpha.
+    """Premultiplied linear RGBA (H, W, 4) -> 8-bit sRGB RGBA with straight alpha; the alpha
+    is at least the brightest channel's light (a light source: over black the PNG shows the
+    light rendered, up to white).
 
     Colour is un-premultiplied before encoding; pixels whose alpha rounds to 0 are
     (0, 0, 0, 0)."""

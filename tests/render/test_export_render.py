@@ -73,7 +73,9 @@ def test_exr_vdb_ply_beside_the_frames_listed_in_the_manifest(tmp_path):
             rgba = np.stack([ch[c].pixels for c in "RGBA"], axis=-1).astype(np.float64)
         assert rgba.shape == (48, 32, 4)
         a8 = png[..., 3]
-        assert np.all(np.abs(rgba[..., 3] - a8 / 255) <= 0.6 / 255 + 1e-3 * rgba[..., 3])
+        # the PNG's alpha is the opacity, or the light where that is brighter (to_srgb8)
+        luminous = np.clip(np.maximum(rgba[..., 3], rgba[..., :3].max(axis=-1)), 0, 1)
+        assert np.all(np.abs(luminous - a8 / 255) <= 0.6 / 255 + 1e-3 * luminous)
         assert (a8 > 0).sum() > 50  # the flame is in the picture
         s = png[..., :3]
         lo = srgb_to_linear(np.maximum(s - 0.6, 0) / 255) * np.maximum(a8 - 0.6, 0)[..., None] / 255

@@ -297,6 +297,12 @@ def test_to_srgb8_straight_alpha():
     assert tuple(out[0, 0]) == (0, 0, 0, 0)
     expected = np.rint(linear_to_srgb(np.array([0.5, 0.2, 0.0])) * 255)
     assert np.array_equal(out[0, 1, :3], expected) and out[0, 1, 3] == 128
+    # light brighter than the opacity (exposure): the alpha rises to it, so that over black
+    # the pixel is the light itself
+    p[0, 2] = (0.6, 0.3, 0.1, 0.2)
+    out = to_srgb8(p)
+    assert out[0, 2, 3] == round(0.6 * 255)  # straight colour (1, 0.5, 1/6) at alpha 0.6
+    assert np.allclose(np.rint(linear_to_srgb(np.array([1.0, 0.5, 1 / 6])) * 255), out[0, 2, :3], atol=1)
 
 
 # --------------------------------------------------------------------------- option parsing
