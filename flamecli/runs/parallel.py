@@ -40,6 +40,9 @@ def ignore_interrupts() -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # an ignored SIGTERM is inherited across exec (a parent that ignores it while it cleans
+    # up): the worker must still end when :func:`stop` terminates it
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def stop(pool) -> None:
@@ -51,6 +54,13 @@ def stop(pool) -> None:
         try:
             proc.terminate()
         except Exception:  # already gone
+            pass
+    for proc in processes:  # one still starting may not have its SIGTERM handler yet
+        try:
+            proc.join(2.0)
+            if proc.is_alive():
+                proc.kill()
+        except Exception:
             pass
 
 

@@ -298,7 +298,8 @@ def test_interrupted_parallel_map_ends_its_workers_at_once():
     assert workers
     for proc in workers:
         proc.join(30)
-        assert proc.exitcode == -signal.SIGTERM
+        # terminated (or killed, if it was still starting), not waited for (exit code 0)
+        assert proc.exitcode in (-signal.SIGTERM, -signal.SIGKILL)
 
 
 def test_a_heat_solve_that_stops_above_its_tolerance_says_so_once():
