@@ -32,6 +32,14 @@ RENDER_PARAMS: tuple[Param, ...] = (
           "grid, in SPH support radii: above 1 the glow of neighbouring particles merges into one "
           "field (no visible particle lumps), at the price of a softer tip; 1: the SPH kernel "
           "itself (eq. 2.14)", "", 0.25, 4.0, group="render"),
+    Param("kernel_neighbours", 24, "adaptive reconstruction kernel: where a particle's splat "
+          "(render.kernel_scale support radii) holds fewer than this many particles, it widens "
+          "until it holds them (the gas it carries spread thinner, as in SPH visualisation with "
+          "adaptive smoothing lengths), so the stretched, sparse gas of a flame's upper half "
+          "glows as one faint field instead of a spray of dots; 0: every splat the same size",
+          "", 0, 256, kind=int, group="render"),
+    Param("kernel_max_scale", 2.5, "the adaptive kernel widens by at most this factor (a lone "
+          "particle far from the flame stays a small, faint splat)", "", 1.0, 10.0, group="render"),
     Param("t_cool", 0.0, "temperature at the ramp's cool end; 0: the burnout temperature T_min",
           "K", 0.0, 1e5, group="render"),
     Param("visible_temperature", 0.0, "particles hotter than this are what the picture shows "
@@ -57,6 +65,8 @@ class RenderSettings:
     visible_temperature: float
     exposure: float
     kernel_scale: float
+    kernel_neighbours: int = 0
+    kernel_max_scale: float = 1.0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -80,4 +90,5 @@ def resolve_settings(values: Mapping[str, Any], sim_params: Mapping[str, Any],
     t_vis = merged["render.visible_temperature"]  # 0: the render derives it from the ramp
     return RenderSettings(float(voxel), float(merged["render.margin"]), float(merged["render.opacity"]),
                           float(t_cool), float(t_hot), float(t_vis),
-                          float(merged["render.exposure"]), float(merged["render.kernel_scale"]))
+                          float(merged["render.exposure"]), float(merged["render.kernel_scale"]),
+                          int(merged["render.kernel_neighbours"]), float(merged["render.kernel_max_scale"]))

@@ -31,7 +31,7 @@ from .camera import Camera, fit_camera
 from .colour import Transfer, parse_ramp, to_srgb8
 from ..config.render import resolve_settings
 from .synthetic import FLAME_PARAMS, FLAME_SUPPORT_RADIUS, flame_cloud
-from .volume import VolumeGrid, splat_particles
+from .volume import VolumeGrid, adaptive_radii, splat_particles
 
 REFERENCE_STEP = 0.125
 
@@ -74,8 +74,12 @@ def bench_render(sizes: Sequence[tuple[int, int]] = ((256, 256), (512, 512)),
     grid = VolumeGrid.fit(x, radius, rs.voxel_size, rs.margin)
     splat_kw = dict(support_radius=radius, particle_mass=FLAME_PARAMS["particle_mass"],
                     rest_density=FLAME_PARAMS["rest_density"], t_cool=rs.t_cool, t_hot=rs.t_hot)
+    splat_kw["radii"] = adaptive_radii(x, radius, rs.kernel_neighbours, rs.kernel_max_scale)
     volume = splat_particles(grid, x, T, **splat_kw)  # compiles
-    splat_ms = _median_ms(lambda: splat_particles(grid, x, T, **splat_kw), repeats)
+    # the splat's time includes finding the adaptive radii, as `flame render` does each frame
+    splat_ms = _median_ms(lambda: splat_particles(
+        grid, x, T, **{**splat_kw, "radii": adaptive_radii(x, radius, rs.kernel_neighbours, rs.kernel_max_scale)}),
+        repeats)
     transfer = Transfer(parse_ramp(ramp), rs.opacity, rs.exposure)
     reg = registry()
     result: dict[str, Any] = {

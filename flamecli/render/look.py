@@ -267,7 +267,8 @@ def look_of_folder(folder: str | Path) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------- particles
 def particle_images(snapshots: Sequence[np.ndarray], view, radius: float,
-                    weights: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
+                    weights: Sequence[np.ndarray] | None = None,
+                    radii: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
     """Particle clouds drawn as their SPH kernels seen from the camera: each point ``(x, y, z)``
     a disc of the projected ``radius`` (metres at the point's depth) through ``view`` (a
     :class:`flamecli.render.camera.View`), shaded as the poly6 kernel's column density
@@ -276,7 +277,11 @@ def particle_images(snapshots: Sequence[np.ndarray], view, radius: float,
     simulation's own continuous field, as thin gas shows it; flat discs made a flame's
     sparse top as wide as its dense base).  Thresholded like the frames' luminance
     (:func:`metrics_from_luminance`), a lone particle at the tip of a dense flame falls under
-    10% of the sequence's 99.5th percentile, as its faint glow does in the picture."""
+    10% of the sequence's 99.5th percentile, as its faint glow does in the picture.
+
+    ``radii`` (one array a snapshot, a radius a point) override ``radius`` where the render's
+    kernel adapts (:func:`flamecli.render.volume.adaptive_radii`): a disc ``s`` times wider
+    weighs ``1 / s^2`` at its centre, as the same gas spread wider does."""
     W, H = view.width, view.height
     images = []
     for k, x in enumerate(snapshots):
@@ -287,10 +292,12 @@ def particle_images(snapshots: Sequence[np.ndarray], view, radius: float,
             rel = x - view.eye
             z = rel @ view.forward
             keep = z > 1e-9
-            rel, z, w = rel[keep], z[keep], w[keep]
+            r = np.full(len(x), float(radius)) if radii is None else np.asarray(radii[k], np.float64).reshape(-1)
+            rel, z, w, r = rel[keep], z[keep], w[keep], r[keep]
+            w = w * (radius / r) ** 2  # the projected kernel's central column density
             col = ((rel @ view.right) / (z * view.tan_x) + 1.0) * 0.5 * W - 0.5
             row = (1.0 - (rel @ view.up) / (z * view.tan_y)) * 0.5 * H - 0.5
-            rad = radius / (z * view.tan_y) * 0.5 * H
+            rad = r / (z * view.tan_y) * 0.5 * H
             _draw_discs(image, row, col, rad, w)
         images.append(image)
     return images
@@ -307,18 +314,21 @@ def net_radiance(T: np.ndarray, ambient: float, hot: float) -> np.ndarray:
 def look_of_particle_snapshots(positions: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
                                visible_temperature: float, view, support_radius: float,
                                times: Sequence[float], emitter_radius: float | None = None,
-                               radiance: tuple[float, float] | None = None) -> dict[str, Any]:
+                               radiance: tuple[float, float] | None = None,
+                               radii: Sequence[np.ndarray] | None = None) -> dict[str, Any]:
     """The look metrics of the particles behind each frame: those hotter than
     ``visible_temperature``, drawn as discs (:func:`particle_images`) and thresholded as frames
     are (what ``flame render`` reports as ``look.particles`` and ``flame look --particles``).
     With ``radiance = (T_amb, T0)`` each disc weighs its gas's net radiance
     (:func:`net_radiance`; decision: the simulation's own glow, so the cooling top of a flame
-    counts as little as it shines, whatever the renderer does with it); without, 1."""
+    counts as little as it shines, whatever the renderer does with it); without, 1.  ``radii``:
+    each particle's kernel radius, as the render splatted it (default ``support_radius``)."""
     masks = [np.asarray(t) > visible_temperature for t in temperatures]
     visible = [np.asarray(x)[m] for x, m in zip(positions, masks)]
     weights = None if radiance is None else [net_radiance(np.asarray(t)[m], *radiance)
                                              for t, m in zip(temperatures, masks)]
-    images = particle_images(visible, view, support_radius, weights)
+    visible_radii = None if radii is None else [np.asarray(r)[m] for r, m in zip(radii, masks)]
+    images = particle_images(visible, view, support_radius, weights, visible_radii)
     out = metrics_from_luminance(images, list(times)[:len(images)], emitter_radius)
     out["visible_temperature"] = float(visible_temperature)
     return out
@@ -348,7 +358,8 @@ def _draw_discs(image, row, col, rad, weight):  # pragma: no cover - compiled
 
 def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
                    visible_temperature: float, support_radius: float,
-                   radiance: tuple[float, float] | None = None) -> None:
+                   radiance: tuple[float, float] | None = None,
+                   radii: Sequence[np.ndarray] | None = None) -> None:
     """The particles behind each frame (positions and temperatures, float32), written
     atomically beside the frames for ``flame look --particles``."""
     from .output import atomic_write
@@ -362,7 +373,9 @@ def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatur
     atomic_write(path, lambda fh: np.savez_compressed(
         fh, x=x, T=T, offsets=offsets, visible_temperature=np.float64(visible_temperature),
         support_radius=np.float64(support_radius),
-        **({"radiance": np.array(radiance, dtype=np.float64)} if radiance is not None else {})))
+        **({"radiance": np.array(radiance, dtype=np.float64)} if radiance is not None else {}),
+        **({"radius": np.concatenate([np.asarray(r, np.float32).reshape(-1) for r in radii])}
+           if radii else {})))
 
 
 def look_of_particles(folder: str | Path) -> dict[str, Any]:
@@ -390,10 +403,11 @@ def look_of_particles(folder: str | Path) -> dict[str, Any]:
         raise BadInput(f"{str(folder / 'manifest.json')!r} has no render camera and size: {exc}") from None
     x, T, off = data["x"], data["T"], data["offsets"]
     frames = range(len(off) - 1)
+    radii = [data["radius"][off[i]:off[i + 1]] for i in frames] if "radius" in data else None
     return look_of_particle_snapshots([x[off[i]:off[i + 1]] for i in frames], [T[off[i]:off[i + 1]] for i in frames],
                                       float(data["visible_temperature"]), view, float(data["support_radius"]),
                                       [float(f["time"]) for f in manifest["frames"]], emitter_radius_of(manifest),
-                                      tuple(map(float, data["radiance"])) if "radiance" in data else None)
+                                      tuple(map(float, data["radiance"])) if "radiance" in data else None, radii)
 
 
 def agreement(pixels: Mapping[str, Any], particles: Mapping[str, Any]) -> dict[str, Any]:

@@ -30,7 +30,7 @@ from .camera import Camera, box_corners, fit_camera
 from .colour import Transfer, parse_ramp, to_srgb8
 from .select import select_renderer
 from ..config.render import resolve_settings
-from .volume import VolumeGrid, splat_particles
+from .volume import VolumeGrid, adaptive_radii, splat_particles
 
 MANIFEST_FORMAT = "flamecli.render/1"
 SIZE_LIMITS = (8, 8192)
@@ -343,11 +343,14 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         # pass 2: render every frame with the one grid, camera and transfer
         progress = Progress(n_frames, "rendering", quiet=quiet)
         images: list[np.ndarray] = []
+        snaps_r: list[np.ndarray] = []  # each frame's kernel radii (the particle silhouette's too)
         try:
             for i, frame in enumerate(frames):
                 t1 = time.perf_counter()
                 x, T = snaps_x[i].astype(np.float64), snaps_T[i].astype(np.float64)
-                volume = splat_particles(grid, x, T, **splat_args)
+                radii = adaptive_radii(x, splat_radius, rs.kernel_neighbours, rs.kernel_max_scale)
+                snaps_r.append(radii)
+                volume = splat_particles(grid, x, T, radii=radii, **splat_args)
                 frame["clipped_particles"] = volume.clipped
                 t2 = time.perf_counter()
                 image = engine.render(volume, cam, transfer, (width, height))
@@ -391,10 +394,10 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     look = look_of_frames(images, times, radius)
     glow = (rs.t_cool, rs.t_hot)  # as the ramp's opacity: nothing at the cool end (burnout)
     look_particles = look_of_particle_snapshots(snaps_x, snaps_T, t_vis, cam.view((width, height)), splat_radius,
-                                                times, radius, glow)
-    save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, splat_radius, glow)
+                                                times, radius, glow, snaps_r)
+    save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, splat_radius, glow, snaps_r)
     stage["look"] = time.perf_counter() - t0
-    del images, snaps_x, snaps_T, visible
+    del images, snaps_x, snaps_T, snaps_r, visible
     preview_name = None
     if preview_kind:
         t0 = time.perf_counter()

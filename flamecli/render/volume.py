@@ -154,18 +154,19 @@ def block_occupancy(filled: np.ndarray, block: int = BLOCK) -> np.ndarray:
 
 
 @nb.njit(fastmath=True, error_model="numpy", cache=True)
-def _splat(x, t, origin, voxel, nx, ny, nz, h, weight, rho, rhot):  # pragma: no cover - compiled
+def _splat(x, t, origin, voxel, nx, ny, nz, radii, weight, rho, rhot):  # pragma: no cover - compiled
     # One z-plane of voxels at a time, particles in order.  Single-threaded on purpose: it
     # takes about 2 ms for the default flame, and a parallel region this short cost 4-8 ms
     # whenever the other core was busy (the simulation, or any other process).  The
     # innermost loop is branch-free (the kernel is clamped at zero outside the support)
-    # so that it vectorises.
-    h2 = h * h
-    poly6 = weight * 315.0 / (64.0 * math.pi * h ** 9)  # eq. 2.14, times m / rho0
+    # so that it vectorises.  ``radii[p]`` is particle p's kernel radius (see
+    # :func:`adaptive_radii`); the kernel stays normalised, so a wider splat spreads the same gas.
     n = x.shape[0]
     for k in range(nz):
         zc = origin[2] + (k + 0.5) * voxel
         for p in range(n):
+            h = radii[p]
+            h2 = h * h
             dz = zc - x[p, 2]
             if dz * dz >= h2:
                 continue
@@ -175,6 +176,7 @@ def _splat(x, t, origin, voxel, nx, ny, nz, h, weight, rho, rhot):  # pragma: no
             j1 = min(int(math.ceil((x[p, 1] + h - origin[1]) / voxel - 0.5)), ny - 1)
             xp = x[p, 0] - origin[0] - 0.5 * voxel
             tp = t[p]
+            poly6 = weight * 315.0 / (64.0 * math.pi * h ** 9)  # eq. 2.14, times m / rho0
             for j in range(j0, j1 + 1):
                 dy = origin[1] + (j + 0.5) * voxel - x[p, 1]
                 rest = h2 - dy * dy - dz * dz
@@ -188,10 +190,35 @@ def _splat(x, t, origin, voxel, nx, ny, nz, h, weight, rho, rhot):  # pragma: no
                     rhot[k, j, i] += w * tp
 
 
+def adaptive_radii(positions: np.ndarray, radius: float, neighbours: int = 0,
+                   max_scale: float = 1.0) -> np.ndarray:
+    """Each particle's reconstruction-kernel radius: ``radius``, widened where fewer than
+    ``neighbours`` particles (itself included) lie within it to the distance of its
+    ``neighbours``-th nearest particle, at most ``max_scale`` times ``radius``.
+
+    Decision (docs/look.md): the buoyant gas accelerates as it rises, so the column stretches
+    and the upper flame holds half the particles per support radius of its base; drawn with one
+    kernel radius it is a spray of separate dots.  Adaptive smoothing lengths (SPH's constant
+    neighbour number, as in SPH visualisation) keep the field continuous there, and the kernel
+    stays normalised, so a widened splat spreads the same gas thinner: the light in an
+    optically thin region is conserved, only smoothed.  The dense base, with more neighbours
+    than ``neighbours``, keeps ``radius``.  ``neighbours`` 0 (or 1): every radius ``radius``."""
+    x = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    radii = np.full(len(x), float(radius))
+    if neighbours <= 1 or max_scale <= 1.0 or len(x) < 2:
+        return radii
+    from scipy.spatial import cKDTree
+
+    k = min(int(neighbours), len(x))
+    d, _ = cKDTree(x).query(x, k=[k])  # the k-th nearest, the particle itself the first
+    return np.clip(d[:, 0], radius, radius * max_scale)
+
+
 def splat_particles(grid: VolumeGrid, positions: np.ndarray, temperatures: np.ndarray, *,
                     support_radius: float, particle_mass: float, rest_density: float,
-                    t_cool: float, t_hot: float) -> Volume:
-    """Splat particles into ``grid`` (see the module docstring for the formulas)."""
+                    t_cool: float, t_hot: float, radii: np.ndarray | None = None) -> Volume:
+    """Splat particles into ``grid`` (see the module docstring for the formulas); ``radii``
+    (one a particle, from :func:`adaptive_radii`) override ``support_radius``."""
     x = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 3)
     T = np.asarray(temperatures, dtype=np.float64).reshape(-1)
     if len(T) != len(x):
@@ -203,9 +230,13 @@ def splat_particles(grid: VolumeGrid, positions: np.ndarray, temperatures: np.nd
     nx, ny, nz = grid.shape
     rho = np.zeros((nz, ny, nx), dtype=np.float32)
     rhot = np.zeros((nz, ny, nx), dtype=np.float32)
+    if radii is None:
+        radii = np.full(len(x), float(support_radius))
+    radii = np.ascontiguousarray(radii, dtype=np.float64).reshape(-1)
+    if len(radii) != len(x):
+        raise ValueError(f"{len(x)} positions but {len(radii)} kernel radii")
     if len(x):
-        _splat(x, t, grid.lo, grid.voxel, nx, ny, nz, float(support_radius),
-               float(particle_mass / rest_density), rho, rhot)
+        _splat(x, t, grid.lo, grid.voxel, nx, ny, nz, radii, float(particle_mass / rest_density), rho, rhot)
     out = np.stack([rho, rhot], axis=-1)
     outside = np.any((x < grid.lo) | (x > grid.hi), axis=1).sum() if len(x) else 0
     return Volume(grid, out, clipped=int(outside))

@@ -16,7 +16,7 @@ from flamecli.render.camera import Camera
 from flamecli.render.run import run_render
 from flamecli.render.colour import srgb_to_linear
 from flamecli.render.synthetic import FakeSimulation, _State, flame_cloud
-from flamecli.render.volume import VolumeGrid, splat_particles
+from flamecli.render.volume import VolumeGrid, adaptive_radii, splat_particles
 
 #: a ramp of our own, opaque throughout: the tests do not follow the built-in ramps' look
 RAMP = [[0.0, 0.8, 0.1, 0.0], [1.0, 1.0, 0.9, 0.6]]
@@ -41,10 +41,12 @@ def _frame_volume(manifest, frame, n=300, seed=0, period=200):
     x, T = flame_cloud(n, seed=seed + step, phase=step / period)
     s = manifest["render"]["settings"]
     p = manifest["params"]
-    return splat_particles(_grid(manifest), x.astype(np.float32).astype(np.float64),
-                           T.astype(np.float32).astype(np.float64), support_radius=0.193 * s["kernel_scale"],
+    x = x.astype(np.float32).astype(np.float64)
+    radius = 0.193 * s["kernel_scale"]
+    return splat_particles(_grid(manifest), x, T.astype(np.float32).astype(np.float64), support_radius=radius,
                            particle_mass=p["particle_mass"], rest_density=p["rest_density"],
-                           t_cool=s["t_cool"], t_hot=s["t_hot"])
+                           t_cool=s["t_cool"], t_hot=s["t_hot"],
+                           radii=adaptive_radii(x, radius, s["kernel_neighbours"], s["kernel_max_scale"]))
 
 
 def test_exr_vdb_ply_beside_the_frames_listed_in_the_manifest(tmp_path):

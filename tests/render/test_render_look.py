@@ -88,3 +88,63 @@ def test_the_glow_fades_to_nothing_at_burnout():
     lo, hi = GAS_RANGE_K
     mid = 0.5 * (lo + hi)
     assert blackbody_ramp().at(0.5)[3] == pytest.approx((mid ** 4 - lo ** 4) / (hi ** 4 - lo ** 4), rel=1e-3)
+
+
+# --------------------------------------------------------------------------- adaptive kernel
+def _lattice(n: int, spacing: float) -> np.ndarray:
+    g = np.arange(n) * spacing
+    return np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def test_the_adaptive_kernel_reaches_the_nth_nearest_particle_where_the_gas_is_sparse():
+    from flamecli.render.volume import adaptive_radii
+
+    a = 0.1
+    x = _lattice(7, a)
+    centre = int(np.flatnonzero(np.all(np.isclose(x, 3 * a), axis=1))[0])
+    # around an inner lattice point: itself, 6 at a, 12 at sqrt(2) a, 8 at sqrt(3) a
+    for neighbours, reach in [(7, a), (8, np.sqrt(2) * a), (19, np.sqrt(2) * a), (20, np.sqrt(3) * a)]:
+        r = adaptive_radii(x, 0.5 * a, neighbours, max_scale=10.0)
+        assert r[centre] == pytest.approx(reach), neighbours
+    # where the kernel already holds them, it keeps its radius (the dense base is unchanged)
+    r = adaptive_radii(x, 2.0 * a, 20, max_scale=10.0)
+    assert r[centre] == 2.0 * a
+    # a lone particle widens by at most max_scale; 0 neighbours: every radius the same
+    lone = np.vstack([x, [[100.0, 100.0, 100.0]]])
+    assert adaptive_radii(lone, 0.05, 24, max_scale=2.5)[-1] == pytest.approx(0.125)
+    np.testing.assert_array_equal(adaptive_radii(lone, 0.05, 0, max_scale=2.5), np.full(len(lone), 0.05))
+
+
+def test_adaptive_splats_conserve_the_gas_and_smooth_sparse_gas():
+    from flamecli.render.volume import adaptive_radii
+
+    h = FLAME_SUPPORT_RADIUS
+    x = _lattice(6, 1.2 * h)  # sparse: 7 particles in a support radius
+    T = np.full(len(x), 900.0)
+    grid = VolumeGrid.fit(x, 2.5 * h, h / 4)
+    kw = dict(support_radius=h, particle_mass=0.001, rest_density=1.0, t_cool=650.0, t_hot=1000.0)
+    fixed = splat_particles(grid, x, T, **kw)
+    radii = adaptive_radii(x, h, 24, 2.5)
+    assert radii.min() > h
+    wide = splat_particles(grid, x, T, radii=radii, **kw)
+    for vol in (fixed, wide):
+        assert vol.data[..., 0].sum() * grid.voxel ** 3 == pytest.approx(len(x) * 0.001, rel=0.02)
+    # between the lattice points the fixed kernel leaves gaps; the adaptive one fills them
+    inner = (slice(grid.shape[2] // 3, 2 * grid.shape[2] // 3),) * 3
+    f, w = fixed.data[inner + (0,)], wide.data[inner + (0,)]
+    assert w.std() / w.mean() < 0.5 * f.std() / f.mean()
+    # radii equal to the support radius are the fixed kernel, bit for bit
+    same = splat_particles(grid, x, T, radii=np.full(len(x), h), **kw)
+    np.testing.assert_array_equal(same.data, fixed.data)
+
+
+def test_a_wider_particle_disc_keeps_its_light():
+    from flamecli.render.look import particle_images
+
+    cam = fit_camera(Camera(elevation=0.0), (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0), SIZE)
+    view = cam.view(SIZE)
+    x = [np.zeros((1, 3))]
+    narrow = particle_images(x, view, 0.1)[0]
+    wide = particle_images(x, view, 0.1, radii=[np.array([0.25])])[0]
+    assert wide.sum() == pytest.approx(narrow.sum(), rel=0.03)  # the same gas, spread wider
+    assert wide.max() < 0.2 * narrow.max()
