@@ -178,19 +178,6 @@ def _summary(kind: str, result: Mapping[str, Any], folder: str) -> dict[str, Any
             "file": os.path.join(folder, "result.json")}
 
 
-def warm_render() -> None:
-    """A worker's extra warm-up: one tiny render job, so the render kernels are in the node's
-    numba cache before the batch's renders start side by side."""
-    import tempfile
-
-    from ..runs.jobs import job_argv, validate_job
-
-    job = validate_job({"kind": "render", "options": {"duration": 0.05, "fps": 20, "size": "16x16",
-                                                       "renderer": "raymarch", "preroll": 0.01}})
-    with tempfile.TemporaryDirectory(prefix="flamecli-warm-") as tmp:
-        subprocess.run(job_argv(job, os.path.join(tmp, "frames")), capture_output=True, check=False)
-
-
 # --------------------------------------------------------------------------- many
 def run_batch(jobs: list[tuple[str, Any]], out_dir: str | os.PathLike, executor, *, overwrite: bool = False,
               on_done=None) -> dict[str, Any]:
@@ -256,6 +243,8 @@ def batch(file: str, out_dir: str | None, workers: int, cluster: str | None, ove
     is reported and the others go on; exit code 1 when any failed. With --cluster the jobs
     go to a Dask cluster: --out must then be on storage every worker sees.
     """
+    from ..runs.jobs import warm_render
+
     jobs = load_batch(file)
     out = out_dir if out_dir is not None else Path(file).stem
     renders = any(job.kind == "render" for _, job in jobs)

@@ -29,7 +29,7 @@ if sys.argv and sys.argv[0].endswith(("/flame", "flamecli/__main__.py")):  # the
         # `flame serve` needs none of the modules below (numpy and numba alone take most of a
         # CPU second): its own small group, with the same error handling, so that the server
         # answers sooner (docs/serve.md, the start-to-first-answer target)
-        from ..serve.command import run_alone as _serve_alone
+        from .serve import run_alone as _serve_alone
 
         _serve_alone()
 
@@ -77,11 +77,11 @@ _register_inspect()
 
 
 def _register_serve() -> None:
-    # `flame serve` (flamecli/serve/command.py): only click here; FastAPI and uvicorn (the
+    # `flame serve` (flamecli/cli/serve.py): only click here; FastAPI and uvicorn (the
     # [serve] extra) are imported when the command runs
-    from ..serve import command
+    from . import serve
 
-    command.register(main)
+    serve.register(main)
 
 
 _register_serve()

@@ -21,57 +21,26 @@ theirs, prefixed with the field (``knobs.height``, ``set.cg.rtol``, ``options.si
 particles, seeds); a job over a limit fails validation like any bad value.  Paths on the
 machine that runs the job (a preset or ramp file, ``calibrated.file``) are refused unless
 ``allow_paths=True``: a job from the network must not name files on the server.
+
+A job's words (kinds, option names, limits, the error) are :mod:`.job_values`; the checks of
+each kind's options, :mod:`.job_options`.
 """
 from __future__ import annotations
 
 import math
 import os
+import subprocess
 import sys
-from dataclasses import asdict, dataclass, field
+import tempfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..config.params import BadInput, Param
+from ..config.params import BadInput
+from .job_values import KINDS, OPTION_KEYS, TOP_KEYS, JobError, Limits, cli_text, integer, mapping, refuse_path, typed
 
-KINDS = ("render", "simulate", "measure")
-TOP_KEYS = ("kind", "preset", "knobs", "set", "seed", "control", "threads", "options")
-OPTION_KEYS = {
-    "render": ("duration", "fps", "size", "renderer", "ramp", "camera", "preview", "flipbook",
-               "preroll", "steps", "every", "format", "export", "motion_vectors"),
-    "simulate": ("steps",),
-    "measure": ("window", "seeds"),
-}
-#: The CLI's defaults where a job leaves an option out (``flame render --help``).
-RENDER_DEFAULT_DURATION = 4.0
-RENDER_DEFAULT_FPS = 30.0
-SIMULATE_DEFAULT_STEPS = 200
-BUILTIN_RAMPS = ("blackbody", "thesis")
-
-
-@dataclass(frozen=True)
-class Limits:
-    """What an operator allows one job (``flame serve --max-...``); sane defaults."""
-
-    max_side: int = 1024            # pixels, each of width and height
-    max_frames: int = 600           # frames of a render
-    max_duration: float = 20.0      # simulated seconds (render duration, pre-roll, simulate, window end)
-    max_particles: int = 200_000    # estimated live particles: emission rate x lifetime
-    max_seeds: int = 10             # seeds of a measurement
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-class JobError(BadInput):
-    """A job that does not validate: ``field`` names the part (``knobs.height``)."""
-
-    def __init__(self, field_name: str, message: str):
-        super().__init__(f"{field_name}: {message}")
-        self.field = field_name
-        self.message = message
-
-    def as_dict(self) -> dict[str, str]:
-        return {"kind": "bad_input", "field": self.field, "message": self.message}
+__all__ = ["KINDS", "OPTION_KEYS", "Job", "JobError", "Limits", "job_args", "job_argv", "validate_job",
+           "warm_render", "warm_validators"]
 
 
 @dataclass(frozen=True)
@@ -108,69 +77,12 @@ class Job:
         return out
 
 
+
 # --------------------------------------------------------------------------- validation
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _typed(field_name: str, param: Param, value: Any) -> Any:
-    """JSON values must already have the declared type (no "0.5" for a number)."""
-    kind = param.kind
-    if param.choices is not None or kind is str:
-        ok = isinstance(value, str)
-        expected = "text" if param.choices is None else param.range_text()
-    elif kind is bool:
-        ok, expected = isinstance(value, bool), "true or false"
-    elif kind is int:
-        ok = _is_number(value) and float(value).is_integer()
-        expected = f"an integer in {param.range_text()}"
-    else:
-        ok, expected = _is_number(value), f"a number in {param.range_text()}"
-    if not ok:
-        raise JobError(field_name, f"{value!r} has the wrong type: expected {expected}")
-    try:
-        return param.coerce(value)
-    except BadInput as exc:
-        raise JobError(field_name, str(exc)) from None
-
-
-def _mapping(field_name: str, value: Any) -> dict:
-    if not isinstance(value, Mapping):
-        raise JobError(field_name, f"expected an object, got {type(value).__name__}")
-    return dict(value)
-
-
-def _int(field_name: str, value: Any, low: int, high: int | None = None) -> int:
-    if not _is_number(value) or not float(value).is_integer():
-        raise JobError(field_name, f"{value!r} is not an integer")
-    value = int(value)
-    if value < low or (high is not None and value > high):
-        hi = "inf" if high is None else str(high)
-        raise JobError(field_name, f"{value} is out of range: allowed [{low}, {hi}]")
-    return value
-
-
-def _float(field_name: str, value: Any, low: float, high: float, low_open: bool = False,
-           unit: str = "") -> float:
-    if not _is_number(value) or not math.isfinite(float(value)):
-        raise JobError(field_name, f"{value!r} is not a finite number")
-    value = float(value)
-    if (value <= low if low_open else value < low) or value > high:
-        bracket = "(" if low_open else "["
-        raise JobError(field_name, f"{value:g} is out of range: allowed {bracket}{low:g}, {high:g}]"
-                       + (f" {unit}" if unit else ""))
-    return value
-
-
-def _refuse_path(field_name: str, text: str, allow_paths: bool, what: str) -> None:
-    if not allow_paths:
-        raise JobError(field_name, f"{text!r}: a job may name only {what}, not a file on the machine "
-                                   f"that runs it")
-
-
-def _check_preset(value: Any, allow_paths: bool):
+def check_preset(value: Any, allow_paths: bool):
     """-> (preset as stored in the Job, Scene)."""
     from ..config.presets import builtin, load_preset, normalise, preset_from_dict
+    from ..render.colour import BUILTIN_RAMPS
 
     if value is None:
         value = "default"
@@ -179,7 +91,7 @@ def _check_preset(value: Any, allow_paths: bool):
             if not (value.endswith(".toml") or Path(value).exists()):
                 raise JobError("preset", f"unknown preset {value!r}; available: {', '.join(builtin())} "
                                          f"(or an inline preset object)")
-            _refuse_path("preset", value, allow_paths, "a built-in preset or an inline preset object")
+            refuse_path("preset", value, allow_paths, "a built-in preset or an inline preset object")
         try:
             return value, load_preset(value)
         except BadInput as exc:
@@ -189,17 +101,18 @@ def _check_preset(value: Any, allow_paths: bool):
         if not allow_paths:
             ramp = data.get("ramp")
             if isinstance(ramp, str) and ramp not in BUILTIN_RAMPS:
-                _refuse_path("preset.ramp", ramp, False, f"a built-in ramp ({', '.join(BUILTIN_RAMPS)}) "
+                refuse_path("preset.ramp", ramp, False, f"a built-in ramp ({', '.join(BUILTIN_RAMPS)}) "
                                                          f"or a list of [t, r, g, b] stops")
             params = data.get("params")
             if isinstance(params, Mapping) and "calibrated.file" in params:
-                _refuse_path("preset.params.calibrated.file", str(params["calibrated.file"]), False,
+                refuse_path("preset.params.calibrated.file", str(params["calibrated.file"]), False,
                              "the shipped calibration")
         try:
             return data, preset_from_dict(data, "<inline preset>")
         except BadInput as exc:
             raise JobError("preset", str(exc).replace("preset <inline preset>: ", "")) from None
     raise JobError("preset", f"expected a preset name or a preset object, got {type(value).__name__}")
+
 
 
 def validate_job(data: Any, limits: Limits | None = None, *, allow_paths: bool = False) -> Job:
@@ -209,7 +122,7 @@ def validate_job(data: Any, limits: Limits | None = None, *, allow_paths: bool =
     from ..config.scene import KNOB_SPACE, full_space
 
     limits = limits or Limits()
-    data = _mapping("job", data)
+    data = mapping("job", data)
     unknown = sorted(set(data) - set(TOP_KEYS))
     if unknown:
         raise JobError(unknown[0], f"unknown key(s) {unknown}; allowed: {', '.join(TOP_KEYS)}")
@@ -219,35 +132,35 @@ def validate_job(data: Any, limits: Limits | None = None, *, allow_paths: bool =
     if kind not in KINDS:
         raise JobError("kind", f"{kind!r} is not allowed: expected one of {', '.join(KINDS)}")
 
-    preset, scene = _check_preset(data.get("preset"), allow_paths)
+    preset, scene = check_preset(data.get("preset"), allow_paths)
 
-    knobs_in = _mapping("knobs", data.get("knobs", {}))
+    knobs_in = mapping("knobs", data.get("knobs", {}))
     knobs = {}
     for key, value in knobs_in.items():
         if key not in KNOB_SPACE:
             raise JobError(f"knobs.{key}", f"unknown knob; knobs are {', '.join(p.name for p in KNOB_SPACE)}")
-        knobs[key] = _typed(f"knobs.{key}", KNOB_SPACE[key], value)
+        knobs[key] = typed(f"knobs.{key}", KNOB_SPACE[key], value)
 
     reg = registry()
     space = full_space(reg)
     sets = {}
-    for key, value in _mapping("set", data.get("set", {})).items():
+    for key, value in mapping("set", data.get("set", {})).items():
         if key not in space:
             raise JobError(f"set.{key}", space.unknown_message(key))
         param = space[key]
-        sets[key] = _typed(f"set.{key}", param, value)
+        sets[key] = typed(f"set.{key}", param, value)
         if param.kind is str and param.choices is None:
-            _refuse_path(f"set.{key}", str(value), allow_paths, "a value, not a path")
+            refuse_path(f"set.{key}", str(value), allow_paths, "a value, not a path")
 
     seed = data.get("seed")
     if seed is not None:
-        seed = _int("seed", seed, 0, 2**32 - 1)
+        seed = integer("seed", seed, 0, 2**32 - 1)
     control = data.get("control")
     if control is not None and not isinstance(control, bool):
         raise JobError("control", f"{control!r} has the wrong type: expected true or false")
     threads = data.get("threads")
     if threads is not None:
-        threads = _int("threads", threads, 1, 1024)
+        threads = integer("threads", threads, 1, 1024)
 
     try:
         changed = scene.with_changes(knobs=knobs, overrides=sets, seed=seed, control=control)
@@ -256,13 +169,14 @@ def validate_job(data: Any, limits: Limits | None = None, *, allow_paths: bool =
         raise JobError("set" if sets else "preset", str(exc)) from None
     params = resolved.params
 
-    options_in = _mapping("options", data.get("options", {}))
+    options_in = mapping("options", data.get("options", {}))
     allowed = OPTION_KEYS[kind]
     bad = sorted(set(options_in) - set(allowed))
     if bad:
         raise JobError(f"options.{bad[0]}", f"unknown option for a {kind} job; allowed: {', '.join(allowed)}")
-    check = {"render": _render_options, "simulate": _simulate_options, "measure": _measure_options}[kind]
-    options, frames, seconds = check(options_in, params, limits, allow_paths, reg)
+    from .job_options import CHECKS
+
+    options, frames, seconds = CHECKS[kind](options_in, params, limits, allow_paths, reg)
 
     from ..lab.measure import lifetime
 
@@ -279,205 +193,8 @@ def validate_job(data: Any, limits: Limits | None = None, *, allow_paths: bool =
                plugins=dict(changed.plugins))
 
 
-def _render_options(opts: dict, params, limits: Limits, allow_paths: bool, reg):
-    from ..render import run as render_cli
-    from ..render.run import parse_camera, parse_flipbook, parse_preview, parse_size
-
-    out: dict[str, Any] = {}
-    dt = float(params["dt"])
-    if "size" in opts:
-        size = opts["size"]
-        if not isinstance(size, (str, list)):
-            raise JobError("options.size", f"{size!r} has the wrong type: expected \"WxH\", [W, H] or auto")
-        try:
-            w, h = (0, 0) if size == "auto" else parse_size(size)  # auto: the longer side 512
-        except BadInput as exc:
-            raise JobError("options.size", str(exc)) from None
-        if w > limits.max_side or h > limits.max_side:
-            raise JobError("options.size", f"{w}x{h} is over the limit: width and height must each be in "
-                                           f"[8, {limits.max_side}] pixels")
-        out["size"] = "auto" if size == "auto" else f"{w}x{h}"
-    fps_low, fps_high = getattr(render_cli, "FPS_RANGE", (0.0, 240.0))
-    if "fps" in opts:
-        out["fps"] = _float("options.fps", opts["fps"], fps_low, fps_high, low_open=True,
-                            unit="frames per second")
-    fps = out.get("fps", getattr(render_cli, "DEFAULT_FPS", RENDER_DEFAULT_FPS))
-    if "duration" in opts and ("steps" in opts or "every" in opts):
-        raise JobError("options.duration", "give duration (and fps), or the expert steps/every, not both")
-    if "steps" in opts or "every" in opts:
-        for key in ("steps", "every"):
-            if key in opts:
-                out[key] = _int(f"options.{key}", opts[key], 1)
-        every = out.get("every", 1)
-        steps = out.get("steps", every)
-        frames = steps // every
-        if frames < 1:
-            raise JobError("options.steps", f"{steps} with every {every} renders no frame: steps must be "
-                                            f"at least every")
-        seconds = steps * dt
-        if seconds > limits.max_duration:
-            raise JobError("options.steps", f"{steps} steps of {dt:g} s is {seconds:g} simulated seconds, "
-                                            f"over the limit of {limits.max_duration:g}")
-    else:
-        if "duration" in opts:
-            out["duration"] = _float("options.duration", opts["duration"], 0.0, limits.max_duration,
-                                     low_open=True, unit="simulated seconds")
-        seconds = out.get("duration", getattr(render_cli, "DEFAULT_DURATION_S", RENDER_DEFAULT_DURATION))
-        if seconds > limits.max_duration:
-            raise JobError("options.duration", f"the default of {seconds:g} s is over the limit of "
-                                               f"{limits.max_duration:g} simulated seconds")
-        frames = max(1, int(round(seconds * fps)))  # render.cli.frame_schedule: round(duration * fps)
-    if frames > limits.max_frames:
-        raise JobError("options.duration" if "duration" in out else "options.steps",
-                       f"{frames} frames is over the limit: at most {limits.max_frames}")
-    if "preroll" in opts:
-        out["preroll"] = _float("options.preroll", opts["preroll"], 0.0, limits.max_duration,
-                                unit="simulated seconds")
-    from ..lab.measure import default_preroll
-
-    preroll = out.get("preroll", default_preroll(params))
-    if preroll > limits.max_duration:
-        raise JobError("options.preroll", f"the default pre-roll of {preroll:g} s (4 lifetimes) is over the "
-                                          f"limit of {limits.max_duration:g} s: give a shorter preroll")
-    if "renderer" in opts:
-        name = opts["renderer"]
-        if not isinstance(name, str):
-            raise JobError("options.renderer", f"{name!r} has the wrong type: expected a renderer name")
-        if name != "auto":
-            try:
-                reg.get("renderer", name)
-            except BadInput as exc:
-                raise JobError("options.renderer", f"{exc} (or auto)") from None
-        out["renderer"] = name
-    if "ramp" in opts:
-        ramp = opts["ramp"]
-        if not isinstance(ramp, str):
-            raise JobError("options.ramp", f"{ramp!r} has the wrong type: expected a ramp name "
-                                           f"({', '.join(BUILTIN_RAMPS)})")
-        if ramp not in BUILTIN_RAMPS:
-            _refuse_path("options.ramp", ramp, allow_paths, f"a built-in ramp ({', '.join(BUILTIN_RAMPS)})")
-            if not Path(ramp).is_file():
-                raise JobError("options.ramp", f"unknown colour ramp {ramp!r}: expected one of "
-                                               f"{', '.join(BUILTIN_RAMPS)} or a .png strip")
-        out["ramp"] = ramp
-    if "camera" in opts:
-        cam = opts["camera"]
-        if not isinstance(cam, (str, Mapping)):
-            raise JobError("options.camera", f"{cam!r} has the wrong type: expected \"key=value,...\" or an "
-                                             f"object (distance, elevation, azimuth, fov)")
-        try:
-            parse_camera(cam)
-        except BadInput as exc:
-            raise JobError("options.camera", str(exc)) from None
-        items = dict(cam) if isinstance(cam, Mapping) else dict(
-            (s.strip() for s in part.split("=", 1)) for part in cam.split(",") if part.strip())
-        if items:
-            out["camera"] = ",".join(f"{k}={_text(v)}" for k, v in items.items())
-    if "preview" in opts:
-        try:
-            kind = parse_preview(opts["preview"]) if isinstance(opts["preview"], (str, type(None))) else 0
-        except BadInput as exc:
-            raise JobError("options.preview", str(exc)) from None
-        if kind == 0:
-            raise JobError("options.preview", f"{opts['preview']!r} has the wrong type: expected gif or apng")
-        if kind:
-            out["preview"] = kind
-    if "flipbook" in opts:
-        if not isinstance(opts["flipbook"], (str, list, type(None))):
-            raise JobError("options.flipbook", f"{opts['flipbook']!r} has the wrong type: expected \"COLSxROWS\"")
-        try:
-            sheet = parse_flipbook(opts["flipbook"])
-        except BadInput as exc:
-            raise JobError("options.flipbook", str(exc)) from None
-        if sheet is not None:
-            if sheet[0] * sheet[1] > frames:
-                raise JobError("options.flipbook", f"{sheet[0]}x{sheet[1]} needs {sheet[0] * sheet[1]} frames; "
-                                                   f"the render has {frames}")
-            out["flipbook"] = f"{sheet[0]}x{sheet[1]}"
-    out.update(_export_options(opts, out))
-    return out, frames, seconds + preroll
-
-
-def _export_options(opts: dict, render_opts: dict) -> dict:
-    """``format`` (png, exr or both), ``export`` (vdb, ply or both), ``motion_vectors`` (with a
-    flipbook): checked as ``flame render`` checks them (docs/exports.md), libraries included."""
-    from ..export import check_available, parse_exports, parse_formats
-
-    out: dict = {}
-    for key, parse in (("format", parse_formats), ("export", parse_exports)):
-        if key not in opts:
-            continue
-        if not isinstance(opts[key], (str, list)):
-            raise JobError(f"options.{key}", f"{opts[key]!r} has the wrong type: expected a comma-separated text")
-        try:
-            names = parse(",".join(opts[key]) if isinstance(opts[key], list) else opts[key])
-            for name in names:
-                if name != "png":
-                    check_available(name)
-        except BadInput as exc:
-            raise JobError(f"options.{key}", str(exc)) from None
-        if names:
-            out[key] = ",".join(names)
-    if "motion_vectors" in opts:
-        if not isinstance(opts["motion_vectors"], bool):
-            raise JobError("options.motion_vectors", f"{opts['motion_vectors']!r} has the wrong type: expected "
-                                                     f"true or false")
-        if opts["motion_vectors"] and "flipbook" not in render_opts:
-            raise JobError("options.motion_vectors", "motion vectors are a sheet beside the flipbook: give "
-                                                     "options.flipbook too")
-        if opts["motion_vectors"]:
-            out["motion_vectors"] = True
-    return out
-
-
-def _simulate_options(opts: dict, params, limits: Limits, allow_paths: bool, reg):
-    out = {}
-    if "steps" in opts:
-        out["steps"] = _int("options.steps", opts["steps"], 0)
-    steps = out.get("steps", SIMULATE_DEFAULT_STEPS)
-    seconds = steps * float(params["dt"])
-    if seconds > limits.max_duration:
-        raise JobError("options.steps", f"{steps} steps of {params['dt']:g} s is {seconds:g} simulated "
-                                        f"seconds, over the limit of {limits.max_duration:g}")
-    return out, None, seconds
-
-
-def _measure_options(opts: dict, params, limits: Limits, allow_paths: bool, reg):
-    from ..lab.measure import default_window, parse_window
-
-    out: dict[str, Any] = {}
-    window = opts.get("window", "auto")
-    if isinstance(window, list) and len(window) == 2 and all(_is_number(v) for v in window):
-        window = f"{window[0]:g}:{window[1]:g}"
-    if not isinstance(window, str):
-        raise JobError("options.window", f"{window!r} has the wrong type: expected auto, thesis or START:END")
-    try:
-        win = parse_window(window)
-    except BadInput as exc:
-        raise JobError("options.window", str(exc)) from None
-    if "window" in opts:
-        out["window"] = window
-    end = 0.1 if win == "thesis" else (default_window(params)[1] if win == "auto" else win[1])
-    if end > limits.max_duration:
-        raise JobError("options.window", f"the window ends at {end:g} simulated seconds, over the limit of "
-                                         f"{limits.max_duration:g}")
-    if "seeds" in opts:
-        out["seeds"] = _int("options.seeds", opts["seeds"], 1, limits.max_seeds)
-    return out, None, end
-
 
 # --------------------------------------------------------------------------- command line
-def _text(value: Any) -> str:
-    """A value as the command line takes it (floats exactly, booleans as true/false)."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return repr(value)
-    if value is None:
-        return "auto"
-    return str(value)
-
-
 def job_args(job: Job, out_dir: str | os.PathLike, *, preset_file: str | os.PathLike | None = None) -> list[str]:
     """The arguments after ``flame`` that run ``job``: ``render`` writes into ``out_dir``;
     every kind prints one JSON object on stdout (``--json --quiet``).
@@ -498,9 +215,9 @@ def job_args(job: Job, out_dir: str | os.PathLike, *, preset_file: str | os.Path
     else:
         args += ["--preset", str(job.preset)]
     for key, value in job.knobs.items():
-        args += [f"--{key}", _text(value)]
+        args += [f"--{key}", cli_text(value)]
     for key, value in job.set.items():
-        args += ["--set", f"{key}={_text(value)}"]
+        args += ["--set", f"{key}={cli_text(value)}"]
     if job.seed is not None:
         args += ["--seed", str(job.seed)]
     if job.control is not None:
@@ -514,11 +231,11 @@ def job_args(job: Job, out_dir: str | os.PathLike, *, preset_file: str | os.Path
             if key == "motion_vectors":
                 args += ["--motion-vectors"] if opts.get(key) else []
             elif key in opts:
-                args += [f"--{key}", _text(opts[key])]
+                args += [f"--{key}", cli_text(opts[key])]
     else:
         for key in OPTION_KEYS[job.kind]:
             if key in opts:
-                args += [f"--{key}", _text(opts[key])]
+                args += [f"--{key}", cli_text(opts[key])]
     return args + ["--json", "--quiet"]
 
 
@@ -527,3 +244,21 @@ def job_argv(job: Job, out_dir: str | os.PathLike, *, preset_file: str | os.Path
     """A command line that runs ``job`` as a process: ``python -m flamecli <job_args>``."""
     return [python or sys.executable, "-m", "flamecli", *job_args(job, out_dir, preset_file=preset_file)]
 
+
+# --------------------------------------------------------------------------- warm-up
+def warm_validators() -> None:
+    """Import the validators and load the plugin registry once (a server before its first
+    POST, a worker before its first claim); a failure here shows on the first real job."""
+    try:
+        validate_job({"kind": "render"})
+    except Exception:
+        pass
+
+
+def warm_render() -> None:
+    """A worker's extra warm-up: one tiny render job, so the render kernels are in the node's
+    numba cache before the jobs' renders start side by side."""
+    job = validate_job({"kind": "render", "options": {"duration": 0.05, "fps": 20, "size": "16x16",
+                                                       "renderer": "raymarch", "preroll": 0.01}})
+    with tempfile.TemporaryDirectory(prefix="flamecli-warm-") as tmp:
+        subprocess.run(job_argv(job, os.path.join(tmp, "frames")), capture_output=True, check=False)

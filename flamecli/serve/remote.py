@@ -37,16 +37,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .jobfiles import STDERR_TAIL, write_atomic
+from .jobproc import runnable_job, start_process, stop_group
+
 CONTROL = "control.json"
-STDERR_TAIL = 2000
 
 
 def write_control(run: Path, token: str, beat: int, stop: str | None = None) -> None:
     """The worker's side: rewrite ``run/control.json`` atomically."""
-    path = run / CONTROL
-    tmp = run / f".{CONTROL}.{os.getpid()}.part"
-    tmp.write_text(json.dumps({"token": token, "beat": beat, "stop": stop}), encoding="utf-8")
-    os.replace(tmp, path)
+    write_atomic(run / CONTROL, json.dumps({"token": token, "beat": beat, "stop": stop}).encode("utf-8"))
 
 
 def read_control(run: Path) -> dict[str, Any] | None:
@@ -57,31 +56,13 @@ def read_control(run: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
-def stop_group(proc: subprocess.Popen, grace: float = 2.0) -> None:
-    """Stop a job's whole process group: SIGTERM, then SIGKILL after ``grace`` seconds (also
-    the local workers' way, :mod:`.worker`)."""
-    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 10.0)):
-        try:
-            os.killpg(proc.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
-        try:
-            proc.wait(timeout=wait)
-            return
-        except subprocess.TimeoutExpired:
-            continue
-
-
 def run_task(payload: dict[str, Any]) -> dict[str, Any]:
     """Run one service job on this (Dask worker's) machine; never raises for a failed job.
 
     ``payload``: ``spec`` (the job as the store holds it), ``out`` and ``run`` (its output
     and run folders under the data folder), ``token`` (the attempt), ``poll``, ``stall``
     (seconds), ``nice``, ``threads`` (the operator's cap, or None)."""
-    from dataclasses import replace
-
-    from ..runs.jobs import job_argv, validate_job
-    from .worker import _job_process_setup, unlimited_limits
+    from ..runs.jobs import job_argv
 
     start = time.monotonic()
     out, run, token = Path(payload["out"]), Path(payload["run"]), payload["token"]
@@ -92,20 +73,14 @@ def run_task(payload: dict[str, Any]) -> dict[str, Any]:
     if control is None or control.get("token") != token or control.get("stop"):
         report["stopped"] = "superseded" if control is None or control.get("token") != token else control["stop"]
         return report
-    spec = validate_job(payload["spec"], unlimited_limits())
-    threads = payload.get("threads")
-    if threads is not None and (spec.threads is None or spec.threads > threads):
-        spec = replace(spec, threads=threads)
+    spec = runnable_job(payload["spec"], payload.get("threads"))
     # a task Dask ran again (its first worker died) starts from nothing, as a re-claimed job does
     shutil.rmtree(out, ignore_errors=True)
     if spec.kind == "render":
         out.parent.mkdir(parents=True, exist_ok=True)
     argv = job_argv(spec, out, preset_file=run / "preset.toml")
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    nice = int(payload.get("nice") or 0)
     with tempfile.TemporaryFile() as stdout, tempfile.TemporaryFile() as stderr:
-        proc = subprocess.Popen(argv, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL, env=env,
-                                start_new_session=True, preexec_fn=lambda: _job_process_setup(nice))
+        proc = start_process(argv, stdout, stderr, int(payload.get("nice") or 0))
         beat, beat_seen = control.get("beat"), time.monotonic()
         while True:
             try:

@@ -13,31 +13,29 @@ worker renew its lease.
 A worker whose server has gone (it was killed; this process outlived it) finishes the
 job it holds, keeping the lease, and exits without claiming another.
 
-Files of a job: ``DIR/jobs/<id>/`` is the render's own output folder (the CLI writes
-manifest.json last, so a folder with a manifest holds a finished render);
-``DIR/runs/<id>/`` holds the run's inline preset, its stdout (one JSON object) and stderr,
-and ``result.json``, the stdout of a finished run, renamed into place.
+The job's folders are :mod:`.jobfiles`; its process, :mod:`.jobproc`.  A worker started
+as ``python -m flamecli.serve.worker`` runs every job as a new ``python -m flamecli``
+process; the one ``flame serve`` starts (:mod:`flamecli.cli.serve_worker`) is given the
+``flame`` command, and starts a job as a fork of itself where that is safe.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import secrets
-import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 from .db import JobStore
-from .remote import stop_group as _stop
+from .jobfiles import STDERR_TAIL, job_dir, remove_job_files, run_dir, write_atomic
+from .jobproc import Command, ForkedJob, fork_is_safe, runnable_job, start_process, stop_group
 
-#: How much of stderr an error message keeps.
-STDERR_TAIL = 2000
 #: Seconds a worker waits for a cluster task it told to stop (the task stops its process
 #: within a poll and a 2 s grace period; a task that does not answer is left behind).
 STOP_WAIT = 15.0
@@ -45,45 +43,6 @@ STOP_WAIT = 15.0
 CLUSTER_TIMEOUT = 30.0
 #: The name the service's Dask worker set-up is registered under.
 SERVE_PLUGIN = "flamecli-serve-worker-setup"
-
-
-def unlimited_limits():
-    """A job's limits were checked on submission: when it runs, it is checked for sense only."""
-    from ..runs.jobs import Limits
-
-    return Limits(max_side=10 ** 6, max_frames=10 ** 12, max_duration=math.inf, max_particles=10 ** 15,
-                  max_seeds=10 ** 6)
-
-
-def job_dir(data: Path, job_id: str) -> Path:
-    return data / "jobs" / job_id
-
-
-def run_dir(data: Path, job_id: str) -> Path:
-    return data / "runs" / job_id
-
-
-def remove_job_files(data: Path, job_id: str) -> None:
-    for folder in (job_dir(data, job_id), run_dir(data, job_id)):
-        shutil.rmtree(folder, ignore_errors=True)
-
-
-def _job_process_setup(nice: int) -> None:  # runs in the child, before exec
-    if nice and hasattr(os, "nice"):
-        os.nice(nice)
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except OSError:
-            pass
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 class _Heartbeat(threading.Thread):
@@ -116,7 +75,8 @@ class _Heartbeat(threading.Thread):
 class Worker:
     def __init__(self, data: str | os.PathLike, owner: str, *, lease_seconds: float = 10.0,
                  wall_seconds: float = 600.0, threads: int | None = None, parent: int | None = None,
-                 poll_seconds: float = 0.1, nice: int = 0, cluster: str | None = None, fork: bool = True):
+                 poll_seconds: float = 0.1, nice: int = 0, cluster: str | None = None, fork: bool = True,
+                 command: Command | None = None, warm: Callable[[], None] | None = None):
         self.data = Path(data)
         self.owner = owner
         self.lease = float(lease_seconds)
@@ -129,14 +89,17 @@ class Worker:
         self.store = JobStore(self.data / "jobs.sqlite")
         self.cluster = cluster
         self.client = None  # a Dask client, with --cluster
-        self.fork = fork  # start a job as a fork of this warm process (where it is safe)
+        #: ``flame ARGS`` in this process (the CLI gives it): a job then starts as a fork of
+        #: this warm process where that is safe; without it, always as a new process
+        self.command = command if fork else None
+        self.warm = warm  # what the command loads, loaded once before the first claim
 
     def connect(self) -> None:
         """With a cluster: connect, and set its workers up (threads, numba cache, one tiny
         render to warm it) before the first job; registered under one name, so that the
         server's other workers find it done."""
-        from ..cli.batch import warm_render
         from ..runs.dask_worker import WorkerSetup
+        from ..runs.jobs import warm_render
         from .remote import connect
 
         timeout = float(os.environ.get("FLAMECLI_CLUSTER_TIMEOUT") or CLUSTER_TIMEOUT)
@@ -164,7 +127,7 @@ class Worker:
                       file=sys.stderr, flush=True)
                 time.sleep(5.0)
                 sys.exit(1)
-        _warm()
+        self._warm()
         while not self.stopping and not self.server_gone():
             job = self.store.claim(self.owner, self.lease)
             if job is None:
@@ -180,20 +143,28 @@ class Worker:
     def _on_term(self, signum, frame) -> None:
         self.stopping = True
 
+    def _warm(self) -> None:
+        """Import the validators, the plugin registry and the command before the first claim:
+        a forked job then starts with all of it loaded (its numba kernels load in the job)."""
+        from ..runs.jobs import warm_validators
+
+        if self.warm is not None:
+            try:
+                self.warm()
+            except Exception:  # the job that needs it says what is wrong
+                pass
+        warm_validators()
+
     # ---------------------------------------------------------------- one job
     def run_job(self, job: dict, heartbeat: _Heartbeat | None = None) -> None:
-        from ..runs.jobs import job_args, validate_job
+        from ..runs.jobs import job_args
 
         job_id = job["id"]
         out, run = job_dir(self.data, job_id), run_dir(self.data, job_id)
         remove_job_files(self.data, job_id)  # an earlier, interrupted attempt starts again from nothing
         run.mkdir(parents=True)
         try:
-            spec = validate_job(job["spec"], unlimited_limits())  # its limits were checked on submission
-            if self.threads is not None and (spec.threads is None or spec.threads > self.threads):
-                from dataclasses import replace
-
-                spec = replace(spec, threads=self.threads)
+            spec = runnable_job(job["spec"], self.threads)  # its limits were checked on submission
             args = job_args(spec, out, preset_file=run / "preset.toml")  # after `flame`
         except Exception as exc:  # a spec that validated on submission: the code changed under it
             self.store.finish(job_id, self.owner, "failed", {"kind": "bad_input", "message": str(exc),
@@ -237,16 +208,13 @@ class Worker:
         if kind == "render":
             out.parent.mkdir(parents=True, exist_ok=True)
         started = time.monotonic()
-        if self.fork and fork_is_safe():
-            proc = _ForkedJob(args, run / "stdout.json", run / "stderr.txt", self.nice)
+        if self.command is not None and fork_is_safe():
+            proc = ForkedJob(self.command, args, run / "stdout.json", run / "stderr.txt", self.nice)
         else:
-            argv = [sys.executable, "-m", "flamecli", *args]
-            env = dict(os.environ, PYTHONUNBUFFERED="1")
             with open(run / "stdout.json", "wb") as stdout, open(run / "stderr.txt", "wb") as stderr:
-                proc = subprocess.Popen(argv, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL, env=env,
-                                        start_new_session=True, preexec_fn=lambda: _job_process_setup(self.nice))
+                proc = start_process([sys.executable, "-m", "flamecli", *args], stdout, stderr, self.nice)
         # the job's process (and group), and how it started
-        _write_atomic(run / "pid", f"{proc.pid} {'fork' if isinstance(proc, _ForkedJob) else 'exec'}\n".encode())
+        write_atomic(run / "pid", f"{proc.pid} {'fork' if isinstance(proc, ForkedJob) else 'exec'}\n".encode())
         while True:
             try:
                 proc.wait(timeout=self.poll)
@@ -255,7 +223,7 @@ class Worker:
                 pass
             outcome = self._why_stop(job_id, heartbeat, started)
             if outcome is not None:
-                _stop(proc)
+                stop_group(proc)
                 return outcome, None, False
         return None, proc.returncode, (out / "manifest.json").is_file()
 
@@ -306,9 +274,9 @@ class Worker:
             return "lost", None, False  # it saw itself superseded: never recorded as this run
         where = {"address": self.cluster, "host": report.get("host"), "worker_pid": report.get("pid"),
                  "seconds": report.get("seconds")}
-        _write_atomic(run / "cluster.json", json.dumps(where).encode("utf-8"))  # where the job ran
-        _write_atomic(run / "stdout.json", report["stdout"].encode("utf-8"))
-        _write_atomic(run / "stderr.txt", report["stderr"].encode("utf-8"))
+        write_atomic(run / "cluster.json", json.dumps(where).encode("utf-8"))  # where the job ran
+        write_atomic(run / "stdout.json", report["stdout"].encode("utf-8"))
+        write_atomic(run / "stderr.txt", report["stderr"].encode("utf-8"))
         return None, report["rc"], bool(report["manifest"])
 
     def _record(self, job_id: str, kind: str, rc: int, out: Path, run: Path, manifest: bool) -> None:
@@ -319,7 +287,7 @@ class Worker:
             result = None
         tail = (run / "stderr.txt").read_bytes()[-STDERR_TAIL:].decode("utf-8", "replace").strip()
         if rc == 0 and isinstance(result, dict) and (kind != "render" or manifest):
-            _write_atomic(run / "result.json", raw)
+            write_atomic(run / "result.json", raw)
             self.store.finish(job_id, self.owner, "done")
             return
         if isinstance(result, dict) and isinstance(result.get("error"), dict):
@@ -333,107 +301,11 @@ class Worker:
         self.store.finish(job_id, self.owner, "failed", error)
 
 
-def _warm() -> None:
-    """Import the validators, the plugin registry and the command line before the first
-    claim: a job then starts as a fork of this process with all of it loaded."""
-    try:
-        from ..cli import flame as cli  # noqa: F401  (the job's command; its numba kernels load in the job)
-        from ..runs.jobs import validate_job
-
-        validate_job({"kind": "render"})
-    except Exception:
-        pass
-
-
-def fork_is_safe() -> bool:
-    """A job may start as a fork of its worker: on Linux, and only while this process has
-    started no numba thread pool (an OpenMP pool does not survive a fork)."""
-    if not sys.platform.startswith("linux"):
-        return False
-    parallel = sys.modules.get("numba.np.ufunc.parallel")
-    return parallel is None or not getattr(parallel, "_is_initialized", False)
-
-
-class _ForkedJob:
-    """``flame ARGS`` as a fork of this (warm) worker: what ``python -m flamecli ARGS`` does,
-    less its start (Python, numpy, numba, the plugins: one to two CPU seconds).  The child is
-    a process group of its own at ``nice``, dies with its worker (``PR_SET_PDEATHSIG``),
-    writes its stdout and stderr to the run's files and exits with the command's exit code.
-    ``wait``, ``pid`` and ``returncode`` as :class:`subprocess.Popen`'s, for :func:`_stop`."""
-
-    def __init__(self, args: list[str], stdout: Path, stderr: Path, nice: int):
-        self.args = list(args)
-        self.returncode: int | None = None
-        sys.stdout.flush()
-        sys.stderr.flush()  # nothing of this process's buffers may end in the job's files
-        out_fd = os.open(stdout, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        err_fd = os.open(stderr, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        pid = os.fork()
-        if pid == 0:  # the child: never returns
-            self._child(out_fd, err_fd, nice)
-        os.close(out_fd)
-        os.close(err_fd)
-        self.pid = pid
-        try:  # a descriptor that becomes readable when the child ends: wait without polling
-            self._pidfd = os.pidfd_open(pid)
-        except (AttributeError, OSError):
-            self._pidfd = None
-
-    def _child(self, out_fd: int, err_fd: int, nice: int) -> None:
-        code = 1
-        try:
-            os.setsid()
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                signal.signal(sig, signal.SIG_DFL)
-            _job_process_setup(nice)
-            null = os.open(os.devnull, os.O_RDONLY)
-            os.dup2(null, 0)
-            os.dup2(out_fd, 1)
-            os.dup2(err_fd, 2)
-            for fd in (null, out_fd, err_fd):
-                os.close(fd)
-            sys.argv = ["flame", *self.args]
-            from ..cli.flame import main
-
-            main.main(self.args, prog_name="flame")
-            code = 0
-        except SystemExit as exc:
-            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-        except BaseException:  # noqa: BLE001  (the child must end here, whatever happened)
-            import traceback
-
-            traceback.print_exc()
-        finally:
-            try:
-                sys.stdout.flush()
-                sys.stderr.flush()
-            finally:
-                os._exit(code)
-
-    def wait(self, timeout: float | None = None) -> int:
-        import select
-
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while self.returncode is None:
-            pid, status = os.waitpid(self.pid, os.WNOHANG)
-            if pid == self.pid:
-                self.returncode = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
-                if self._pidfd is not None:
-                    os.close(self._pidfd)
-                    self._pidfd = None
-                break
-            left = None if deadline is None else deadline - time.monotonic()
-            if left is not None and left <= 0:
-                raise subprocess.TimeoutExpired(self.args, timeout)
-            if self._pidfd is not None:
-                select.select([self._pidfd], [], [], left)
-            else:
-                time.sleep(0.005 if left is None else min(0.005, left))
-        return self.returncode
-
-
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m flamecli.serve.worker", description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None, *, command: Command | None = None, warm: Callable[[], None] | None = None,
+         prog: str = "python -m flamecli.serve.worker") -> None:
+    """The worker process: its options, then :meth:`Worker.run` until SIGTERM.  ``command``
+    and ``warm``: what the CLI's worker (:mod:`flamecli.cli.serve_worker`) gives it."""
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True)
     ap.add_argument("--owner", required=True)
     ap.add_argument("--lease", type=float, default=10.0)
@@ -446,7 +318,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--exec", action="store_true", help="start each job as a new python process, never a fork")
     a = ap.parse_args(argv)
     worker = Worker(a.data, a.owner, lease_seconds=a.lease, wall_seconds=a.wall, threads=a.threads, parent=a.parent,
-                    poll_seconds=a.poll, nice=a.nice, cluster=a.cluster, fork=not a.exec)
+                    poll_seconds=a.poll, nice=a.nice, cluster=a.cluster, fork=not a.exec, command=command, warm=warm)
     try:
         worker.run()
     finally:

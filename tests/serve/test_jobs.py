@@ -111,10 +111,10 @@ def test_render_jobs_take_the_export_options_and_the_server_lists_their_files():
                            ({"format": "tiff"}, "options.format"), ({"export": "obj"}, "options.export"),
                            ({"motion_vectors": "yes"}, "options.motion_vectors")):
         assert _error({"kind": "render", "options": options}).field == field
-    from flamecli.serve.app import _Service
+    from flamecli.serve.service import Service
 
     manifest = {"frames": [{"file": "frame_00000.png", "files": [{"file": "frame_00000.exr", "format": "exr"},
                                                                  {"file": "volume_00000.vdb", "format": "vdb"}]}],
                 "exports": {"motion": {"image": "flipbook_motion.png"}}, "preview": None}
-    names = _Service.listed_files(None, manifest)
+    names = Service.listed_files(None, manifest)
     assert {"frame_00000.png", "frame_00000.exr", "volume_00000.vdb", "flipbook_motion.png"} <= set(names)

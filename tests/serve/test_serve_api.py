@@ -291,7 +291,7 @@ def test_binding_outside_loopback_without_a_token_is_refused(tmp_path):
     assert r.exit_code == 2 and "cannot read" in r.output
     assert not (tmp_path / "d").exists()  # refused before anything was made
 
-    from flamecli.serve.command import is_loopback
+    from flamecli.cli.serve import is_loopback
 
     assert all(is_loopback(h) for h in ("127.0.0.1", "127.1.2.3", "::1", "[::1]", "localhost", "LOCALHOST"))
     assert not any(is_loopback(h) for h in ("0.0.0.0", "::", "10.0.0.1", "localhost.example.org"))

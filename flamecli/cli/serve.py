@@ -1,6 +1,7 @@
 """The ``flame serve`` command: options, the checks made before anything starts (exit 2),
 and uvicorn.  Only click is imported here; FastAPI and uvicorn (the ``[serve]`` extra) are
-imported when the command runs."""
+imported when the command runs.  The service it starts (:mod:`flamecli.serve`) runs its
+jobs in worker processes given the ``flame`` command (:mod:`.serve_worker`)."""
 from __future__ import annotations
 
 import ipaddress
@@ -9,11 +10,13 @@ from pathlib import Path
 
 import click
 
-from ..cli.options import declared_option, handle_errors
+from .options import declared_option, handle_errors
 from ..io import probe_folder
 from ..config.params import BadInput
 
 DEFAULT_PORT = 8750
+#: The service's worker processes: given the ``flame`` command, they fork their jobs.
+WORKER_MODULE = "flamecli.cli.serve_worker"
 MIN_TOKEN_CHARS = 16
 
 
@@ -150,11 +153,11 @@ def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, 
         raise BadInput(f"flame serve needs FastAPI and uvicorn ({exc.name} is missing): "
                        f"pip install 'flamecli[serve]'") from None
     from ..runs.jobs import Limits
-    from .app import ServeConfig, create_app
+    from ..serve.app import ServeConfig, create_app
 
     config = ServeConfig(workers=workers, token=token, max_queued=max_queued, max_body_bytes=max_body,
                          wall_seconds=max_wall, lease_seconds=lease, threads_per_job=threads_per_job, job_nice=job_nice,
-                         cluster=cluster,
+                         cluster=cluster, worker_module=WORKER_MODULE,
                          limits=Limits(max_side=max_side, max_frames=max_frames, max_duration=max_duration,
                                        max_particles=max_particles, max_seeds=max_seeds))
     server = None
@@ -187,7 +190,7 @@ def register(main: click.Group) -> None:
 def run_alone() -> None:
     """``flame serve`` without the rest of the ``flame`` group (and its numpy and numba
     imports): a group of this one command, with the group's error handling; exits."""
-    from ..cli.options import FlameGroup
+    from .options import FlameGroup
 
     group = FlameGroup(name="flame", commands={"serve": serve},
                        context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
