@@ -2,7 +2,7 @@
 calibrating, controlling"): for every point of the three 11-point checks in docs/studies/, the
 change that quadratic (3-point Lagrange) or log-space interpolation of the shipped
 calibration's grid would make, converted to each metric by the sensitivities of
-`calibration.sensitivities`, and the measured errors against the targets with and without it.
+`calibration_refine.sensitivities`, and the measured errors against the targets with and without it.
 
     python docs/studies/interpolation_check.py   # seconds; reads docs/studies/*.json
 """
@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from flamecli.lab import calibration as cal
+from flamecli.lab import calibration_refine as refinement
 from flamecli.config import targets as tg
 from flamecli.config.scene import KNOBS
 
@@ -36,26 +37,26 @@ def quadratic(levels, table, knobs):
 def log_space(grid, param, knobs):
     table = grid["params"][param]
     if param == "vorticity":
-        return cal._table_value(grid["levels"], table, knobs)
-    return math.exp(cal._table_value(grid["levels"], np.log(np.array(table)).tolist(), knobs))
+        return cal.table_value(grid["levels"], table, knobs)
+    return math.exp(cal.table_value(grid["levels"], np.log(np.array(table)).tolist(), knobs))
 
 
 def evaluate(data, knobs, variant):
     if variant == "quadratic":
-        linear = cal._table_value
+        linear = cal.table_value
 
         def grid_quadratic(levels, table, k):  # the grid's 3 levels; finer tables (the refinement's) stay linear
             three = all(len(v) == 3 for v in cal.knob_levels(levels).values())
             return quadratic(levels, table, k) if three else linear(levels, table, k)
 
-        saved, cal._table_value = cal._table_value, grid_quadratic
+        saved, cal.table_value = cal.table_value, grid_quadratic
     else:
         saved, cal._grid_value = cal._grid_value, log_space
     try:
         return cal.evaluate(data, knobs)
     finally:
         if variant == "quadratic":
-            cal._table_value = saved
+            cal.table_value = saved
         else:
             cal._grid_value = saved
 
@@ -70,7 +71,7 @@ if __name__ == "__main__":
                 for row in sweep["rows"]:
                     k = {**base, knob: row["value"]}
                     lin, alt = cal.evaluate(data, k), evaluate(data, k, variant)
-                    s, want = cal.sensitivities(data, k), tg.targets(k)
+                    s, want = refinement.sensitivities(data, k), tg.targets(k)
                     dlogb = math.log(alt["buoyancy"] / lin["buoyancy"])
                     dlogc = math.log(alt["cooling_rate"] / lin["cooling_rate"])
                     change = {"spread": s["buoyancy"] * dlogb,

@@ -109,7 +109,9 @@ def trade(quick: bool, out_dir: str, sections: tuple[str, ...], threads: int | N
     """
     from pathlib import Path
 
-    from ..lab.trade import SECTIONS, format_summary, full_grid, quick_grid, run_trade, write_outputs
+    from ..lab.trade import run_trade
+    from ..lab.trade_grid import SECTIONS, full_grid, quick_grid
+    from ..lab.trade_report import format_summary, write_outputs
 
     out = Path(out_dir)
     probe_folder(out, "--out")  # before the measurements, not after them

@@ -87,16 +87,16 @@ def measure(window, seeds, sweep, points, value_range, workers, cluster, as_json
     if rerun_opts.get("rerun") or rerun_opts.get("rerun_connect"):
         raise BadInput("--rerun records one run; it cannot be combined with --sweep")
     if sweep == "all":
-        from ..lab import calibration as cal
+        from ..lab import calibration_sweeps as sweeps
 
         ex = for_command(cluster, workers, scenes=[scene], quiet=quiet)  # local processes or a Dask cluster
         progress = Progress(4 * points, "sweeping every knob", quiet)
         try:
-            checks = cal.check_sweeps(scene, points, seeds, ex, window=win, progress=progress.update)
+            checks = sweeps.check_sweeps(scene, points, seeds, ex, window=win, progress=progress.update)
         finally:
             progress.close()
             ex.close()
-        summary = cal.summary_rows(checks)
+        summary = sweeps.summary_rows(checks)
         if as_json:
             print_json({"summary": summary, "sweeps": checks})
         else:

@@ -27,6 +27,8 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from . import calibration as cal
+from . import calibration_refine as refinement
+from . import calibration_sweeps as sweeps
 from ..config.params import BadInput
 from ..config.scene import KNOBS
 
@@ -37,7 +39,7 @@ PLAN_KEYS = {"levels": "list", "knob_levels": "table", "only": "table", "only_ne
 class Settings:
     """The sizes of a calibration run (the CLI's options, with its defaults)."""
     points: int = 6  # controlled runs per knob
-    lifetimes: float = cal.SETTLE_LIFETIMES  # length of each controlled run
+    lifetimes: float = sweeps.SETTLE_LIFETIMES  # length of each controlled run
     grid_levels: int = 3  # controlled runs at every combination of this many levels (0: none)
     refine_passes: int = 1
     refine_seeds: int = 5
@@ -179,7 +181,7 @@ def _total(job: Job, defaults, old_levels) -> int:
         nodes -= int(np.prod([len(set(counted[k]) & set(old_levels[k])) for k in KNOBS]))
     runs = 0 if job.start else 4 * s.points + s.grid_levels ** 4
     return (runs + s.refine_passes * nodes + (2 * 4 * s.check_points if s.check_points else 0)
-            + (6 * len(cal.JACOBIAN_POINTS) if job.measures_jacobian else 0))
+            + (6 * len(refinement.JACOBIAN_POINTS) if job.measures_jacobian else 0))
 
 
 def run(job: Job, workers, progress: Callable[[int], None] | None = None,
@@ -198,7 +200,7 @@ def run(job: Job, workers, progress: Callable[[int], None] | None = None,
     result: dict[str, Any] = {"saturated_runs": []}
     data = job.start
     if data is None:
-        runs = cal.run_controlled(scene, s.points, workers, s.lifetimes, progress)
+        runs = sweeps.run_controlled(scene, s.points, workers, s.lifetimes, progress)
         resolved = scene.resolve()
         data = cal.fit(runs, cal.fingerprint(resolved.params),
                        {"emission_per_area": resolved["emission_rate"] / resolved["emitter_radius"] ** 2,
@@ -207,7 +209,7 @@ def run(job: Job, workers, progress: Callable[[int], None] | None = None,
         result["saturated_runs"] = [r for r in runs if r["saturated"]]
         if s.grid_levels:
             levels = [float(v) for v in np.linspace(0, 1, s.grid_levels)]
-            data["grid"] = cal.grid_table(cal.grid_runs(scene, levels, workers, s.lifetimes, progress), levels)
+            data["grid"] = cal.grid_table(sweeps.grid_runs(scene, levels, workers, s.lifetimes, progress), levels)
     else:
         data = copy.deepcopy(data)  # the job's copy stays as it was
     with tempfile.TemporaryDirectory(dir=scratch) as tmp:  # the workers read it
@@ -220,18 +222,18 @@ def run(job: Job, workers, progress: Callable[[int], None] | None = None,
             return path
 
         if job.measures_jacobian:
-            data["jacobian"] = cal.measure_jacobian(data, scene, s.jacobian_seeds, workers, path_for, progress)
+            data["jacobian"] = refinement.measure_jacobian(data, scene, s.jacobian_seeds, workers, path_for, progress)
         plan = job.plan
         for i in range(s.refine_passes):
-            cal.refine(data, scene, s.refine_seeds, workers, path_for, progress, levels=plan.levels,
+            refinement.refine(data, scene, s.refine_seeds, workers, path_for, progress, levels=plan.levels,
                        only_new=plan.only_new, fresh=plan.fresh and i == 0, only=plan.only)
         if s.check_points:
-            before = cal.check_sweeps(scene, s.check_points, s.check_seeds, workers, progress=progress)
+            before = sweeps.check_sweeps(scene, s.check_points, s.check_seeds, workers, progress=progress)
             after_scene = scene.with_changes(plugins={"mapper": "calibrated"},
                                              overrides={"calibrated.file": path_for(data)})
-            after = cal.check_sweeps(after_scene, s.check_points, s.check_seeds, workers, progress=progress)
-            result["before"] = cal.summary_rows(before)
-            result["after"] = cal.summary_rows(after)
+            after = sweeps.check_sweeps(after_scene, s.check_points, s.check_seeds, workers, progress=progress)
+            result["before"] = sweeps.summary_rows(before)
+            result["after"] = sweeps.summary_rows(after)
             data["check"] = {"before": result["before"], "after": result["after"],
                              "points": s.check_points, "seeds": s.check_seeds}
     result["calibration"] = {k: data[k] for k in ("curves", "compensation", "fingerprint")}

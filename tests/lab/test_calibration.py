@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from flamecli.lab import calibration as cal
+from flamecli.lab import calibration_refine as refinement
 from flamecli.config.params import BadInput
 from flamecli.config.presets import load_preset
 from flamecli.config.scene import KNOBS, Scene
@@ -225,7 +226,7 @@ def test_a_refinement_that_reverses_a_knob_is_held_monotone():
 
 @pytest.fixture
 def refine_on(tmp_path, monkeypatch):
-    """``refine_on(data, plant, **kw)``: one :func:`cal.refine` pass of ``data`` (default
+    """``refine_on(data, plant, **kw)``: one :func:`refinement.refine` pass of ``data`` (default
     preset, 1 seed, in-process) with ``plant(args)`` standing in for the measurement."""
     import flamecli.lab.measure as m
 
@@ -238,7 +239,7 @@ def refine_on(tmp_path, monkeypatch):
 
     def run(data, plant, **kw):
         monkeypatch.setattr(m, "_measure_point", plant)
-        return cal.refine(data, load_preset("default"), 1, 1, path_for, **kw)
+        return refinement.refine(data, load_preset("default"), 1, 1, path_for, **kw)
 
     return run
 
@@ -279,7 +280,7 @@ def test_refinement_passes_converge_on_a_plant_the_calibration_gets_wrong(refine
         scene = args[0]
         k = dict(scene.knobs)
         used = cal.evaluate(json.loads(open(scene.overrides["calibrated.file"]).read()), k)
-        need, want, s = truth(k), tg.targets(k), cal.sensitivities(start, k)
+        need, want, s = truth(k), tg.targets(k), refinement.sensitivities(start, k)
         ly = want["ly"] * (used["cooling_rate"] / need["cooling_rate"]) ** (1.3 * s["cooling_rate"]) \
             * (used["buoyancy"] / need["buoyancy"]) ** 0.7
         spread = want["spread"] + 1.2 * s["buoyancy"] * math.log(used["buoyancy"] / need["buoyancy"])
@@ -310,13 +311,13 @@ def coupled_plant(start, jacobian_at):
         scene = args[0]
         k = dict(scene.knobs)
         used = cal.evaluate(json.loads(open(scene.overrides["calibrated.file"]).read()), k)
-        used.update({p: v for p, v in scene.overrides.items() if p in cal.STEP_PARAMS})
+        used.update({p: v for p, v in scene.overrides.items() if p in refinement.STEP_PARAMS})
         need = cal.evaluate(start, k)
         need["cooling_rate"] *= math.exp(0.05 * (k["height"] - 0.5))
         need["buoyancy"] *= math.exp(0.1 * (k["spread"] - 0.3))
         need["vorticity"] += 0.001 * (k["turbulence"] - 0.5)
         want = tg.targets(k)
-        m = cal._step_metrics(want) + jacobian_at(k) @ (x(used) - x(need))
+        m = refinement._step_metrics(want) + jacobian_at(k) @ (x(used) - x(need))
         return {"size": {"width": want["width"], "ly": math.exp(m[0]), "spread": m[1]}, "turbulence_metric": m[2]}
 
     return plant
@@ -333,7 +334,7 @@ def test_measured_jacobian_is_recovered_and_one_pass_with_it_lands_on_every_node
     start = json.loads(json.dumps(data))
     low = np.array([[-2.0, 0.8, 0.4], [-0.02, -0.015, 0.6], [-0.3, 0.2, 50.0]])
     high = np.array([[-1.5, 0.9, 0.0], [-0.04, -0.02, 1.4], [-0.3, 0.3, 80.0]])
-    means = [float(np.mean(list(p.values()))) for p in cal.JACOBIAN_POINTS]
+    means = [float(np.mean(list(p.values()))) for p in refinement.JACOBIAN_POINTS]
 
     def jacobian_at(k):
         t = np.clip((np.mean(list(k.values())) - means[0]) / (means[-1] - means[0]), 0, 1)
@@ -343,19 +344,19 @@ def test_measured_jacobian_is_recovered_and_one_pass_with_it_lands_on_every_node
     monkeypatch.setattr(m, "_measure_point", plant)
     path = tmp_path / "c.json"
     path.write_text(json.dumps(data))
-    measured = cal.measure_jacobian(data, load_preset("default"), 1, 1, lambda d: path)
-    for point, matrix in zip(cal.JACOBIAN_POINTS, measured["matrices"]):
+    measured = refinement.measure_jacobian(data, load_preset("default"), 1, 1, lambda d: path)
+    for point, matrix in zip(refinement.JACOBIAN_POINTS, measured["matrices"]):
         np.testing.assert_allclose(matrix, jacobian_at(point), rtol=1e-6, atol=1e-9)
-    halfway = {k: (a + b) / 2 for (k, a), b in zip(cal.JACOBIAN_POINTS[0].items(), cal.JACOBIAN_POINTS[1].values())}
+    halfway = {k: (a + b) / 2 for (k, a), b in zip(refinement.JACOBIAN_POINTS[0].items(), refinement.JACOBIAN_POINTS[1].values())}
     with_jacobian = {**data, "jacobian": measured}
-    np.testing.assert_allclose(cal.jacobian(with_jacobian, halfway), jacobian_at(halfway), rtol=1e-6)
+    np.testing.assert_allclose(refinement.jacobian(with_jacobian, halfway), jacobian_at(halfway), rtol=1e-6)
 
     secants = json.loads(json.dumps(data))
     refine_on(secants, plant)
     off = refine_on(secants, plant)  # residuals after one pass on the curves' secants
     refine_on(with_jacobian, plant)
     on = refine_on(with_jacobian, plant)  # ... and on the measured Jacobian
-    for metric in cal.STEP_METRICS:
+    for metric in refinement.STEP_METRICS:
         assert off[metric]["rms"] > 0.005, metric  # the secants miss the coupling
         assert on[metric]["max"] < 1e-3 * off[metric]["rms"], (metric, on, off)
     assert with_jacobian["refine"]["jacobian"] == "measured" and secants["refine"]["jacobian"] == "curve secants"
@@ -412,8 +413,8 @@ def test_refinement_onto_finer_levels_carries_the_corrections_and_measures_only_
     np.testing.assert_allclose(after[old], first)  # the nodes measured before keep their corrections
     assert np.all(np.array(data["refine"]["counts"]) == 1)
     node = {"volume": 0.75, "height": 0.5, "spread": 0.0, "turbulence": 1.0}  # a new node: corrected twice
-    carried = cal._table_value([0.0, 0.5, 1.0], first.tolist(), node)
-    assert after[2, 1, 0, 3] == pytest.approx(carried + cal.newton_step(data, node, {
+    carried = cal.table_value([0.0, 0.5, 1.0], first.tolist(), node)
+    assert after[2, 1, 0, 3] == pytest.approx(carried + refinement.newton_step(data, node, {
         **tg.targets(node), "turbulence_metric": tg.targets(node)["turbulence_metric"] + 0.05})["vorticity"])
 
 
@@ -430,7 +431,7 @@ def test_refinement_with_a_knobs_own_levels(refine_on):
     table = np.array(data["refine"]["corrections"]["buoyancy"])
     assert table.shape == (3, 3, 5, 3) and np.all(table < 0)  # less buoyancy: more spread, everywhere
     node = {"volume": 0.5, "height": 1.0, "spread": 0.25, "turbulence": 0.0}
-    assert cal._table_value(data["refine"]["levels"], table.tolist(), node) == pytest.approx(table[1, 2, 1, 0])
+    assert cal.table_value(data["refine"]["levels"], table.tolist(), node) == pytest.approx(table[1, 2, 1, 0])
 
 
 def test_calibration_runs_at_resolution_one_whatever_the_preset_renders_at():

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from flamecli.lab import trade
+from flamecli.lab import trade, trade_grid, trade_report, trade_runs
 from flamecli.cli.lab import register
 
-TINY = trade.Grid(ks=(0.5, 30.0), dts=(0.001, 0.01), t_end=0.01, snapshots=(("default", {}),), snapshot_steps=40,
-                  initials=("flame", "random"), repeats=1, pbf_iterations=(1, 3), pbf_relaxations=(0.001,),
-                  pbf_preroll=10, pbf_steps=3, neighbour_preroll=10, neighbour_steps=3)
+TINY = trade_grid.Grid(ks=(0.5, 30.0), dts=(0.001, 0.01), t_end=0.01, snapshots=(("default", {}),), snapshot_steps=40,
+                       initials=("flame", "random"), repeats=1, pbf_iterations=(1, 3), pbf_relaxations=(0.001,),
+                       pbf_preroll=10, pbf_steps=3, neighbour_preroll=10, neighbour_steps=3)
 
 
 @pytest.fixture(scope="module")
@@ -25,10 +25,10 @@ def tiny_result():
 
 
 def test_three_files_with_the_columns(tiny_result, tmp_path):
-    files = trade.write_outputs(tiny_result, tmp_path / "out")
+    files = trade_report.write_outputs(tiny_result, tmp_path / "out")
     with open(files["csv"], newline="") as f:
         rows = list(csv.DictReader(f))
-    assert tuple(rows[0].keys()) == trade.COLUMNS
+    assert tuple(rows[0].keys()) == trade_grid.COLUMNS
     assert {r["section"] for r in rows} == {"thermal", "pbf", "neighbours"}
     assert len(rows) == len(tiny_result["rows"])
     md = open(files["markdown"]).read()
@@ -59,7 +59,7 @@ def test_without_matplotlib_the_csv_and_markdown_are_still_written(tiny_result, 
     from flamecli.lab import trade_plot
 
     monkeypatch.setattr(trade_plot, "available", lambda: False)
-    files = trade.write_outputs(tiny_result, tmp_path / "out")
+    files = trade_report.write_outputs(tiny_result, tmp_path / "out")
     assert set(files) == {"csv", "markdown"}
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["trade.csv", "trade.md"]
 
@@ -72,7 +72,7 @@ def test_cg_error_falls_as_the_tolerance_tightens(tiny_result):
         cg = [r for r in thermal if (r["initial"], r["k"], r["dt"]) == key and r["choice"] == "cg"]
         cg.sort(key=lambda r: -float(r["setting"].split("=")[1]))  # loose to tight
         errors = [r["error"] for r in cg]
-        assert len(errors) == len(trade.CG_RTOLS) and all(r["stable"] for r in cg)
+        assert len(errors) == len(trade_grid.CG_RTOLS) and all(r["stable"] for r in cg)
         for looser, tighter in zip(errors, errors[1:]):
             assert tighter <= looser * (1 + 1e-9) or tighter < 1e-9, (key, errors)
         assert errors[-1] < 1e-3 * max(errors[0], 1e-9) or errors[-1] < 1e-9, (key, errors)
@@ -113,14 +113,14 @@ def test_render_rows_when_the_render_bench_fails(monkeypatch):
         raise RuntimeError("no context")
 
     monkeypatch.setattr(bench, "bench_render", broken)
-    rows = trade.render_rows(TINY)
+    rows = trade_runs.render_rows(TINY)
     assert len(rows) == 1
     assert rows[0]["section"] == "render" and rows[0]["stable"] is False
     assert rows[0]["note"] == "render bench failed: RuntimeError: no context"
 
 
 def test_cli_writes_the_files(tmp_path, monkeypatch):
-    monkeypatch.setattr(trade, "quick_grid", lambda: TINY)
+    monkeypatch.setattr(trade_grid, "quick_grid", lambda: TINY)
     main, bench = click.Group("flame"), click.Group("bench")
     main.add_command(bench)
     register(main, bench)

@@ -127,7 +127,8 @@ def test_stress_on_the_cluster_equals_local(cluster):
 
 
 def test_trade_on_the_cluster_equals_local(cluster):
-    from flamecli.lab.trade import Grid, run_trade
+    from flamecli.lab.trade import run_trade
+    from flamecli.lab.trade_grid import Grid
 
     address, _ = cluster
     grid = Grid(ks=(0.5,), dts=(0.01,), t_end=0.01, snapshots=(("default", {}),), snapshot_steps=20,
