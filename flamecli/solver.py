@@ -71,7 +71,8 @@ class Simulation:
     ``time``, ``step_index``, ``size()`` and ``report()``."""
 
     def __init__(self, scene: Scene | Resolved, *, threads: int | None = None,
-                 registry: Registry | None = None, warmup: bool = True):
+                 registry: Registry | None = None, warmup: bool = True,
+                 dispatch: jit.Dispatch = jit.DEFAULT):
         self.registry = registry or default_registry()
         self.resolved = scene if isinstance(scene, Resolved) else scene.resolve(self.registry)
         self.scene = self.resolved.scene
@@ -104,6 +105,7 @@ class Simulation:
                                                self.resolved.plugin_settings(names["neighbours"]))
         self.thermal = self.registry.create("thermal", names["thermal"],
                                             self.resolved.plugin_settings(names["thermal"]))
+        self._use_dispatch(dispatch)
         self.enabled = self._enabled_stages()
         self._pipeline = [(name, getattr(self, f"_{name}")) for name in STAGES if self.enabled[name]]
         self._pts = np.zeros((0, 3))
@@ -133,6 +135,15 @@ class Simulation:
         gx, gz = np.meshgrid(ticks, ticks, indexing="ij")
         self.boundary = np.stack([gx.ravel(), np.full(gx.size, -0.5 * self.spacing), gz.ravel()], axis=1)
         self.psi = p["rest_density"] * pbf.boundary_volumes(self.boundary, self.h)  # eq. 2.17
+
+    def _use_dispatch(self, dispatch: jit.Dispatch) -> None:
+        """Which compilation (serial or parallel) this run's kernels take, by size: the
+        simulation's own policy, passed to every kernel call and handed to the plugins that
+        take one (a ``dispatch`` attribute)."""
+        self.dispatch = dispatch
+        for plugin in (self.neighbours, self.thermal):
+            if hasattr(plugin, "dispatch"):
+                plugin.dispatch = dispatch
 
     def _enabled_stages(self) -> dict[str, bool]:
         p = self.params
@@ -229,7 +240,8 @@ class Simulation:
         p = self.params
         s = self.state
         pbf.external_force(s.v, s.T, s.rho, self.dt, p["gravity"], p["gravity_scale"], p["buoyancy"],
-                           p["ambient_temperature"], p["rest_density"], p["buoyancy_density"] == "sph")
+                           p["ambient_temperature"], p["rest_density"], p["buoyancy_density"] == "sph",
+                           dispatch=self.dispatch)
 
     def _predict(self) -> None:
         s = self.state
@@ -238,7 +250,7 @@ class Simulation:
             self._pts = np.zeros((max(n + nb_, 2 * self._pts.shape[0]), 3))
         pts = self._pts[: n + nb_]
         pts[n:] = self.boundary
-        pbf.predict(s.x, s.v, self.dt, s.x_prev, pts)
+        pbf.predict(s.x, s.v, self.dt, s.x_prev, pts, dispatch=self.dispatch)
         self._cur_pts = pts
 
     def _neighbours(self) -> None:
@@ -256,11 +268,13 @@ class Simulation:
         errors = []
         for _ in range(p["pbf_iterations"]):
             pbf.constraint_lambda_pairs(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
-                                        p["pbf_epsilon"], self.state.rho, lam, c, p["s_corr"] > 0, w, gs)
+                                        p["pbf_epsilon"], self.state.rho, lam, c, p["s_corr"] > 0, w, gs,
+                                        dispatch=self.dispatch)
             errors.append(float(np.abs(c).mean()) if n else 0.0)
             pbf.constraint_delta_pairs(pts, n, nb.offsets, nb.indices, mass, self.psi, rho0,
-                                       lam, p["pbf_relaxation"], p["s_corr"], scorr_w, w, gs, dp)
-            pbf.apply_delta(pts, n, dp)
+                                       lam, p["pbf_relaxation"], p["s_corr"], scorr_w, w, gs, dp,
+                                       dispatch=self.dispatch)
+            pbf.apply_delta(pts, n, dp, dispatch=self.dispatch)
         self.stats.density_error = errors
 
     def _density(self) -> None:
@@ -270,13 +284,13 @@ class Simulation:
         args = (self._cur_pts, self.state.n, nb.offsets, nb.indices, self.params["particle_mass"],
                 self.psi, self.h, self.state.rho)
         if self.enabled["xsph"] or self.enabled["vorticity"]:
-            pbf.density_pairs(*args, *self._pairs.take(len(nb.indices)))
+            pbf.density_pairs(*args, *self._pairs.take(len(nb.indices)), dispatch=self.dispatch)
         else:
-            pbf.density(*args)
+            pbf.density(*args, dispatch=self.dispatch)
 
     def _velocity_update(self) -> None:
         s = self.state
-        pbf.velocity_update(s.x, s.v, self._cur_pts, self.dt)
+        pbf.velocity_update(s.x, s.v, self._cur_pts, self.dt, dispatch=self.dispatch)
         if not (pbf.all_finite(s.x) and pbf.all_finite(s.v)):
             raise Unstable("positions or velocities became non-finite")
 
@@ -285,7 +299,7 @@ class Simulation:
         nb = self._nbrs
         v_new = np.empty_like(s.v)
         w, _ = self._pairs.take(len(nb.indices))  # from _density, at these positions
-        pbf.xsph_pairs(s.v, s.n, nb.offsets, nb.indices, w, self.params["xsph"], v_new)
+        pbf.xsph_pairs(s.v, s.n, nb.offsets, nb.indices, w, self.params["xsph"], v_new, dispatch=self.dispatch)
         s.v[:] = v_new
 
     def _vorticity(self) -> None:
@@ -296,8 +310,9 @@ class Simulation:
         nb = self._nbrs
         omega = np.empty((s.n, 3))
         _, gs = self._pairs.take(len(nb.indices))  # from _density, at these positions
-        pbf.vorticity_pairs(s.x, s.v, s.n, nb.offsets, nb.indices, gs, omega)
-        pbf.confinement_pairs(s.x, s.v, s.n, nb.offsets, nb.indices, gs, omega, self.params["vorticity"], self.dt)
+        pbf.vorticity_pairs(s.x, s.v, s.n, nb.offsets, nb.indices, gs, omega, dispatch=self.dispatch)
+        pbf.confinement_pairs(s.x, s.v, s.n, nb.offsets, nb.indices, gs, omega, self.params["vorticity"], self.dt,
+                              dispatch=self.dispatch)
         if not pbf.all_finite(s.v):
             raise Unstable("vorticity confinement made velocities non-finite")
 
@@ -309,7 +324,7 @@ class Simulation:
         if s.n == 0:
             return
         problem: HeatProblem = assemble(s.x, s.rho, s.k, p["particle_mass"], p["heat_capacity"], self.h,
-                                        self.dt, self._nbrs, s.n, T_old=s.T)
+                                        self.dt, self._nbrs, s.n, T_old=s.T, dispatch=self.dispatch)
         result = self.thermal.solve(problem)
         T = result.T
         self.stats.heat_iterations += result.iterations
@@ -356,7 +371,7 @@ class Simulation:
         s = self.state
         nb = self._nbrs
         normals = np.empty((s.n, 3))
-        fire.inward_normals(s.x, s.n, nb.offsets, nb.indices, self.h, normals)
+        fire.inward_normals(s.x, s.n, nb.offsets, nb.indices, self.h, normals, dispatch=self.dispatch)
         s.x[:] += self.dt * fire.entrainment_velocity(s.v, self._exposure(), normals, self.params["entrainment"])
 
     def _flow_rng(self, salt: int) -> np.random.Generator:
@@ -478,7 +493,6 @@ def _warm_up(sim: Simulation) -> float:
     key = (sim.scene.plugins["neighbours"], sim.scene.plugins["thermal"], tuple(sorted(sim.stages_run)))
     if key in _WARMED:
         return 0.0
-    parallel_min = jit.PARALLEL_MIN
     notice = threading.Timer(0.75, lambda: print(
         "flamecli: compiling numba kernels for these plugins and stages (once; cached afterwards)...",
         file=sys.stderr, flush=True))
@@ -490,17 +504,20 @@ def _warm_up(sim: Simulation) -> float:
         clone = Simulation(sim.resolved, threads=sim.threads, registry=sim.registry, warmup=False)
         clone._warm_clone = True  # its solves say nothing
         clone.params["temperature_tolerance"] = math.inf  # the clone's values do not matter
-        for threshold in (0, sys.maxsize):  # both compilations of every kernel (pbf.Kernel)
-            jit.PARALLEL_MIN = threshold
+        for dispatch in (jit.PARALLEL, jit.SERIAL):  # both compilations of every kernel (jit.Kernel)
+            clone._use_dispatch(dispatch)
             for _ in range(2):
                 if clone.state.n == 0:
                     clone._emit_carry = 8.0  # make sure there are particles to compile with
                 clone.step()
+            if clone._nbrs is not None and clone.state.n:  # fire.exposure's kernel takes the default
+                n = clone.state.n
+                fire.local_max_density(clone.state.rho, n, clone._nbrs.offsets, clone._nbrs.indices,
+                                       np.empty(n), dispatch=dispatch)
             clone.size()
     except SimulationError:
         pass
     finally:
-        jit.PARALLEL_MIN = parallel_min
         notice.cancel()
     _WARMED.add(key)
     jit.mark_compiled(key)

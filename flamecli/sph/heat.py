@@ -16,7 +16,7 @@ plugins own the numerics that solve with it (plugins/thermal/kernels.py: Jacobi-
 CG, the Gershgorin bound, power iteration).
 
 The assembly kernel is compiled twice by :func:`flamecli.sph.jit.kernel` (serial below
-``jit.PARALLEL_MIN`` rows, parallel above) and writes disjoint rows, so results are
+a :class:`~flamecli.sph.jit.Dispatch`'s ``parallel_min`` rows, parallel above) and writes disjoint rows, so results are
 bit-identical whatever the thread count, schedule or threshold.
 """
 from __future__ import annotations
@@ -27,7 +27,7 @@ import numba as nb
 import numpy as np
 import scipy.sparse as sp
 
-from .jit import kernel
+from .jit import DEFAULT, Dispatch, kernel
 from .kernels import viscosity_coef, viscosity_laplacian_c
 from ..interfaces import HeatProblem, NeighbourList
 
@@ -45,6 +45,7 @@ def assemble(
     nbrs: NeighbourList,
     n_fluid: int,
     T_old: np.ndarray | None = None,
+    dispatch: Dispatch = DEFAULT,
 ) -> HeatProblem:
     """The backward-Euler heat problem of the ``n_fluid`` fluid particles (eqs. 2.42-2.46).
 
@@ -62,7 +63,8 @@ def assemble(
     ``scipy.sparse.csr_matrix`` in canonical form (sorted columns, diagonal stored in every
     row, int32 indices) and ``weights = mass * ones``.  ``T_old`` is stored as given; when it
     is omitted it is an empty array and must be set before solving
-    (``problem.T_old = T[:n_fluid]``); the solvers check its length.
+    (``problem.T_old = T[:n_fluid]``); the solvers check its length.  ``dispatch`` picks the
+    kernel's serial or parallel compilation (:class:`~flamecli.sph.jit.Dispatch`).
     """
     n = int(n_fluid)
     if nbrs.n_query < n:
@@ -87,6 +89,7 @@ def assemble(
         nbrs.offsets,
         nbrs.indices,
         n,
+        dispatch=dispatch,
     )
     L = sp.csr_matrix((data, indices, indptr), shape=(n, n))
     L.has_canonical_format = True  # sorted, no duplicates: true by construction, not re-checked

@@ -1,29 +1,49 @@
 """Compiling kernels: every per-particle kernel exists twice, serial and parallel.
 
 Starting numba's thread team costs more than the whole work of a small flame (the default
-flame has about 1,250 particles), so :class:`Kernel` runs the serial compilation below
-``PARALLEL_MIN`` points and the parallel one above.  Every ``prange`` iteration writes
-only its own row, so the two give bit-identical results: determinism does not depend on
-the thread count or on the threshold.
+flame has about 1,250 particles), so :class:`Kernel` runs the serial compilation below a
+:class:`Dispatch`'s ``parallel_min`` points and the parallel one above.  The dispatch is
+passed, never global: a :class:`~flamecli.solver.Simulation` owns one and hands it to its
+kernels and plugins (its warm-up runs a throwaway copy under :data:`PARALLEL` and
+:data:`SERIAL` to compile both).  Every ``prange`` iteration writes only its own row, so
+the two compilations give bit-identical results: determinism does not depend on the
+thread count or on the threshold.
 """
 from __future__ import annotations
 
+import sys
 import types
+from dataclasses import dataclass
 
 import numba as nb
 
 _PAR = dict(cache=True, parallel=True, fastmath=False)
 _SER = dict(cache=True, fastmath=False)
 
-#: Below this many points a kernel runs its serial compilation: starting the thread team
-#: costs more than the work of a small flame (measured: README, "Speed").
-PARALLEL_MIN = 8000
+
+@dataclass(frozen=True)
+class Dispatch:
+    """Which compilation of a :class:`Kernel` runs: the parallel one for inputs of at least
+    ``parallel_min`` points, else the serial one.  Immutable; passed to each call."""
+
+    #: Below this many points starting the thread team costs more than the work of a small
+    #: flame (measured: docs/speed.md).
+    parallel_min: int = 8000
+
+    def parallel(self, points: int) -> bool:
+        return points >= self.parallel_min
+
+
+DEFAULT = Dispatch()
+PARALLEL = Dispatch(parallel_min=0)  # always the parallel compilation
+SERIAL = Dispatch(parallel_min=sys.maxsize)  # always the serial compilation
 
 
 class Kernel:
-    """One kernel compiled twice, serial and parallel, from the same source; a call runs
-    the parallel one for ``len(args[size_arg]) >= PARALLEL_MIN`` (the first argument by default).  Every iteration of
-    every ``prange`` writes only its own row, so both give bit-identical results."""
+    """One kernel compiled twice, serial and parallel, from the same source; a call runs the
+    parallel one where ``dispatch.parallel(len(args[size_arg]))`` (the first argument by
+    default; ``dispatch`` a keyword, :data:`DEFAULT` when omitted).  Every iteration of every
+    ``prange`` writes only its own row, so both give bit-identical results."""
 
     def __init__(self, fn, size_arg: int = 0):
         self.size_arg = size_arg
@@ -34,8 +54,8 @@ class Kernel:
         self.__doc__ = fn.__doc__
         self.__name__ = fn.__name__
 
-    def __call__(self, *args):
-        if args[self.size_arg].shape[0] >= PARALLEL_MIN:
+    def __call__(self, *args, dispatch: Dispatch = DEFAULT):
+        if dispatch.parallel(args[self.size_arg].shape[0]):
             return self.parallel(*args)
         return self.serial(*args)
 

@@ -27,7 +27,7 @@ from typing import Any
 import numba as nb
 import numpy as np
 
-from flamecli.sph.jit import kernel
+from flamecli.sph.jit import DEFAULT, kernel
 from flamecli.config.params import Param
 from flamecli.interfaces import NeighbourList, check_query, empty_list, reject_settings
 
@@ -313,6 +313,8 @@ class GridNeighbours:
         # Guessed share of a stencil's points that are neighbours (a sphere fills 4.19/27 of
         # the 3x3x3 cells at uniform density); learnt from the last call.  Speed only.
         self._share = 0.25
+        # serial or parallel compilations, by size: the host's policy (Simulation hands it)
+        self.dispatch = DEFAULT
 
     def find(self, points: np.ndarray, radius: float, n_query: int) -> NeighbourList:
         points, radius, n_query = check_query(points, radius, n_query)
@@ -351,16 +353,16 @@ class GridNeighbours:
         # blocks differ in work: threads take a few at a time, not a fixed half each
         with nb.parallel_chunksize(_BLOCKS_PER_CHUNK):
             _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own, cap,
-                  False, block_start, scratch, counts, kept_at, counts, no_out)
+                  False, block_start, scratch, counts, kept_at, counts, no_out, dispatch=self.dispatch)
         offsets = np.zeros(n_query + 1, dtype=np.int64)
         np.cumsum(counts, out=offsets[1:])
         # pass 2: every row to its place
         indices = np.empty(int(offsets[-1]), dtype=np.int32)
-        _copy_rows(scratch, kept_at, offsets, indices)
+        _copy_rows(scratch, kept_at, offsets, indices, dispatch=self.dispatch)
         if kept_at.min() < 0:
             with nb.parallel_chunksize(_BLOCKS_PER_CHUNK):
                 _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own,
-                      cap, True, block_start, scratch, counts, kept_at, offsets, indices)
+                      cap, True, block_start, scratch, counts, kept_at, offsets, indices, dispatch=self.dispatch)
 
         candidates = float(np.dot(size - 1, occ_queries))
         if candidates > 0:

@@ -2,7 +2,8 @@
 Euler step, and the Gershgorin bound and power iteration for the explicit step's stability.
 
 Every kernel is compiled twice by :func:`flamecli.sph.jit.kernel` (serial below
-``jit.PARALLEL_MIN`` rows, parallel above), and keeps all its ``prange`` loops in its own
+a :class:`~flamecli.sph.jit.Dispatch`'s ``parallel_min`` rows, parallel above; the host's
+policy, handed to the solver plugins as their ``dispatch``), and keeps all its ``prange`` loops in its own
 body, so that the serial compilation never starts numba's thread team.  Determinism: every
 parallel loop writes disjoint rows, and every reduction (dot product, norm) is summed in
 fixed chunks of :data:`CHUNK` rows whose partial sums are then added serially, so results

@@ -14,6 +14,7 @@ import numpy as np
 from flamecli.errors import Unstable
 from flamecli.interfaces import HeatProblem, HeatResult
 from flamecli.config.params import Param, settings_of
+from flamecli.sph.jit import DEFAULT
 
 from . import kernels as tk
 
@@ -84,22 +85,25 @@ class ExplicitThermal:
         s = settings_of(self.name, self.params, settings)
         self.allow_unstable = s["allow_unstable"]
         self.power_iterations = s["power_iterations"]
+        self.dispatch = DEFAULT  # serial or parallel kernels, by size: the host's policy
 
     def spectral_bounds(self, problem: HeatProblem, sharpen_above: float = 2.0) -> tuple[float, float]:
         """``(bound, estimate)`` of ``dt * lambda_max(L)``: the Gershgorin upper bound and, where
         that exceeds ``sharpen_above``, the power-iteration estimate (from below; else the
         bound itself)."""
         indptr, indices, data, w, _ = _checked(problem)
-        bound = float(tk.gershgorin_max(indptr, indices, data))
+        bound = float(tk.gershgorin_max(indptr, indices, data, dispatch=self.dispatch))
         if bound <= sharpen_above:
             return bound, bound
-        return bound, float(tk.power_lambda_max(indptr, indices, data, w, self.power_iterations))
+        return bound, float(tk.power_lambda_max(indptr, indices, data, w, self.power_iterations,
+                                                dispatch=self.dispatch))
 
     def solve(self, problem: HeatProblem) -> HeatResult:
         indptr, indices, data, w, T_old = _checked(problem)
-        dt_lambda = tk.gershgorin_max(indptr, indices, data)
+        dt_lambda = tk.gershgorin_max(indptr, indices, data, dispatch=self.dispatch)
         if dt_lambda > 2.0:
-            dt_lambda = tk.power_lambda_max(indptr, indices, data, w, self.power_iterations)
+            dt_lambda = tk.power_lambda_max(indptr, indices, data, w, self.power_iterations,
+                                            dispatch=self.dispatch)
             if dt_lambda > 2.0 and not self.allow_unstable:
                 raise Unstable(
                     f"explicit heat diffusion is unstable: dt*lambda_max = {dt_lambda:.3g} > 2"
@@ -130,11 +134,12 @@ class CGThermal:
         s = settings_of(self.name, self.params, settings)
         self.rtol = s["rtol"]
         self.maxiter = s["maxiter"]
+        self.dispatch = DEFAULT  # serial or parallel kernels, by size: the host's policy
 
     def solve(self, problem: HeatProblem) -> HeatResult:
         indptr, indices, data, w, T_old = _checked(problem)
         T, iterations, residual = tk.pcg_heat(
-            indptr, indices, data, w, T_old, self.rtol, self.maxiter
+            indptr, indices, data, w, T_old, self.rtol, self.maxiter, dispatch=self.dispatch
         )
         return HeatResult(T=T, iterations=int(iterations), residual=float(residual))
 

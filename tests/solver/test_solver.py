@@ -15,9 +15,9 @@ from flamecli.solver import Simulation
 THESIS_SIZE = {"lx": 0.107614, "ly": 0.197851, "lz": 0.104180}  # table 3.3
 
 
-def sim_of(**changes):
+def sim_of(dispatch=jit.DEFAULT, **changes):
     scene = load_preset("thesis")
-    return Simulation(scene.with_changes(**changes))
+    return Simulation(scene.with_changes(**changes), dispatch=dispatch)
 
 
 def test_same_seed_bit_identical_and_seed_matters():
@@ -28,19 +28,17 @@ def test_same_seed_bit_identical_and_seed_matters():
     assert not (a.n == c.n and np.array_equal(a.x, c.x))
 
 
-def test_thread_count_does_not_change_results(monkeypatch):
-    monkeypatch.setattr(jit, "PARALLEL_MIN", 0)  # force the parallel kernels even for a small flame
-    one = Simulation(load_preset("thesis"), threads=1).run(40).state.as_dict()
-    two = Simulation(load_preset("thesis"), threads=2).run(40).state.as_dict()
+def test_thread_count_does_not_change_results():
+    # the parallel kernels even for a small flame
+    one = Simulation(load_preset("thesis"), threads=1, dispatch=jit.PARALLEL).run(40).state.as_dict()
+    two = Simulation(load_preset("thesis"), threads=2, dispatch=jit.PARALLEL).run(40).state.as_dict()
     for key in one:
         assert np.array_equal(one[key], two[key]), key
 
 
-def test_serial_and_parallel_kernels_agree(monkeypatch):
-    monkeypatch.setattr(jit, "PARALLEL_MIN", 0)
-    par = sim_of().run(40).state.as_dict()
-    monkeypatch.setattr(jit, "PARALLEL_MIN", 10 ** 12)
-    ser = sim_of().run(40).state.as_dict()
+def test_serial_and_parallel_kernels_agree():
+    par = sim_of(jit.PARALLEL).run(40).state.as_dict()
+    ser = sim_of(jit.SERIAL).run(40).state.as_dict()
     for key in par:
         assert np.array_equal(par[key], ser[key]), key
 

@@ -231,7 +231,7 @@ def test_implicit_agrees_with_dense_solve(name, k, dt):
     np.testing.assert_array_equal(problem.T_old, T)  # the input is not modified
 
 
-def test_cg_is_deterministic_and_reports_non_convergence(monkeypatch):
+def test_cg_is_deterministic_and_reports_non_convergence():
     """Serial and parallel compilations, at any thread count, give bit-identical results:
     rows are written independently and reductions are summed in fixed chunks."""
     n = 1000
@@ -239,14 +239,15 @@ def test_cg_is_deterministic_and_reports_non_convergence(monkeypatch):
     T = np.random.default_rng(7).uniform(300.0, 1000.0, n)
     problem = heat.assemble(x, rho, 3.0, MASS, C, H, 0.01, nbrs, n, T)
     a = solver("cg").solve(problem)
-    monkeypatch.setattr(jit, "PARALLEL_MIN", 0)  # the parallel compilation from here on
     threads = numba.get_num_threads()
     runs = []
     try:
         for count in sorted({1, threads}):
             numba.set_num_threads(count)
-            parallel = heat.assemble(x, rho, 3.0, MASS, C, H, 0.01, nbrs, n, T)
-            runs.append((parallel, solver("cg").solve(parallel)))
+            parallel = heat.assemble(x, rho, 3.0, MASS, C, H, 0.01, nbrs, n, T, dispatch=jit.PARALLEL)
+            cg = solver("cg")
+            cg.dispatch = jit.PARALLEL  # the parallel compilation
+            runs.append((parallel, cg.solve(parallel)))
     finally:
         numba.set_num_threads(threads)
     for parallel, b in runs:

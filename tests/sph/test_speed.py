@@ -91,16 +91,15 @@ def test_velocity_stages_with_kept_weights_are_bit_identical(case):
     assert not np.array_equal(va, v0)
 
 
-def test_kept_weights_kernels_agree_serial_and_parallel(case, monkeypatch):
+def test_kept_weights_kernels_agree_serial_and_parallel(case):
     pts, n, psi, v0, nb = case
     out = []
-    for threshold in (0, 10 ** 12):  # the parallel compilation, then the serial one
-        monkeypatch.setattr(jit, "PARALLEL_MIN", threshold)
+    for dispatch in (jit.PARALLEL, jit.SERIAL):  # the parallel compilation, then the serial one
         rho = np.empty(n)
         w, gs = pbf.PairBuffers().take(len(nb.indices))
-        pbf.density_pairs(pts, n, nb.offsets, nb.indices, M, psi, H, rho, w, gs)
+        pbf.density_pairs(pts, n, nb.offsets, nb.indices, M, psi, H, rho, w, gs, dispatch=dispatch)
         om = np.empty_like(v0)
-        pbf.vorticity_pairs(pts[:n], v0, n, nb.offsets, nb.indices, gs, om)
+        pbf.vorticity_pairs(pts[:n], v0, n, nb.offsets, nb.indices, gs, om, dispatch=dispatch)
         out.append((rho, w.copy(), gs.copy(), om))
     for a, b in zip(*out):
         np.testing.assert_array_equal(a, b)
@@ -163,7 +162,7 @@ def _heat_csr_before(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n):
     return data, indices, indptr
 
 
-def test_heat_assembly_equals_the_per_pair_constant_form(case, monkeypatch):
+def test_heat_assembly_equals_the_per_pair_constant_form(case):
     from flamecli.sph.heat import assemble_csr
 
     pts, n, psi, _, nb = case
@@ -175,9 +174,8 @@ def test_heat_assembly_equals_the_per_pair_constant_form(case, monkeypatch):
     args = (x, rho, k, M, 1000.0, H, 0.01, nb.offsets, nb.indices, n)
     want = _heat_csr_before(*args)
     assert np.count_nonzero(want[0]) > n  # real off-diagonal entries
-    for threshold in (0, 10 ** 12):  # the parallel compilation, then the serial one
-        monkeypatch.setattr(jit, "PARALLEL_MIN", threshold)
-        for a, b in zip(assemble_csr(*args), want):
+    for dispatch in (jit.PARALLEL, jit.SERIAL):  # the parallel compilation, then the serial one
+        for a, b in zip(assemble_csr(*args, dispatch=dispatch), want):
             np.testing.assert_array_equal(a, b)
 
 
