@@ -8,21 +8,21 @@ from __future__ import annotations
 
 import math
 import sys
-import threading
 import time
-from dataclasses import dataclass, field
 from typing import Any, Callable
 
-import numba
 import numpy as np
 
-from .sph import fire, jit, pbf
+from .sph import fire, jit, pairs, pbf
 from .errors import SimulationError, Unstable
+from .fire_stages import FireStages
 from .sph.kernels import poly6, rest_spacing, support_radius
 from .metrics import flame_size
 from .plugins import HeatProblem, Registry, registry as default_registry
 from .config.scene import Resolved, Scene
+from .run_report import RunStats, report
 from .sph.state import ParticleState
+from .warmup import set_threads, warm_up
 
 STAGES = (
     "emission",  # eqs. 2.1, 2.47-2.48
@@ -44,27 +44,7 @@ STAGES = (
 )
 
 
-@dataclass
-class RunStats:
-    steps: int = 0
-    emitted: int = 0
-    deleted_cooled: int = 0
-    deleted_walls: int = 0
-    t_min: float = math.inf
-    t_max: float = -math.inf
-    stage_seconds: dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in STAGES})
-    wall_seconds: float = 0.0
-    particle_steps: int = 0
-    heat_iterations: int = 0
-    last_heat_iterations: int = 0
-    last_heat_residual: float = 0.0
-    dt_lambda_max: float | None = None
-    density_error: list[float] = field(default_factory=list)  # mean |C| after each iteration, last step
-    cfl_max: float = 0.0  # the largest max |v| dt / h of any step (the time-step bound's measure)
-    heat_unconverged: int = 0  # heat solves that stopped at maxiter above their tolerance
-
-
-class Simulation:
+class Simulation(FireStages):
     """A running flame.  ``Simulation(scene)`` resolves the scene, builds the floor and the
     plugins; ``step()`` advances one time step; ``run(n)`` many.  Read ``state`` (positions
     ``state.x``, velocities ``state.v``, temperatures ``state.T``, densities ``state.rho``),
@@ -78,7 +58,7 @@ class Simulation:
         self.scene = self.resolved.scene
         self.params = dict(self.resolved.params)
         p = self.params
-        self.threads = _set_threads(threads)
+        self.threads = set_threads(threads)
         self.h = support_radius(p["particle_mass"], p["rest_density"], p["n_max"])
         self.spacing = rest_spacing(p["particle_mass"], p["rest_density"])
         self.dt = p["dt"]
@@ -98,7 +78,7 @@ class Simulation:
         self.time = 0.0
         self.step_index = 0
         self._emit_carry = 0.0
-        self.stats = RunStats()
+        self.stats = RunStats(stage_seconds=dict.fromkeys(STAGES, 0.0))
         self._build_floor()
         names = self.scene.plugins
         self.neighbours = self.registry.create("neighbours", names["neighbours"],
@@ -110,13 +90,13 @@ class Simulation:
         self._pipeline = [(name, getattr(self, f"_{name}")) for name in STAGES if self.enabled[name]]
         self._pts = np.zeros((0, 3))
         self._nbrs = None
-        self._pairs = pbf.PairBuffers()  # per-pair kernel weights, reused within a step
+        self._pairs = pairs.PairBuffers()  # per-pair kernel weights, reused within a step
         self._exposure_step, self._exposure_cache = -1, None
         self._rings = None
         self._noise = None
         self.compile_seconds = 0.0
         if warmup:
-            self.compile_seconds = _warm_up(self)
+            self.compile_seconds = warm_up(self)
 
     # ------------------------------------------------------------------ set-up
     def _build_floor(self) -> None:
@@ -267,11 +247,11 @@ class Simulation:
         w, gs = self._pairs.take(len(nb.indices))  # the lambda pass's weights, reused by the delta pass
         errors = []
         for _ in range(p["pbf_iterations"]):
-            pbf.constraint_lambda_pairs(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
+            pairs.constraint_lambda_pairs(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
                                         p["pbf_epsilon"], self.state.rho, lam, c, p["s_corr"] > 0, w, gs,
                                         dispatch=self.dispatch)
             errors.append(float(np.abs(c).mean()) if n else 0.0)
-            pbf.constraint_delta_pairs(pts, n, nb.offsets, nb.indices, mass, self.psi, rho0,
+            pairs.constraint_delta_pairs(pts, n, nb.offsets, nb.indices, mass, self.psi, rho0,
                                        lam, p["pbf_relaxation"], p["s_corr"], scorr_w, w, gs, dp,
                                        dispatch=self.dispatch)
             pbf.apply_delta(pts, n, dp, dispatch=self.dispatch)
@@ -284,7 +264,7 @@ class Simulation:
         args = (self._cur_pts, self.state.n, nb.offsets, nb.indices, self.params["particle_mass"],
                 self.psi, self.h, self.state.rho)
         if self.enabled["xsph"] or self.enabled["vorticity"]:
-            pbf.density_pairs(*args, *self._pairs.take(len(nb.indices)), dispatch=self.dispatch)
+            pairs.density_pairs(*args, *self._pairs.take(len(nb.indices)), dispatch=self.dispatch)
         else:
             pbf.density(*args, dispatch=self.dispatch)
 
@@ -299,7 +279,7 @@ class Simulation:
         nb = self._nbrs
         v_new = np.empty_like(s.v)
         w, _ = self._pairs.take(len(nb.indices))  # from _density, at these positions
-        pbf.xsph_pairs(s.v, s.n, nb.offsets, nb.indices, w, self.params["xsph"], v_new, dispatch=self.dispatch)
+        pairs.xsph_pairs(s.v, s.n, nb.offsets, nb.indices, w, self.params["xsph"], v_new, dispatch=self.dispatch)
         s.v[:] = v_new
 
     def _vorticity(self) -> None:
@@ -310,8 +290,8 @@ class Simulation:
         nb = self._nbrs
         omega = np.empty((s.n, 3))
         _, gs = self._pairs.take(len(nb.indices))  # from _density, at these positions
-        pbf.vorticity_pairs(s.x, s.v, s.n, nb.offsets, nb.indices, gs, omega, dispatch=self.dispatch)
-        pbf.confinement_pairs(s.x, s.v, s.n, nb.offsets, nb.indices, gs, omega, self.params["vorticity"], self.dt,
+        pairs.vorticity_pairs(s.x, s.v, s.n, nb.offsets, nb.indices, gs, omega, dispatch=self.dispatch)
+        pairs.confinement_pairs(s.x, s.v, s.n, nb.offsets, nb.indices, gs, omega, self.params["vorticity"], self.dt,
                               dispatch=self.dispatch)
         if not pbf.all_finite(s.v):
             raise Unstable("vorticity confinement made velocities non-finite")
@@ -353,46 +333,6 @@ class Simulation:
 
     def _cooling(self) -> None:
         self.state.T[:] -= self.params["cooling_rate"] * self.dt
-
-    # ------------------------------------------------------------------ beyond the thesis
-    def _exposure(self) -> np.ndarray:
-        if self._exposure_step != self.step_index:
-            n = self.state.n
-            self._exposure_cache = fire.exposure(self.state.rho, self._nbrs.offsets[:n + 1], self._nbrs.indices)
-            self._exposure_step = self.step_index
-        return self._exposure_cache
-
-    def _surface_cooling(self) -> None:
-        p = self.params
-        fire.surface_cooling(self.state.T, self._exposure(), p["surface_cooling"], p["ambient_temperature"],
-                             self.dt)
-
-    def _entrainment(self) -> None:
-        s = self.state
-        nb = self._nbrs
-        normals = np.empty((s.n, 3))
-        fire.inward_normals(s.x, s.n, nb.offsets, nb.indices, self.h, normals, dispatch=self.dispatch)
-        s.x[:] += self.dt * fire.entrainment_velocity(s.v, self._exposure(), normals, self.params["entrainment"])
-
-    def _flow_rng(self, salt: int) -> np.random.Generator:
-        # streams of their own: switching a stage on leaves the emitter's draws unchanged
-        return np.random.Generator(np.random.PCG64([self.scene.seed, salt]))
-
-    def _puffing(self) -> None:
-        p = self.params
-        if self._rings is None:
-            self._rings = fire.Puffing(p["puffing"], p["emitter_radius"], p["gravity"], p["emit_height"],
-                                       self._flow_rng(1))
-        self.state.x[:] += self.dt * self._rings.velocity(self.state.x, self.time)
-
-    def _curl_noise(self) -> None:
-        p = self.params
-        if self._noise is None:
-            D = 2.0 * p["emitter_radius"]
-            speed = math.sqrt(p["gravity"] * D)
-            self._noise = fire.CurlNoise(p["curl_noise"] * speed, p["curl_noise_scale"] * D, speed,
-                                         self._flow_rng(2))
-        self.state.x[:] += self.dt * self._noise.velocity(self.state.x, self.time)
 
     def _deletion(self) -> None:
         s = self.state
@@ -437,88 +377,5 @@ class Simulation:
         return flame_size(self.state.x, self.fluid_neighbour_counts(), self.params)
 
     def report(self) -> dict[str, Any]:
-        st = self.stats
-        finite = bool(pbf.all_finite(self.state.x) and pbf.all_finite(self.state.v)
-                      and pbf.all_finite(self.state.T))
-        return {
-            "particles": int(self.state.n),
-            "steps": st.steps,
-            "simulated_seconds": self.time,
-            "wall_seconds": st.wall_seconds,
-            "compile_seconds": self.compile_seconds,
-            "steps_per_second": st.steps / st.wall_seconds if st.wall_seconds > 0 else None,
-            "particle_steps_per_second": st.particle_steps / st.wall_seconds if st.wall_seconds > 0 else None,
-            "finite": finite,
-            "temperature": {"min": st.t_min if st.steps and math.isfinite(st.t_min) else None,
-                            "max": st.t_max if st.steps and math.isfinite(st.t_max) else None},
-            "size": self.size(),
-            "emitted": st.emitted,
-            "deleted": {"cooled": st.deleted_cooled, "walls": st.deleted_walls},
-            "stages_run": self.stages_run,
-            "stage_seconds": {k: v for k, v in st.stage_seconds.items() if self.enabled[k]},
-            "heat": {"solver": self.thermal.name, "iterations_total": st.heat_iterations,
-                     "last_iterations": st.last_heat_iterations, "last_residual": st.last_heat_residual,
-                     "dt_lambda_max": st.dt_lambda_max, "converged": st.heat_unconverged == 0,
-                     "unconverged_solves": st.heat_unconverged},
-            "density_error": st.density_error,
-            "cfl_max": st.cfl_max,
-            "threads": self.threads,
-            "seed": self.scene.seed,
-            "plugins": dict(self.scene.plugins),
-            "support_radius": self.h,
-            "boundary_particles": int(len(self.boundary)),
-            "warnings": list(self.resolved.warnings),
-            **{o.name: o.report() for o in self.observers},
-        }
-
-
-def _set_threads(threads: int | None) -> int:
-    available = numba.config.NUMBA_NUM_THREADS
-    n = available if threads is None else int(threads)
-    if not 1 <= n <= available:
-        from .config.params import BadInput
-
-        raise BadInput(f"--threads {threads} is out of range: allowed [1, {available}]")
-    numba.set_num_threads(n)
-    return n
-
-
-_WARMED: set[tuple] = set()
-
-
-def _warm_up(sim: Simulation) -> float:
-    """Compile every kernel this scene uses, on a throwaway copy of the scene, so the run's
-    ``wall_seconds`` exclude compilation.  The first run after install compiles for several
-    seconds and says so on stderr, once; later runs load numba's cache."""
-    key = (sim.scene.plugins["neighbours"], sim.scene.plugins["thermal"], tuple(sorted(sim.stages_run)))
-    if key in _WARMED:
-        return 0.0
-    notice = threading.Timer(0.75, lambda: print(
-        "flamecli: compiling numba kernels for these plugins and stages (once; cached afterwards)...",
-        file=sys.stderr, flush=True))
-    notice.daemon = True
-    start = time.perf_counter()
-    if not jit.compiled_before(key):  # loading the cache on a busy machine also takes a second
-        notice.start()
-    try:
-        clone = Simulation(sim.resolved, threads=sim.threads, registry=sim.registry, warmup=False)
-        clone._warm_clone = True  # its solves say nothing
-        clone.params["temperature_tolerance"] = math.inf  # the clone's values do not matter
-        for dispatch in (jit.PARALLEL, jit.SERIAL):  # both compilations of every kernel (jit.Kernel)
-            clone._use_dispatch(dispatch)
-            for _ in range(2):
-                if clone.state.n == 0:
-                    clone._emit_carry = 8.0  # make sure there are particles to compile with
-                clone.step()
-            if clone._nbrs is not None and clone.state.n:  # fire.exposure's kernel takes the default
-                n = clone.state.n
-                fire.local_max_density(clone.state.rho, n, clone._nbrs.offsets, clone._nbrs.indices,
-                                       np.empty(n), dispatch=dispatch)
-            clone.size()
-    except SimulationError:
-        pass
-    finally:
-        notice.cancel()
-    _WARMED.add(key)
-    jit.mark_compiled(key)
-    return time.perf_counter() - start
+        """The run's summary (``flame simulate --json``): :func:`~flamecli.run_report.report`."""
+        return report(self)

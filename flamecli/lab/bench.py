@@ -157,9 +157,9 @@ def _apply_box(pts, n, dp, lo, hi):
 def _dambreak(n_target: int, iterations: int, steps: int, repeats: int, threads: int | None,
               support_factor: float = 2.0):
     from ..plugins import registry
-    from ..solver import _set_threads
+    from ..warmup import set_threads
 
-    threads = _set_threads(threads)
+    threads = set_threads(threads)
     side = max(2, round(n_target ** (1 / 3)))
     spacing = 0.05
     h = support_factor * spacing
