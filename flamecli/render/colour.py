@@ -163,14 +163,26 @@ class Ramp:
     lut: np.ndarray = field(repr=False)
     source: dict = field(default_factory=dict)
 
+    def _thin_luminance(self) -> np.ndarray:
+        """Each LUT entry's light from thin gas: opacity multiplier times luminance."""
+        return self.lut[:, 3] * (self.lut[:, :3] @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32))
+
     def visible_fraction(self, threshold: float = 0.1) -> float:
         """The lowest ``t`` at which thin gas glows with at least ``threshold`` of the
         brightest luminance along the ramp (opacity multiplier times luminance): the
         temperature the picture makes visible, for the look meter's particle silhouette."""
-        y = self.lut[:, 3] * (self.lut[:, :3] @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32))
+        y = self._thin_luminance()
         if not y.max() > 0:
             return 0.0
         return float(np.argmax(y >= threshold * y.max()) / (len(self.lut) - 1))
+
+    def glow(self, t) -> np.ndarray:
+        """Thin gas's light at ``t`` relative to the brightest along the ramp (the quantity
+        :meth:`visible_fraction` thresholds), interpolated between LUT entries."""
+        y = self._thin_luminance().astype(np.float64)
+        if not y.max() > 0:
+            return np.zeros(np.shape(t))
+        return np.interp(np.clip(np.asarray(t, np.float64), 0.0, 1.0), np.linspace(0.0, 1.0, len(y)), y / y.max())
 
     def at(self, t) -> np.ndarray:
         """The ramp at ``t`` (linear RGBA), interpolated as both renderers do."""
@@ -307,6 +319,11 @@ class Transfer:
         """The ramp's t where the exposed gas's light reaches ``threshold`` of its peak at
         exposure 1: more light, more of the cooler gas visible (:meth:`Ramp.visible_fraction`)."""
         return self.ramp.visible_fraction(threshold / max(self.exposure, 1e-12))
+
+    def glow(self, t) -> np.ndarray:
+        """Thin gas's light at ``t``, exposed, relative to the brightest along the ramp at
+        exposure 1 (:meth:`visible_fraction` is where it reaches a threshold)."""
+        return self.exposure * self.ramp.glow(t)
 
     def describe(self) -> dict:
         return {"ramp": self.ramp.describe(), "opacity_per_m": self.opacity, "exposure": self.exposure}

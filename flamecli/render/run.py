@@ -165,6 +165,19 @@ def _number_in(name: str, value: Any, low: float, high: float, unit: str) -> flo
     return number
 
 
+#: The camera frames gas whose light, at the centre of its splat, is at least this fraction
+#: of the hottest thin gas's.
+FRAME_GLOW = 0.01
+
+
+def framed_gas(T: np.ndarray, spread: np.ndarray, transfer: Transfer, rs, t_vis: float) -> np.ndarray:
+    """Which particles the camera frames: hotter than ``t_vis`` (what the look meter counts as
+    visible), or glowing, at the centre of a splat widened ``spread`` times, with at least
+    ``FRAME_GLOW`` of the hottest thin gas's light (the splat's central column ``1 / spread^2``)."""
+    t = np.clip((np.asarray(T, np.float64) - rs.t_cool) / (rs.t_hot - rs.t_cool), 0.0, 1.0)
+    return (np.asarray(T) > t_vis) | (transfer.glow(t) >= FRAME_GLOW * np.asarray(spread, np.float64) ** 2)
+
+
 def frame_schedule(dt: float, *, duration: Any = None, fps: Any = DEFAULT_FPS, steps: Any = None,
                    every: Any = None) -> list[int]:
     """The step (counted after the pre-roll) each frame shows.
@@ -272,10 +285,6 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     transfer = Transfer(colour_ramp, rs.opacity, rs.exposure)
     # the temperature the picture makes visible (the look meter's particle silhouette)
     t_vis = rs.visible_temperature or rs.t_cool + transfer.visible_fraction() * (rs.t_hot - rs.t_cool)
-    # the camera frames all the gas that glows at all (1% of the hottest gas's light), not
-    # only what the look meter counts as visible: the faint glow above the visible tip must
-    # not touch the frame's edge
-    t_frame = min(t_vis, rs.t_cool + transfer.visible_fraction(0.01) * (rs.t_hot - rs.t_cool))
     engine, engine_info = select_renderer(renderer, values, say=say)
     stage = {"preroll": 0.0, "simulate": 0.0, "splat": 0.0, "render": 0.0, "encode": 0.0,
              "export": 0.0, "preview": 0.0, "flipbook": 0.0}
@@ -300,6 +309,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         # pass 1: simulate the whole sequence, keeping each frame's particles
         snaps_x: list[np.ndarray] = []
         snaps_T: list[np.ndarray] = []
+        snaps_r: list[np.ndarray] = []  # each frame's kernel radii (the particle silhouette's too)
         progress = Progress(n_frames, "simulating", quiet=quiet)
         try:
             for offset in schedule:
@@ -308,6 +318,8 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
                 stage["simulate"] += time.perf_counter() - t0
                 snaps_x.append(np.asarray(sim.state.x, dtype=np.float32).copy())
                 snaps_T.append(np.asarray(sim.state.T, dtype=np.float32).copy())
+                snaps_r.append(adaptive_radii(snaps_x[-1].astype(np.float64), splat_radius,
+                                              rs.kernel_neighbours, rs.kernel_max_scale))
                 frames.append({"file": output.FRAME_PATTERN.format(len(frames)), "step": int(sim.step_index),
                                "time": float(sim.time) - time_after_preroll, "sim_time": float(sim.time),
                                "particles": int(sim.state.n)})
@@ -317,21 +329,30 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
                 progress.update(1)
         finally:
             progress.close()
-        # the grid and the camera hold the gas that glows (hotter than t_frame): a cold
-        # particle flung far away must not shrink the flame in the picture
-        visible = [x[t > t_frame] for x, t in zip(snaps_x, snaps_T)]
-        nonempty = [x for x in visible if len(x)] or [x for x in snaps_x if len(x)]
-        if not nonempty:
+        # the grid and the camera hold the gas that glows in the picture: what the look meter
+        # counts as visible, and the faint glow above it down to 1% of the hottest gas's light
+        # (it must not touch the frame's edge), as the splat spreads it (a widened kernel shines
+        # 1 / s^2 as bright at its centre): a cold particle flung far away, or a sparse wisp
+        # high above the tip, must not shrink the flame in the picture (docs/look.md, 13)
+        framed = [framed_gas(t, r / splat_radius, transfer, rs, t_vis) for t, r in zip(snaps_T, snaps_r)]
+        visible = [x[m] for x, m in zip(snaps_x, framed)]
+        if not any(len(x) for x in visible):  # nothing glows: frame all the gas
+            framed = [np.ones(len(x), dtype=bool) for x in snaps_x]
+        if not any(m.any() for m in framed):
             raise BadInput("the flame has no particles in any frame: nothing to render")
         # the grid and the camera frame the flame's extent over the whole sequence (fitted
         # once), less the rarest outliers: the box of the 0.1 to 99.9th percentile of the
-        # glowing gas (a stray outside it is cut off, and warned about below)
-        gas = np.concatenate(nonempty)
-        box = np.percentile(gas, [100 - FRAME_PERCENTILE, FRAME_PERCENTILE], axis=0)
-        box[1, 1] = gas[:, 1].max()  # the top: the highest glowing gas of the sequence (the tip)
+        # glowing gas's splats (each out to its own kernel radius; a stray outside it is cut
+        # off, and warned about below)
+        gas = np.concatenate([x[m] for x, m in zip(snaps_x, framed)])
+        reach = np.concatenate([r[m] for r, m in zip(snaps_r, framed)])[:, None]
+        box = np.stack([np.percentile(gas - reach, 100 - FRAME_PERCENTILE, axis=0),
+                        np.percentile(gas + reach, FRAME_PERCENTILE, axis=0)])
+        box[1, 1] = (gas[:, 1] + reach[:, 0]).max()  # the top: the highest glowing gas of the sequence (the tip)
         box = box + np.array([[-1.0], [1.0]]) * FRAME_PAD * (box[1] - box[0])
-        # the camera frames the box out to the support radius, where the splat ends
-        grid = VolumeGrid.fit(box, splat_radius, rs.voxel_size, rs.margin, reach=1.0)
+        # the grid holds every splat (out to the widest kernel radius); the camera frames the box
+        widest = max(float(max((r.max() for r in snaps_r if len(r)), default=splat_radius)), splat_radius)
+        grid = VolumeGrid.fit(box, widest, rs.voxel_size, rs.margin, reach=0.0)
         if auto:
             width, height = auto_size(grid.content_lo, grid.content_hi, cam_spec)
         cam = fit_camera(cam_spec, grid.content_lo, grid.content_hi, (width, height))
@@ -343,14 +364,11 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         # pass 2: render every frame with the one grid, camera and transfer
         progress = Progress(n_frames, "rendering", quiet=quiet)
         images: list[np.ndarray] = []
-        snaps_r: list[np.ndarray] = []  # each frame's kernel radii (the particle silhouette's too)
         try:
             for i, frame in enumerate(frames):
                 t1 = time.perf_counter()
                 x, T = snaps_x[i].astype(np.float64), snaps_T[i].astype(np.float64)
-                radii = adaptive_radii(x, splat_radius, rs.kernel_neighbours, rs.kernel_max_scale)
-                snaps_r.append(radii)
-                volume = splat_particles(grid, x, T, radii=radii, **splat_args)
+                volume = splat_particles(grid, x, T, radii=snaps_r[i], **splat_args)
                 frame["clipped_particles"] = volume.clipped
                 t2 = time.perf_counter()
                 image = engine.render(volume, cam, transfer, (width, height))

@@ -504,4 +504,6 @@ def test_run_render_with_the_real_simulation(tmp_path):
     assert m["simulation"]["stage_seconds"], "the simulation's own per-stage timings are kept"
     with Image.open(tmp_path / "real" / "frame_00001.png") as im:
         a = np.asarray(im)[..., 3]
-    assert a.max() > 100 and a[0].max() == 0 and a[:, 0].max() == 0, "lit inside, clear border"
+    # lit inside; at the border no visible light (the camera frames gas down to 1% of the
+    # hottest gas's light; what is fainter may reach the edge at under 1% of white)
+    assert a.max() > 100 and a[0].max() <= 2 and a[:, 0].max() <= 2, "lit inside, clear border"

@@ -148,3 +148,19 @@ def test_a_wider_particle_disc_keeps_its_light():
     wide = particle_images(x, view, 0.1, radii=[np.array([0.25])])[0]
     assert wide.sum() == pytest.approx(narrow.sum(), rel=0.03)  # the same gas, spread wider
     assert wide.max() < 0.2 * narrow.max()
+
+
+def test_the_camera_frames_faint_glow_as_the_splat_spreads_it():
+    from flamecli.render.run import FRAME_GLOW, framed_gas
+
+    rs = resolve_settings({}, {}, 0.2)  # t_cool 650 K, t_hot 1000 K
+    transfer = Transfer(blackbody_ramp(), rs.opacity, rs.exposure)
+    t_at = rs.t_cool + transfer.visible_fraction(FRAME_GLOW) * (rs.t_hot - rs.t_cool)
+    T = np.array([t_at + 0.5, t_at + 0.5, t_at - 2.0, 999.0])
+    spread = np.array([1.0, 2.0, 1.0, 2.5])
+    t_vis = 1e9  # nothing counts as visible by temperature alone
+    # at the threshold's temperature a full-size splat is framed, a splat twice as wide (a
+    # quarter of the light at its centre) is not; cooler gas is not; the hottest gas always
+    np.testing.assert_array_equal(framed_gas(T, spread, transfer, rs, t_vis), [True, False, False, True])
+    # what the look meter counts as visible is always framed
+    assert framed_gas(T, spread, transfer, rs, t_vis=t_at)[1]
