@@ -1,2 +1,2 @@
-"""``flame``: the group (flame.py), one thin module per command, and the options and
-error handling they share (options.py)."""
+"""``flame``: the group (flame.py), one thin module per command, the options they share
+(options.py) and how a command ends: exit codes, errors, JSON (exits.py)."""

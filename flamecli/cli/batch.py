@@ -33,7 +33,8 @@ from typing import Any, Mapping
 
 import click
 
-from .options import EXIT_FAILED, declared_option, handle_errors, print_json, warn
+from .options import declared_option
+from .exits import EXIT_FAILED, handle_errors, print_json, warn
 from ..io import Progress, atomic_path
 from ..runs.distributed import cluster_option, for_command
 from ..config.params import BadInput

@@ -8,7 +8,8 @@ from typing import Sequence
 
 import click
 
-from .options import MAX_MEMORY_OPTION, declared_option, handle_errors, parse_memory, print_json
+from .options import MAX_MEMORY_OPTION, declared_option, parse_memory
+from .exits import handle_errors, print_json
 from ..config.params import BadInput
 
 

@@ -5,7 +5,8 @@ import json
 
 import click
 
-from .options import MAX_MEMORY_OPTION, check_memory, declared_option, handle_errors, print_json
+from .options import MAX_MEMORY_OPTION, check_memory, declared_option
+from .exits import handle_errors, print_json
 from ..io import Progress, atomic_path, probe_writable
 from ..runs.distributed import cluster_option, for_command, scratch_dir
 from .shared import print_summary

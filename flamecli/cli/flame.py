@@ -36,7 +36,7 @@ if sys.argv and sys.argv[0].endswith(("/flame", "flamecli/__main__.py")):  # the
 import click  # noqa: E402
 
 from .. import __version__
-from .options import FlameGroup
+from .exits import FlameGroup
 from .simulate import simulate
 from .render import render
 from .measure import measure

@@ -13,7 +13,8 @@ import sys
 
 import click
 
-from .options import EXIT_FAILED, declared_option, handle_errors, print_json, warn
+from .options import declared_option
+from .exits import EXIT_FAILED, handle_errors, print_json, warn
 from ..io import Progress, probe_folder
 from ..runs.distributed import cluster_option, for_command
 

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import click
 
-from .options import declared_option, handle_errors, print_json
+from .options import declared_option
+from .exits import handle_errors, print_json
 from ..render.look import KEYS
 
 #: The standard measuring set-up (`flame render --preset P --duration 4 --fps 30 --size

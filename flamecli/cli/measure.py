@@ -4,15 +4,8 @@ from __future__ import annotations
 import click
 
 from ..io import Progress
-from .options import (
-    check_memory,
-    declared_option,
-    handle_errors,
-    pop_scene_options,
-    print_json,
-    scene_from_options,
-    scene_options,
-)
+from .options import check_memory, declared_option, pop_scene_options, scene_from_options, scene_options
+from .exits import handle_errors, print_json
 from ..runs.distributed import cluster_option, for_command
 from ..config.params import BadInput
 from .rerun import check_rerun_options, pop_rerun_options, rerun_options

@@ -5,15 +5,8 @@ from pathlib import Path
 
 import click
 
-from .options import (
-    check_memory,
-    declared_option,
-    handle_errors,
-    pop_scene_options,
-    print_json,
-    scene_from_options,
-    scene_options,
-)
+from .options import check_memory, declared_option, pop_scene_options, scene_from_options, scene_options
+from .exits import handle_errors, print_json
 from ..io import probe_folder
 from .rerun import check_rerun_options, pop_rerun_options, rerun_options
 from .shared import MAX_SIM_SECONDS, run_recording

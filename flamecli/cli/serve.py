@@ -10,9 +10,11 @@ from pathlib import Path
 
 import click
 
-from .options import declared_option, handle_errors
+from .options import declared_option
+from .exits import handle_errors
 from ..io import probe_folder
 from ..config.params import BadInput
+from ..runs.job_values import Limits  # its defaults are the options' (light: no numpy)
 
 DEFAULT_PORT = 8750
 #: The service's worker processes: given the ``flame`` command, they fork their jobs.
@@ -97,15 +99,16 @@ def _positive(name: str, value, low=1):
               help="File holding a bearer token; every request then needs 'Authorization: Bearer TOKEN'.")
 @declared_option("--threads-per-job", default=None, low=1, high=1024, kind=int, metavar="N",
                  help="Threads of each job's process (default: the job's own, else all cores).")
-@declared_option("--max-side", default=1024, low=8, high=8192, kind=int, show_default=True,
+@declared_option("--max-side", default=Limits.max_side, low=8, high=8192, kind=int, show_default=True,
                  help="Largest frame width or height (pixels).")
-@declared_option("--max-frames", default=600, low=1, high=1_000_000, kind=int, show_default=True,
+@declared_option("--max-frames", default=Limits.max_frames, low=1, high=1_000_000, kind=int, show_default=True,
                  help="Most frames of one render.")
-@declared_option("--max-duration", default=20.0, low=0.0, high=600.0, open_low=True, unit="s", show_default=True,
+@declared_option("--max-duration", default=Limits.max_duration, low=0.0, high=600.0, open_low=True, unit="s",
+                 show_default=True,
                  help="Most simulated seconds of one job (render duration, pre-roll, simulate steps, measure window).")
-@declared_option("--max-particles", default=200_000, low=1, high=100_000_000, kind=int, show_default=True,
+@declared_option("--max-particles", default=Limits.max_particles, low=1, high=100_000_000, kind=int, show_default=True,
                  help="Most live particles (estimated: emission rate x lifetime, from volume and the parameters).")
-@declared_option("--max-seeds", default=10, low=1, high=1000, kind=int, show_default=True,
+@declared_option("--max-seeds", default=Limits.max_seeds, low=1, high=1000, kind=int, show_default=True,
                  help="Most seeds of a measure job.")
 @declared_option("--max-wall", default=600.0, low=0.0, high=86400.0, open_low=True, unit="s", show_default=True,
                  help="Wall-clock seconds one job may run before it is stopped and failed.")
@@ -152,7 +155,6 @@ def serve(host, port, data_dir, workers, token_file, threads_per_job, max_side, 
     except ImportError as exc:
         raise BadInput(f"flame serve needs FastAPI and uvicorn ({exc.name} is missing): "
                        f"pip install 'flamecli[serve]'") from None
-    from ..runs.jobs import Limits
     from ..serve.app import ServeConfig, create_app
 
     config = ServeConfig(workers=workers, token=token, max_queued=max_queued, max_body_bytes=max_body,
@@ -190,7 +192,7 @@ def register(main: click.Group) -> None:
 def run_alone() -> None:
     """``flame serve`` without the rest of the ``flame`` group (and its numpy and numba
     imports): a group of this one command, with the group's error handling; exits."""
-    from .options import FlameGroup
+    from .exits import FlameGroup
 
     group = FlameGroup(name="flame", commands={"serve": serve},
                        context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})

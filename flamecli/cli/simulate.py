@@ -7,15 +7,8 @@ from pathlib import Path
 import click
 
 from ..io import Progress, atomic_path, probe_writable
-from .options import (
-    check_memory,
-    declared_option,
-    handle_errors,
-    pop_scene_options,
-    print_json,
-    scene_from_options,
-    scene_options,
-)
+from .options import check_memory, declared_option, pop_scene_options, scene_from_options, scene_options
+from .exits import handle_errors, print_json
 from ..config.params import BadInput
 from ..recording import chain
 from .rerun import check_rerun_options, pop_rerun_options, rerun_options
