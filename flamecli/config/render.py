@@ -38,7 +38,7 @@ RENDER_PARAMS: tuple[Param, ...] = (
           "adaptive smoothing lengths), so the stretched, sparse gas of a flame's upper half "
           "glows as one faint field instead of a spray of dots; 0: every splat the same size",
           "", 0, 256, kind=int, group="render"),
-    Param("kernel_max_scale", 2.5, "the adaptive kernel widens by at most this factor (a lone "
+    Param("kernel_max_scale", 1.5, "the adaptive kernel widens by at most this factor (a lone "
           "particle far from the flame stays a small, faint splat)", "", 1.0, 10.0, group="render"),
     Param("t_cool", 0.0, "temperature at the ramp's cool end; 0: the burnout temperature T_min",
           "K", 0.0, 1e5, group="render"),
