@@ -24,18 +24,27 @@ class CalibratedMapper:
               "with flamecli); also --calibration FILE", kind=str),
         Param("strict", False, "refuse a calibration fitted for other solver settings instead of warning",
               kind=bool),
+        Param("accept", "", "comma-separated solver settings this scene changes from the calibration's "
+              "on purpose (a preset's look, tuned with them): no warning for those", kind=str),
     )
 
-    def __init__(self, file: str = "", strict: bool = False):
+    def __init__(self, file: str = "", strict: bool = False, accept: str = ""):
         self.file = file
         self.strict = strict
+        self.accept = accept
+        self._accepted = frozenset(name.strip() for name in accept.split(",") if name.strip())
 
     def calibration(self) -> Mapping[str, Any]:
         return calibration.load_shared(self.file or None)  # parsed once per file contents
 
     def physical(self, knobs: Mapping[str, float], fixed: Mapping[str, Any]) -> dict[str, Any]:
         cal = self.calibration()
-        stale = calibration.mismatches(cal["fingerprint"], fixed)
+        unknown = self._accepted - set(cal["fingerprint"])
+        if unknown:
+            raise BadInput(f"calibrated.accept: {', '.join(sorted(unknown))} is not a setting the calibration "
+                           f"records (those are: {', '.join(sorted(cal['fingerprint']))})")
+        recorded = {k: v for k, v in cal["fingerprint"].items() if k not in self._accepted}
+        stale = calibration.mismatches(recorded, fixed)
         self.warnings = []
         if stale:
             message = (f"calibration {self.file or 'shipped with flamecli'} was fitted for other solver settings ("

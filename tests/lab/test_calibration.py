@@ -111,6 +111,28 @@ def test_the_cli_prints_a_stale_calibration_once(tmp_path):
     assert res.stderr.count("flamecli: warning: calibration") == 1 and "conductivity" in res.stderr
 
 
+def test_a_preset_accepts_the_settings_it_changes_on_purpose(registry):
+    import warnings
+
+    from flamecli.config.presets import load_preset
+
+    off = load_preset("default").with_changes(overrides={"conductivity": 0.002})
+    with pytest.warns(cal.CalibrationWarning, match="conductivity"):
+        off.resolve(registry)
+    accepted = off.with_changes(overrides={"conductivity": 0.002, "calibrated.accept": "conductivity"})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", cal.CalibrationWarning)
+        accepted.resolve(registry)  # no warning for the accepted setting ...
+    with pytest.warns(cal.CalibrationWarning, match="xsph"):  # ... but for any other
+        accepted.with_changes(overrides={"conductivity": 0.002, "calibrated.accept": "conductivity",
+                                         "xsph": 0.003}).resolve(registry)
+    with pytest.raises(BadInput, match="calibrated.accept: nonsense is not a setting"):
+        off.with_changes(overrides={"calibrated.accept": "nonsense"}).resolve(registry)
+    with warnings.catch_warnings():  # the shipped candle says what it changes
+        warnings.simplefilter("error", cal.CalibrationWarning)
+        load_preset("candle").resolve(registry)
+
+
 def test_missing_calibration_file_is_bad_input(registry):
     scene = Scene().with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": "/no/such.json"})
     with pytest.raises(BadInput, match="does not exist"):
