@@ -28,6 +28,7 @@ STAGES = (
     "emission",  # eqs. 2.1, 2.47-2.48
     "external_force",  # eq. 2.12
     "predict",  # PBF step 1
+    "reorder",  # speed only: particles stored in the neighbour search's cell order
     "neighbours",  # plugin
     "density_constraint",  # eqs. 2.33-2.36, floor boundary particles eq. 2.17
     "velocity_update",  # eq. 2.26
@@ -133,6 +134,7 @@ class Simulation(FireStages):
             "emission": p["emission_rate"] > 0,
             "external_force": True,
             "predict": True,
+            "reorder": p["reorder_every"] > 0,
             "neighbours": True,
             "density_constraint": pbf_on,
             "velocity_update": True,
@@ -232,6 +234,30 @@ class Simulation(FireStages):
         pts[n:] = self.boundary
         pbf.predict(s.x, s.v, self.dt, s.x_prev, pts, dispatch=self.dispatch)
         self._cur_pts = pts
+
+    def _reorder(self) -> None:
+        """Every ``reorder_every`` steps, the particles stored in the neighbour search's cell
+        order at the predicted positions it is about to search (its ``cell_order``; else by
+        support-radius cell, x fastest; stable, so the order is deterministic): every pair
+        loop then reads its neighbours from a few contiguous runs, and the grid's rows come
+        out sorted without sorting.  Only the speed changes, not the method; sums over
+        neighbours run in the new index order, so results move by rounding
+        (tests/solver/test_cell_order.py bounds it)."""
+        s = self.state
+        n = s.n
+        if self.step_index % self.params["reorder_every"] or n < 2:
+            return
+        pts = self._cur_pts
+        cell_order = getattr(self.neighbours, "cell_order", None)
+        if cell_order is not None:
+            order = cell_order(pts, self.h, n)
+        else:
+            p = pts[:n]
+            cells = np.floor((p - p.min(axis=0)) / self.h).astype(np.int64)
+            dims = cells.max(axis=0) + 1
+            order = np.argsort((cells[:, 2] * dims[1] + cells[:, 1]) * dims[0] + cells[:, 0], kind="stable")
+        s.permute(order)
+        pts[:n] = pts[order]
 
     def _neighbours(self) -> None:
         self._nbrs = self.neighbours.find(self._cur_pts, self.h, self.state.n)
@@ -348,19 +374,6 @@ class Simulation(FireStages):
         self.stats.deleted_walls += int(walls.sum())
         if cooled.any() or walls.any():
             s.compact(~(cooled | walls))
-        every = self.params["reorder_every"]
-        if every and (self.step_index + 1) % every == 0 and s.n > 1:
-            self._reorder()
-
-    def _reorder(self) -> None:
-        """Sort the particles by support-radius cell (y, then z, then x; stable, so the order
-        is deterministic): neighbours then sit close in memory, and every kernel reads them
-        with fewer cache misses.  Only the speed changes, not the method."""
-        x = self.state.x
-        cells = np.floor((x - x.min(axis=0)) / self.h).astype(np.int64)
-        dims = cells.max(axis=0) + 1
-        key = (cells[:, 1] * dims[2] + cells[:, 2]) * dims[0] + cells[:, 0]
-        self.state.permute(np.argsort(key, kind="stable"))
 
     # ------------------------------------------------------------------ read-outs
     def observer(self, name: str):

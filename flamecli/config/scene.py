@@ -145,8 +145,9 @@ CORE_PARAMS: tuple[Param, ...] = (
           "(XSPH, the PBF relaxation) follows dt, so every rate stays per second (docs/look.md). "
           "Values set explicitly are at F = 1 too, and converted", "", 0.125,
           64.0, group=_s),
-    Param("reorder_every", 20, "every this many steps the particles are sorted by grid cell so "
-          "that neighbours sit close in memory (speed only; 0: never)", "steps", 0, 100000,
+    Param("reorder_every", 1, "every this many steps the particles are stored in the neighbour "
+          "search's cell order so that neighbours sit close in memory (speed only, results move "
+          "by rounding; 0: never)", "steps", 0, 100000,
           kind=int, group=_s),
     Param("temperature_tolerance", 0.5, "a heat step that leaves [T_amb, T0] by more than this "
           "stops the run as unstable", "K", 0.0, 1e4, group=_s),

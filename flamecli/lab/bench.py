@@ -8,7 +8,8 @@ Cases:
   n ~ R^2 (eq. 2.48) and the domain to fit.
 - ``dambreak``: PBF only; a cube of N particles at rest spacing in a box, support radius
   twice the spacing (about 33 neighbours), 4 constraint iterations, neighbour search every
-  step; no heat, XSPH or vorticity.  The same work as the Taichi peer in shared/peers, which
+  step (the particles stored in the search's cell order first, as the solver stores them);
+  no heat, XSPH or vorticity.  The same work as the Taichi peer in shared/peers, which
   :func:`run_peer` runs beside it (when ``taichi`` is installed) for the ratio.
 
 Memory: :func:`run_measured` runs a case in a fresh process and reports its peak resident
@@ -191,6 +192,8 @@ def _dambreak(n_target: int, iterations: int, steps: int, repeats: int, threads:
         t0 = time.perf_counter()
         _predict_box(x, v, pts, dt, 9.8, lo, hi)
         t1 = time.perf_counter()
+        order = search.cell_order(pts, h, n)  # stored in the search's cell order, as the solver does
+        x[:], v[:], pts[:] = x[order], v[order], pts[order]
         nbrs = search.find(pts, h, n)
         t2 = time.perf_counter()
         for _ in range(iterations):

@@ -245,6 +245,17 @@ def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, 
                     buf_j[t] = order[m]
                     t += 1
             n_cand = size[c]
+            # Query points stored in the grid's cell order (``cell_order``) copy into a stencil
+            # whose query points (j < n_query) are ascending: every compacted row then has its
+            # j < n_query ascending already, and only its other points (a floor, after all
+            # of them in j) need ranking.
+            ascending = True
+            last = -1
+            for t in range(n_cand):
+                j = np.int64(buf_j[t])
+                if j < n_query:
+                    ascending &= j > last
+                    last = j
             for k in range(occ_start[c], occ_start[c + 1]):
                 i = order[k]
                 if i >= n_query or (recompute and kept_at[i] >= 0):
@@ -278,7 +289,22 @@ def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, 
                 # Ascending j.  Rank sort for short rows (values are distinct and >= 0):
                 # at ~30 its branch-free comparisons beat an insertion sort's branches;
                 # it is quadratic, so long rows (compressed fluid) take a quicksort.
-                if count <= _RANK_SORT_MAX:
+                if ascending:
+                    n_low = 0
+                    for a in range(count):
+                        n_low += row[a] < n_query
+                    low = 0
+                    for a in range(count):
+                        v = np.int64(row[a])
+                        if v < n_query:
+                            dest[base + low] = v
+                            low += 1
+                        else:  # ranked among the others, after every query point
+                            rank = n_low
+                            for q in range(count):
+                                rank += (np.int64(row[q]) < v) & (row[q] >= n_query)
+                            dest[base + rank] = v
+                elif count <= _RANK_SORT_MAX:
                     for a in range(count):
                         v = np.int64(row[a])
                         rank = 0
@@ -302,6 +328,20 @@ def _copy_rows(scratch, kept_at, offsets, out):
 
 
 # --------------------------------------------------------------------------- the plugin
+def _geometry(points, radius):
+    """The grid over ``points``: its corner, cell size, cells per axis and cell count."""
+    lo, hi, finite = _bounds(points)
+    if not finite:
+        raise ValueError("points must be finite")
+    extent = hi - lo
+    scale = float(max(np.abs(lo).max(), np.abs(hi).max()))
+    cell = radius * (1.0 + _MARGIN) + 8.0 * float(np.spacing(scale))
+    cell = max(cell, float(extent.max()) / (_MAX_DIM - 2))
+    dims = (np.floor(extent / cell).astype(np.int64) + 1).clip(1, _MAX_DIM)
+    n_cells = int(dims[0]) * int(dims[1]) * int(dims[2])  # Python int: no overflow
+    return lo, cell, dims, n_cells
+
+
 class GridNeighbours:
     """Uniform grid of cell size ``radius``; rows by ascending j, deterministic."""
 
@@ -316,21 +356,26 @@ class GridNeighbours:
         # serial or parallel compilations, by size: the host's policy (Simulation hands it)
         self.dispatch = DEFAULT
 
+    def cell_order(self, points: np.ndarray, radius: float, n_query: int) -> np.ndarray:
+        """The order of the first ``n_query`` points by the grid cell :meth:`find` gives them
+        (stable; x fastest): points stored in this order come out of the next ``find`` on
+        the same points with ascending stencils, so their rows need no sort, and every pair
+        loop over the rows reads its neighbours from a few contiguous runs.  Speed only."""
+        points, radius, n_query = check_query(points, radius, n_query)
+        if n_query == 0:
+            return np.zeros(0, dtype=np.int64)
+        lo, cell, dims, n_cells = _geometry(points, radius)
+        ids = _cell_ids(points[:n_query], lo, cell, dims)
+        if n_cells <= _dense_table_limit(points.shape[0]):
+            return _counting_sort(ids, n_cells)[0].astype(np.int64)
+        return np.argsort(ids, kind="stable")
+
     def find(self, points: np.ndarray, radius: float, n_query: int) -> NeighbourList:
         points, radius, n_query = check_query(points, radius, n_query)
         n = points.shape[0]
         if n_query == 0 or n == 0:
             return empty_list(n_query)
-        lo, hi, finite = _bounds(points)
-        if not finite:
-            raise ValueError("points must be finite")
-        extent = hi - lo
-        scale = float(max(np.abs(lo).max(), np.abs(hi).max()))
-        cell = radius * (1.0 + _MARGIN) + 8.0 * float(np.spacing(scale))
-        cell = max(cell, float(extent.max()) / (_MAX_DIM - 2))
-        dims = (np.floor(extent / cell).astype(np.int64) + 1).clip(1, _MAX_DIM)
-        n_cells = int(dims[0]) * int(dims[1]) * int(dims[2])  # Python int: no overflow
-
+        lo, cell, dims, n_cells = _geometry(points, radius)
         ids = _cell_ids(points, lo, cell, dims)
         dense = n_cells <= _dense_table_limit(n)
         if dense:
