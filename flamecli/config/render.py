@@ -32,7 +32,7 @@ RENDER_PARAMS: tuple[Param, ...] = (
           "grid, in SPH support radii: above 1 the glow of neighbouring particles merges into one "
           "field (no visible particle lumps), at the price of a softer tip; 1: the SPH kernel "
           "itself (eq. 2.14)", "", 0.25, 4.0, group="render"),
-    Param("kernel_neighbours", 24, "adaptive reconstruction kernel: where a particle's splat "
+    Param("kernel_neighbours", 12, "adaptive reconstruction kernel: where a particle's splat "
           "(render.kernel_scale support radii) holds fewer than this many particles, it widens "
           "until it holds them (the gas it carries spread thinner, as in SPH visualisation with "
           "adaptive smoothing lengths), so the stretched, sparse gas of a flame's upper half "
