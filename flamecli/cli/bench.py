@@ -137,7 +137,7 @@ def bench_render_cmd(sizes, renderers, particles, repeats, default_render, defau
     """Milliseconds per frame for each renderer and size, PNG encoding reported separately; and
     the default render's wall time against the simulated time it covers."""
     from ..render.bench import bench_render, format_bench
-    from ..render.run import parse_size
+    from ..render.options import parse_size
 
     result = bench_render(tuple(parse_size(s) for s in sizes), tuple(renderers), particles=particles,
                           repeats=repeats)

@@ -57,7 +57,8 @@ def look(folder: str, particles: bool, as_json: bool) -> None:
     for f_law_hz), so folders other tools made can be measured too. Definitions:
     docs/look.md.
     """
-    from ..render.look import look_of_folder, look_of_particles
+    from ..render.look import look_of_folder
+    from ..render.look_particles import look_of_particles
 
     result = look_of_particles(folder) if particles else look_of_folder(folder)
     if as_json:
@@ -100,7 +101,7 @@ def bench_look(presets: tuple[str, ...], seed: int, out_dir: str | None, as_json
     live particle count and dt."""
     import sys
 
-    from ..render.look import agreement
+    from ..render.look_particles import agreement
     from ..config.presets import list_presets
 
     if presets:

@@ -1,4 +1,4 @@
-"""The body of ``flame render``: option parsing helpers and :func:`run_render`.
+"""The body of ``flame render``: :func:`run_render` (its options are parsed in :mod:`.options`).
 
 The click command itself lives with the other commands (``flamecli/cli/flame.py``) and stays a
 thin layer: it builds a simulation factory from the scene options and passes the parsed
@@ -15,7 +15,6 @@ voxel grid and the camera are fitted once, to the flame's extent over the whole 
 """
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -31,114 +30,16 @@ from .colour import Transfer, parse_ramp, to_srgb8
 from .select import select_renderer
 from ..config.render import resolve_settings
 from .volume import VolumeGrid, adaptive_radii, splat_particles
+from .options import (DEFAULT_FPS, FPS_RANGE, SIZE_LIMITS, frame_schedule, number_in, parse_camera, parse_flipbook,
+                      parse_preview, parse_size, positive_int)
 
 MANIFEST_FORMAT = "flamecli.render/1"
-SIZE_LIMITS = (8, 8192)
 #: Warn when more than this fraction of the particles falls outside the fitted grid.
 CLIP_WARN_FRACTION = 0.005
 
 
 # --------------------------------------------------------------------------- parsing
-def parse_size(text: Any) -> tuple[int, int]:
-    """``--size WxH`` (e.g. ``512x512``) -> ``(width, height)``."""
-    if isinstance(text, (tuple, list)) and len(text) == 2:
-        w, h = text
-    else:
-        parts = str(text).lower().replace(" ", "").split("x")
-        if len(parts) != 2 or not all(p.isdigit() for p in parts):
-            raise BadInput(f"--size {text!r}: expected WIDTHxHEIGHT in pixels, e.g. 512x512")
-        w, h = (int(p) for p in parts)
-    lo, hi = SIZE_LIMITS
-    if not (lo <= int(w) <= hi and lo <= int(h) <= hi):
-        raise BadInput(f"--size {text!r}: width and height must each be in [{lo}, {hi}] pixels")
-    return int(w), int(h)
-
-
-_CAMERA_KEYS = ("distance", "elevation", "azimuth", "fov")
-
-
-def parse_camera(text: Any) -> Camera:
-    """``--camera distance=6,elevation=10,azimuth=30,fov=30`` -> :class:`Camera`; any subset
-    of the keys, the rest default (distance ``auto``: fit the flame into the picture)."""
-    if isinstance(text, Camera):
-        return text
-    if text is None or text == "":
-        return Camera()
-    if isinstance(text, Mapping):
-        items = dict(text)
-    else:
-        items = {}
-        for part in str(text).split(","):
-            if not part.strip():
-                continue
-            if "=" not in part:
-                raise BadInput(f"--camera {text!r}: expected KEY=VALUE pairs separated by commas "
-                               f"(keys: {', '.join(_CAMERA_KEYS)}), e.g. distance=6,elevation=10")
-            key, value = (s.strip() for s in part.split("=", 1))
-            if key in items:
-                raise BadInput(f"--camera {text!r}: {key!r} is given twice")
-            items[key] = value
-    unknown = set(items) - set(_CAMERA_KEYS)
-    if unknown:
-        raise BadInput(f"--camera {text!r}: unknown key(s) {', '.join(sorted(unknown))}; "
-                       f"allowed: {', '.join(_CAMERA_KEYS)}")
-    values: dict[str, Any] = {}
-    for key, value in items.items():
-        if key == "distance" and str(value).lower() == "auto":
-            values[key] = None
-            continue
-        try:
-            number = float(value)
-        except (TypeError, ValueError):
-            raise BadInput(f"--camera {key}={value!r} is not a number"
-                           + (" (or 'auto')" if key == "distance" else "")) from None
-        if not math.isfinite(number):
-            raise BadInput(f"--camera {key}={value!r} is not finite")
-        values[key] = number
-    try:
-        return Camera(**values)
-    except BadInput as exc:
-        raise BadInput(f"--camera {text!r}: {exc}") from None
-
-
-def parse_flipbook(text: Any) -> tuple[int, int] | None:
-    """``--flipbook COLSxROWS`` (e.g. ``8x4``) -> ``(cols, rows)``; None/empty: no sheet."""
-    if text is None or text == "":
-        return None
-    if isinstance(text, (tuple, list)) and len(text) == 2:
-        cols, rows = text
-    else:
-        parts = str(text).lower().replace(" ", "").split("x")
-        if len(parts) != 2 or not all(p.isdigit() for p in parts):
-            raise BadInput(f"--flipbook {text!r}: expected COLSxROWS, e.g. 8x4")
-        cols, rows = (int(p) for p in parts)
-    if not (1 <= int(cols) <= 256 and 1 <= int(rows) <= 256):
-        raise BadInput(f"--flipbook {text!r}: columns and rows must each be in [1, 256]")
-    return int(cols), int(rows)
-
-
-def parse_preview(text: Any) -> str | None:
-    """``--preview gif|apng`` (or none)."""
-    if text is None or text == "" or str(text).lower() == "none":
-        return None
-    kind = str(text).lower()
-    if kind not in output.PREVIEWS:
-        raise BadInput(f"--preview {text!r}: expected one of {', '.join(output.PREVIEWS)} (or none)")
-    return kind
-
-
-def _positive_int(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise BadInput(f"{name} {value!r}: expected an integer >= {minimum}")
-    return int(value)
-
-
 # --------------------------------------------------------------------------- the run
-#: Defaults of the time-based schedule (``--duration``, ``--fps``) and their allowed ranges.
-DEFAULT_DURATION_S = 4.0
-DEFAULT_FPS = 30.0
-DURATION_RANGE_S = (0.0, 600.0)  # (exclusive, inclusive]
-FPS_RANGE = (0.0, 240.0)  # (exclusive, inclusive]
 #: ``--size auto``: the longer side in pixels; the other follows the flame's aspect.
 AUTO_LONG_SIDE = 512
 #: The grid and the camera frame the box of this percentile (and 100 minus it) of the
@@ -155,16 +56,6 @@ FRAME_PAD = 0.05
 SNAPSHOT_BYTES_LIMIT = 4 * 2 ** 30
 
 
-def _number_in(name: str, value: Any, low: float, high: float, unit: str) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise BadInput(f"{name} {value!r} is not a number (allowed ({low:g}, {high:g}] {unit})") from None
-    if not (math.isfinite(number) and low < number <= high):
-        raise BadInput(f"{name} {value!r} is out of range: allowed ({low:g}, {high:g}] {unit}")
-    return number
-
-
 #: The camera frames gas whose light, at the centre of its splat, is at least this fraction
 #: of the hottest thin gas's.
 FRAME_GLOW = 0.01
@@ -176,28 +67,6 @@ def framed_gas(T: np.ndarray, spread: np.ndarray, transfer: Transfer, rs, t_vis:
     ``FRAME_GLOW`` of the hottest thin gas's light (the splat's central column ``1 / spread^2``)."""
     t = np.clip((np.asarray(T, np.float64) - rs.t_cool) / (rs.t_hot - rs.t_cool), 0.0, 1.0)
     return (np.asarray(T) > t_vis) | (transfer.glow(t) >= FRAME_GLOW * np.asarray(spread, np.float64) ** 2)
-
-
-def frame_schedule(dt: float, *, duration: Any = None, fps: Any = DEFAULT_FPS, steps: Any = None,
-                   every: Any = None) -> list[int]:
-    """The step (counted after the pre-roll) each frame shows.
-
-    Time-based (the default): ``round(duration * fps)`` frames, frame ``k`` at ``k / fps``
-    simulated seconds after the pre-roll, rounded to the nearest step (frame 0 is the state
-    right after the pre-roll).  Expert override: ``steps`` and/or ``every`` given, frame
-    ``i`` shows the state ``(i + 1) * every`` steps after the pre-roll, ``steps // every``
-    frames."""
-    fps = _number_in("--fps", fps, *FPS_RANGE, "frames per second")
-    if steps is not None or every is not None:
-        every = _positive_int("--every", 1 if every is None else every, 1)
-        steps = _positive_int("--steps", every if steps is None else steps, 1)
-        if steps // every < 1:
-            raise BadInput(f"--steps {steps} with --every {every} renders no frame: --steps must be at least --every")
-        return [(i + 1) * every for i in range(steps // every)]
-    duration = _number_in("--duration", DEFAULT_DURATION_S if duration is None else duration,
-                          *DURATION_RANGE_S, "seconds")
-    n = max(1, int(round(duration * fps)))
-    return [int(round(k / (fps * dt))) for k in range(n)]
 
 
 def auto_size(lo, hi, camera: Camera, long_side: int = AUTO_LONG_SIDE) -> tuple[int, int]:
@@ -248,15 +117,11 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     channels ``temperature``, ``Z``).  A missing library is a
     ``BadInput`` naming the extra to install, raised before the simulation starts.
     """
-    from .look import (
-        PARTICLES_FILE,
-        look_of_frames,
-        look_of_particle_snapshots,
-        save_particles,
-    )
+    from .look import PARTICLES_FILE, look_of_frames
+    from .look_particles import look_of_particle_snapshots, save_particles
 
     t_start = time.perf_counter()
-    preroll = _positive_int("--preroll", preroll, 0)
+    preroll = positive_int("--preroll", preroll, 0)
     auto = size is None or str(size).lower() == "auto"
     width, height = (0, 0) if auto else parse_size(size)
     cam_spec = parse_camera(camera)
@@ -266,7 +131,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     session = ExportSession.from_options(formats, exports, motion_vectors, flipbook=sheet, preview=preview_kind,
                                          vdb_compression=vdb_compression, vdb_velocity=vdb_velocity,
                                          exr_channels=exr_channels)
-    fps = _number_in("--fps", fps, *FPS_RANGE, "frames per second")
+    fps = number_in("--fps", fps, *FPS_RANGE, "frames per second")
     colour_ramp = parse_ramp(ramp, base_dir=ramp_base_dir)
     say = output.stderr_say(quiet)
 

@@ -10,13 +10,13 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from ..config.params import BadInput
-from .job_values import (RENDER_DEFAULT_DURATION, RENDER_DEFAULT_FPS, SIMULATE_DEFAULT_STEPS, JobError, Limits,
+from .job_values import (SIMULATE_DEFAULT_STEPS, JobError, Limits,
                          cli_text, integer, is_number, number, refuse_path)
 
 def render_options(opts: dict, params, limits: Limits, allow_paths: bool, reg):
-    from ..render import run as render_cli
+    from ..render import options as render_cli
     from ..render.colour import BUILTIN_RAMPS
-    from ..render.run import parse_camera, parse_flipbook, parse_preview, parse_size
+    from ..render.options import parse_camera, parse_flipbook, parse_preview, parse_size
 
     out: dict[str, Any] = {}
     dt = float(params["dt"])
@@ -32,11 +32,11 @@ def render_options(opts: dict, params, limits: Limits, allow_paths: bool, reg):
             raise JobError("options.size", f"{w}x{h} is over the limit: width and height must each be in "
                                            f"[8, {limits.max_side}] pixels")
         out["size"] = "auto" if size == "auto" else f"{w}x{h}"
-    fps_low, fps_high = getattr(render_cli, "FPS_RANGE", (0.0, 240.0))
+    fps_low, fps_high = render_cli.FPS_RANGE
     if "fps" in opts:
         out["fps"] = number("options.fps", opts["fps"], fps_low, fps_high, low_open=True,
                             unit="frames per second")
-    fps = out.get("fps", getattr(render_cli, "DEFAULT_FPS", RENDER_DEFAULT_FPS))
+    fps = out.get("fps", render_cli.DEFAULT_FPS)
     if "duration" in opts and ("steps" in opts or "every" in opts):
         raise JobError("options.duration", "give duration (and fps), or the expert steps/every, not both")
     if "steps" in opts or "every" in opts:
@@ -57,7 +57,7 @@ def render_options(opts: dict, params, limits: Limits, allow_paths: bool, reg):
         if "duration" in opts:
             out["duration"] = number("options.duration", opts["duration"], 0.0, limits.max_duration,
                                      low_open=True, unit="simulated seconds")
-        seconds = out.get("duration", getattr(render_cli, "DEFAULT_DURATION_S", RENDER_DEFAULT_DURATION))
+        seconds = out.get("duration", render_cli.DEFAULT_DURATION_S)
         if seconds > limits.max_duration:
             raise JobError("options.duration", f"the default of {seconds:g} s is over the limit of "
                                                f"{limits.max_duration:g} simulated seconds")

@@ -17,9 +17,8 @@ OPTION_KEYS = {
     "simulate": ("steps",),
     "measure": ("window", "seeds"),
 }
-#: The CLI's defaults where a job leaves an option out (``flame render --help``).
-RENDER_DEFAULT_DURATION = 4.0
-RENDER_DEFAULT_FPS = 30.0
+#: The CLI's default where a job leaves ``steps`` out (``flame simulate --help``; the render's
+#: duration and fps come from :mod:`flamecli.render.options`).
 SIMULATE_DEFAULT_STEPS = 200
 
 

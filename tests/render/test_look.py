@@ -10,15 +10,8 @@ from click.testing import CliRunner
 from PIL import Image
 
 from flamecli.cli.flame import main
-from flamecli.render.look import (
-    dominant_frequency,
-    look_of_folder,
-    look_of_particle_snapshots,
-    metrics_from_luminance,
-    metrics_from_masks,
-    net_radiance,
-    particle_images,
-)
+from flamecli.render.look import dominant_frequency, look_of_folder, metrics_from_luminance, metrics_from_masks
+from flamecli.render.look_particles import look_of_particle_snapshots, net_radiance, particle_images
 from flamecli.render.camera import Camera
 
 W, H = 64, 96

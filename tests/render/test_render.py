@@ -20,7 +20,8 @@ from flamecli.config.params import BadInput
 from flamecli.render import Camera, Transfer, fit_camera, parse_ramp, ramp_from_stops, to_srgb8
 from flamecli.render import output, select
 from flamecli.render.bench import lit_mad
-from flamecli.render.run import parse_camera, parse_flipbook, parse_size, run_render
+from flamecli.render.options import parse_camera, parse_flipbook, parse_size
+from flamecli.render.run import run_render
 from flamecli.render.colour import blackbody_ramp, linear_to_srgb, thesis_ramp
 from flamecli.render.synthetic import FLAME_SUPPORT_RADIUS, FakeSimulation, column, flame_cloud, hot_sphere
 from flamecli.render.volume import VolumeGrid, splat_particles

@@ -139,7 +139,7 @@ def test_adaptive_splats_conserve_the_gas_and_smooth_sparse_gas():
 
 
 def test_a_wider_particle_disc_keeps_its_light():
-    from flamecli.render.look import particle_images
+    from flamecli.render.look_particles import particle_images
 
     cam = fit_camera(Camera(elevation=0.0), (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0), SIZE)
     view = cam.view(SIZE)
