@@ -13,7 +13,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .sph import fire, jit, pairs, pbf
+from .sph import cells, fire, jit, pairs, pbf
 from .errors import SimulationError, Unstable
 from .fire_stages import FireStages
 from .sph.kernels import poly6, rest_spacing, support_radius
@@ -237,8 +237,8 @@ class Simulation(FireStages):
 
     def _reorder(self) -> None:
         """Every ``reorder_every`` steps, the particles stored in the neighbour search's cell
-        order at the predicted positions it is about to search (its ``cell_order``; else by
-        support-radius cell, x fastest; stable, so the order is deterministic): every pair
+        order at the predicted positions it is about to search (:func:`~flamecli.sph.cells.cell_order`,
+        the grid search's; stable, so the order is deterministic): every pair
         loop then reads its neighbours from a few contiguous runs, and the grid's rows come
         out sorted without sorting.  Only the speed changes, not the method; sums over
         neighbours run in the new index order, so results move by rounding
@@ -248,14 +248,7 @@ class Simulation(FireStages):
         if self.step_index % self.params["reorder_every"] or n < 2:
             return
         pts = self._cur_pts
-        cell_order = getattr(self.neighbours, "cell_order", None)
-        if cell_order is not None:
-            order = cell_order(pts, self.h, n)
-        else:
-            p = pts[:n]
-            cells = np.floor((p - p.min(axis=0)) / self.h).astype(np.int64)
-            dims = cells.max(axis=0) + 1
-            order = np.argsort((cells[:, 2] * dims[1] + cells[:, 1]) * dims[0] + cells[:, 0], kind="stable")
+        order = cells.cell_order(pts, self.h, n)  # the same for every neighbour plugin
         s.permute(order)
         pts[:n] = pts[order]
 

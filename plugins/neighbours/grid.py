@@ -27,22 +27,19 @@ from typing import Any
 import numba as nb
 import numpy as np
 
+from flamecli.sph import cells
+from flamecli.sph.cells import cell_ids as _cell_ids, counting_sort as _counting_sort
+from flamecli.sph.cells import dense_table_limit as _dense_table_limit, geometry as _geometry
 from flamecli.sph.jit import DEFAULT, kernel
 from flamecli.config.params import Param
 from flamecli.interfaces import NeighbourList, check_query, empty_list, reject_settings
 
 
-_MAX_DIM = 1 << 20  # cells per axis; 2^60 cells in all still fit int64 cell ids
-_MARGIN = 1e-8  # relative growth of a cell over radius, far above the index rounding
 _CELLS_PER_BLOCK = 16  # a unit of parallel work and of scratch reservation
 _RANK_SORT_MAX = 256  # longest row sorted by ranks (measured crossover with quicksort ~300)
 _BLOCKS_PER_CHUNK = 4  # blocks a thread takes at a time (dynamic scheduling: balance)
 _JIT = dict(cache=True)  # no fastmath: the distance test must round as the contract says
 
-
-def _dense_table_limit(n: int) -> int:
-    """Largest cell table worth allocating: a few entries per point."""
-    return 32 * n + 65536
 
 
 # Numba note: the hot loops below are written out inside a few kernels on purpose.  A helper
@@ -50,52 +47,6 @@ def _dense_table_limit(n: int) -> int:
 # measured 10-40x slower here than the same code written in place.
 
 # --------------------------------------------------------------------------- sorting by cell
-@nb.njit(**_JIT)
-def _bounds(points):
-    """Per-axis minimum and maximum, and whether every coordinate is finite."""
-    lo = points[0].copy()
-    hi = points[0].copy()
-    finite = True
-    for k in range(points.shape[0]):
-        for a in range(3):
-            v = points[k, a]
-            finite = finite and np.isfinite(v)
-            lo[a] = min(lo[a], v)
-            hi[a] = max(hi[a], v)
-    return lo, hi, finite
-
-
-@nb.njit(**_JIT)
-def _cell_ids(points, lo, cell, dims):
-    """Linear cell id of every point (x fastest), coordinates clamped into the grid."""
-    n = points.shape[0]
-    ids = np.empty(n, dtype=np.int64)
-    for k in range(n):
-        cx = min(max(np.int64(np.floor((points[k, 0] - lo[0]) / cell)), 0), dims[0] - 1)
-        cy = min(max(np.int64(np.floor((points[k, 1] - lo[1]) / cell)), 0), dims[1] - 1)
-        cz = min(max(np.int64(np.floor((points[k, 2] - lo[2]) / cell)), 0), dims[2] - 1)
-        ids[k] = cx + dims[0] * (cy + dims[1] * cz)
-    return ids
-
-
-@nb.njit(**_JIT)
-def _counting_sort(ids, n_cells):
-    """Stable order of the points by cell id, and each cell's start in that order."""
-    n = ids.shape[0]
-    cell_start = np.zeros(n_cells + 1, dtype=np.int64)
-    for k in range(n):
-        cell_start[ids[k] + 1] += 1
-    for c in range(n_cells):
-        cell_start[c + 1] += cell_start[c]
-    fill = cell_start[:-1].copy()
-    order = np.empty(n, dtype=np.int32)
-    for k in range(n):
-        c = ids[k]
-        order[fill[c]] = k
-        fill[c] += 1
-    return order, cell_start
-
-
 @nb.njit(**_JIT)
 def _sorted_points(points, ids, order):
     """Coordinates (one array per axis) and cell ids in sorted order."""
@@ -328,20 +279,6 @@ def _copy_rows(scratch, kept_at, offsets, out):
 
 
 # --------------------------------------------------------------------------- the plugin
-def _geometry(points, radius):
-    """The grid over ``points``: its corner, cell size, cells per axis and cell count."""
-    lo, hi, finite = _bounds(points)
-    if not finite:
-        raise ValueError("points must be finite")
-    extent = hi - lo
-    scale = float(max(np.abs(lo).max(), np.abs(hi).max()))
-    cell = radius * (1.0 + _MARGIN) + 8.0 * float(np.spacing(scale))
-    cell = max(cell, float(extent.max()) / (_MAX_DIM - 2))
-    dims = (np.floor(extent / cell).astype(np.int64) + 1).clip(1, _MAX_DIM)
-    n_cells = int(dims[0]) * int(dims[1]) * int(dims[2])  # Python int: no overflow
-    return lo, cell, dims, n_cells
-
-
 class GridNeighbours:
     """Uniform grid of cell size ``radius``; rows by ascending j, deterministic."""
 
@@ -357,18 +294,9 @@ class GridNeighbours:
         self.dispatch = DEFAULT
 
     def cell_order(self, points: np.ndarray, radius: float, n_query: int) -> np.ndarray:
-        """The order of the first ``n_query`` points by the grid cell :meth:`find` gives them
-        (stable; x fastest): points stored in this order come out of the next ``find`` on
-        the same points with ascending stencils, so their rows need no sort, and every pair
-        loop over the rows reads its neighbours from a few contiguous runs.  Speed only."""
+        """:func:`flamecli.sph.cells.cell_order`: the order the solver stores its particles in."""
         points, radius, n_query = check_query(points, radius, n_query)
-        if n_query == 0:
-            return np.zeros(0, dtype=np.int64)
-        lo, cell, dims, n_cells = _geometry(points, radius)
-        ids = _cell_ids(points[:n_query], lo, cell, dims)
-        if n_cells <= _dense_table_limit(points.shape[0]):
-            return _counting_sort(ids, n_cells)[0].astype(np.int64)
-        return np.argsort(ids, kind="stable")
+        return cells.cell_order(points, radius, n_query)
 
     def find(self, points: np.ndarray, radius: float, n_query: int) -> NeighbourList:
         points, radius, n_query = check_query(points, radius, n_query)

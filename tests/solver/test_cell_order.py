@@ -45,7 +45,7 @@ def test_rows_of_points_in_cell_order_equal_brute_force(n_other, seed):
     np.testing.assert_array_equal(got.indices, want.indices)
 
 
-@pytest.mark.parametrize("search", ["grid", "kdtree"])  # kdtree: no cell_order, the solver's own key
+@pytest.mark.parametrize("search", ["grid", "kdtree"])
 def test_reorder_changes_a_run_only_by_rounding(search):
     runs = [Simulation(load_preset("thesis").with_changes(seed=0, overrides={"reorder_every": every},
                                                            plugins={"neighbours": search}),
@@ -58,6 +58,13 @@ def test_reorder_changes_a_run_only_by_rounding(search):
         a, b = getattr(never, key), getattr(always, key)[match]
         assert np.abs(a - b).max() <= REORDER_BOUND * np.abs(a).max(), key
     assert not np.array_equal(never.x, always.x)  # it did reorder
+
+
+def test_storage_order_and_results_do_not_depend_on_the_neighbour_plugin():
+    runs = [Simulation(load_preset("thesis").with_changes(seed=0, plugins={"neighbours": search}),
+                       threads=1).run(30).state.as_dict() for search in ("grid", "kdtree")]
+    for key in runs[0]:
+        assert np.array_equal(runs[0][key], runs[1][key]), key
 
 
 def test_dispatch_is_the_simulations_own_and_reaches_its_plugins():
