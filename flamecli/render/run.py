@@ -38,14 +38,14 @@ MANIFEST_FORMAT = "flamecli.render/1"
 CLIP_WARN_FRACTION = 0.005
 
 
-# --------------------------------------------------------------------------- parsing
-# --------------------------------------------------------------------------- the run
+# --------------------------------------------------------------------------- framing
 #: ``--size auto``: the longer side in pixels; the other follows the flame's aspect.
 AUTO_LONG_SIDE = 512
 #: The grid and the camera frame the box of this percentile (and 100 minus it) of the
-#: glowing gas's positions over the whole sequence, but for its top, the highest glowing gas
-#: (decision: the tip is the flame's intermittent tongues, the highest 0.1% of its gas, and
-#: the percentile flattened them against the frame's top edge).
+#: framed gas's splats (:func:`framed_gas`) over the whole sequence, but for its top, the
+#: highest framed splat (decision: the tip is the flame's intermittent tongues, the highest
+#: 0.1% of its gas, and the percentile flattened them against the frame's top edge;
+#: docs/look.md, decision 13).
 FRAME_PERCENTILE = 99.9
 #: ... grown by this fraction of its size on every side (decision: the flickering tip pokes
 #: above the percentile box for a frame or two; at resolution 4 the support radius alone, the
@@ -54,8 +54,6 @@ FRAME_PAD = 0.05
 #: A render keeps every frame's particles (float32 positions and temperatures) so that the
 #: grid and the camera frame the whole sequence; refuse a render that would need more.
 SNAPSHOT_BYTES_LIMIT = 4 * 2 ** 30
-
-
 #: The camera frames gas whose light, at the centre of its splat, is at least this fraction
 #: of the hottest thin gas's.
 FRAME_GLOW = 0.01
@@ -84,6 +82,7 @@ def auto_size(lo, hi, camera: Camera, long_side: int = AUTO_LONG_SIDE) -> tuple[
     return long_side, max(lo_px, min(hi_px, 8 * max(1, round(long_side * h / w / 8))))
 
 
+# --------------------------------------------------------------------------- the run
 def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, every: int | None = None,
                duration: float | None = None, preroll: int = 100, out_dir: str | Path,
                size: Any = "auto", renderer: str = "auto", ramp: Any = "blackbody", camera: Any = None,
