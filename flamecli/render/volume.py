@@ -162,6 +162,9 @@ def _splat(x, t, origin, voxel, nx, ny, nz, radii, weight, rho, rhot):  # pragma
     # so that it vectorises.  ``radii[p]`` is particle p's kernel radius (see
     # :func:`adaptive_radii`); the kernel stays normalised, so a wider splat spreads the same gas.
     n = x.shape[0]
+    poly6 = np.empty(n)  # each particle's normalisation, once (not once a z-plane)
+    for p in range(n):
+        poly6[p] = weight * 315.0 / (64.0 * math.pi * radii[p] ** 9)  # eq. 2.14, times m / rho0
     for k in range(nz):
         zc = origin[2] + (k + 0.5) * voxel
         for p in range(n):
@@ -176,7 +179,7 @@ def _splat(x, t, origin, voxel, nx, ny, nz, radii, weight, rho, rhot):  # pragma
             j1 = min(int(math.ceil((x[p, 1] + h - origin[1]) / voxel - 0.5)), ny - 1)
             xp = x[p, 0] - origin[0] - 0.5 * voxel
             tp = t[p]
-            poly6 = weight * 315.0 / (64.0 * math.pi * h ** 9)  # eq. 2.14, times m / rho0
+            c = poly6[p]
             for j in range(j0, j1 + 1):
                 dy = origin[1] + (j + 0.5) * voxel - x[p, 1]
                 rest = h2 - dy * dy - dz * dz
@@ -185,7 +188,7 @@ def _splat(x, t, origin, voxel, nx, ny, nz, radii, weight, rho, rhot):  # pragma
                 for i in range(i0, i1 + 1):
                     dx = i * voxel - xp
                     d = max(rest - dx * dx, 0.0)
-                    w = poly6 * d * d * d
+                    w = c * d * d * d
                     rho[k, j, i] += w
                     rhot[k, j, i] += w * tp
 
