@@ -65,8 +65,8 @@ class RenderSettings:
     visible_temperature: float
     exposure: float
     kernel_scale: float
-    kernel_neighbours: int = 0
-    kernel_max_scale: float = 1.0
+    kernel_neighbours: int
+    kernel_max_scale: float
 
     def as_dict(self) -> dict:
         return asdict(self)
