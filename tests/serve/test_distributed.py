@@ -35,16 +35,6 @@ def without_timings(value):
     return value
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                  silence_logs=40)
-    client = distributed.Client(lc)
-    yield lc.scheduler_address, client
-    client.close()
-    lc.close()
-
-
 def test_sweep_on_the_cluster_equals_the_local_sweep(cluster):
     address, client = cluster
     local = invoke(*SWEEP)

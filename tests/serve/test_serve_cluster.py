@@ -30,16 +30,6 @@ LONG = {"kind": "render", "threads": 1,
 needs_proc = pytest.mark.skipif(not os.path.isdir("/proc"), reason="needs /proc to see the job's process")
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                  silence_logs=40)
-    client = distributed.Client(lc)
-    yield lc.scheduler_address, client
-    client.close()
-    lc.close()
-
-
 def _state(get, job_id, states=("done", "failed", "cancelled"), timeout=240.0):
     def finished():
         job = get(job_id)
