@@ -200,7 +200,8 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         # high above the tip, must not shrink the flame in the picture (docs/look.md, 13)
         framed = [framed_gas(t, r / splat_radius, transfer, rs, t_vis) for t, r in zip(snaps_T, snaps_r)]
         visible = [x[m] for x, m in zip(snaps_x, framed)]
-        if not any(len(x) for x in visible):  # nothing glows: frame all the gas
+        glowing = any(len(x) for x in visible)
+        if not glowing:  # nothing glows: frame all the gas
             framed = [np.ones(len(x), dtype=bool) for x in snaps_x]
         if not any(m.any() for m in framed):
             raise BadInput("the flame has no particles in any frame: nothing to render")
@@ -208,14 +209,14 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         # once), less the rarest outliers: the box of the 0.1 to 99.9th percentile of the
         # glowing gas's splats (each out to its own kernel radius; a stray outside it is cut
         # off, and warned about below)
-        gas = np.concatenate([x[m] for x, m in zip(snaps_x, framed)])
+        gas = np.concatenate(visible if glowing else snaps_x)
         reach = np.concatenate([r[m] for r, m in zip(snaps_r, framed)])[:, None]
         box = np.stack([np.percentile(gas - reach, 100 - FRAME_PERCENTILE, axis=0),
                         np.percentile(gas + reach, FRAME_PERCENTILE, axis=0)])
         box[1, 1] = (gas[:, 1] + reach[:, 0]).max()  # the top: the highest glowing gas of the sequence (the tip)
         box = box + np.array([[-1.0], [1.0]]) * FRAME_PAD * (box[1] - box[0])
         # the grid holds every splat (out to the widest kernel radius); the camera frames the box
-        widest = max(float(max((r.max() for r in snaps_r if len(r)), default=splat_radius)), splat_radius)
+        widest = max((float(r.max()) for r in snaps_r if len(r)), default=splat_radius)  # radii >= splat_radius
         grid = VolumeGrid.fit(box, widest, rs.voxel_size, rs.margin, reach=0.0)
         if auto:
             width, height = auto_size(grid.content_lo, grid.content_hi, cam_spec)
