@@ -5,9 +5,11 @@ confinement spins a vortex up) or the thesis's equation typed again here from ME
 never read back from the code.  A wrong sign, a dropped or doubled term, a swapped index
 fails at least one of them (``scripts/mutation.py`` checks that, see docs/mutation.md).
 
-Kernels are called directly, and the solver's own stages are driven through
-:class:`~flamecli.solver.Simulation` on scenes of one to a few hundred particles.  Every case
-is small enough to run with ``NUMBA_DISABLE_JIT=1`` (the mutation check does).
+The production kernels are called directly: the PBF and velocity stages as the solver runs
+them, the pair kernels of :mod:`flamecli.sph.pairs`, through the adapters below, which fill and
+read their per-pair buffers in the solver's order; and the solver's own stages are driven
+through :class:`~flamecli.solver.Simulation` on scenes of one to a few hundred particles.
+Every case is small enough to run with ``NUMBA_DISABLE_JIT=1`` (the mutation check does).
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from flamecli.sph import pbf
+from flamecli.sph import pairs, pbf
 from flamecli.sph.kernels import poly6, spiky_grad_scale, support_radius, viscosity_laplacian
 from flamecli.interfaces import NeighbourList
 from flamecli.config.presets import load_preset
@@ -60,6 +62,73 @@ def neighbours(pts, n, h=H):
     offsets[1:] = np.cumsum([len(r) for r in rows])
     idx = np.concatenate(rows).astype(np.int32) if rows else np.zeros(0, np.int32)
     return NeighbourList(offsets, idx)
+
+
+# --------------------------------------------------------------------------- the production pair kernels
+# The solver (flamecli/solver.py) runs the PBF and velocity stages as the pair kernels of
+# flamecli/sph/pairs.py: a first pass over the neighbour list stores each pair's kernel weights
+# in a PairBuffers, and the passes after it at the same positions read them back.  These
+# adapters take and fill the buffers exactly as the solver's stages do, and return what the
+# stage would write.
+def pbf_iteration(pts, n, nb, psi, relaxation, eps=1e-6, rho0=RHO0, h=H, scorr_k=0.0):
+    """One Jacobi iteration of ``Simulation._density_constraint`` (eqs. 2.33-2.36), before
+    ``apply_delta``: the lambda pass keeps each pair's spiky scale (and, with s_corr, its Poly6
+    weight), the delta pass reads them.  Returns (rho, C, lambda, dp)."""
+    rho, lam, c, dp = np.empty(n), np.empty(n), np.empty(n), np.empty((n, 3))
+    w, gs = pairs.PairBuffers().take(len(nb.indices))
+    pairs.constraint_lambda_pairs(pts, n, nb.offsets, nb.indices, M, psi, h, rho0, eps, rho, lam, c,
+                                  scorr_k > 0, w, gs)
+    pairs.constraint_delta_pairs(pts, n, nb.offsets, nb.indices, M, psi, rho0, lam, relaxation, scorr_k,
+                                 poly6((0.2 * h) ** 2, h), w, gs, dp)  # Macklin's dq = 0.2 h
+    return rho, c, lam, dp
+
+
+def pair_weights(pts, n, nb, psi=np.zeros(0), h=H):
+    """``Simulation._density`` where XSPH or vorticity run: the density (eq. 2.2) and each
+    pair's Poly6 weight and spiky gradient scale at these positions.  Returns (rho, w, gs)."""
+    rho = np.empty(n)
+    w, gs = pairs.PairBuffers().take(len(nb.indices))
+    pairs.density_pairs(pts, n, nb.offsets, nb.indices, M, psi, h, rho, w, gs)
+    return rho, w, gs
+
+
+def xsph(pts, v, n, nb, eps):
+    """``Simulation._xsph`` (eq. 2.13) after ``_density``: the new velocities."""
+    _, w, _ = pair_weights(pts, n, nb)
+    out = np.empty_like(v)
+    pairs.xsph_pairs(v, n, nb.offsets, nb.indices, w, eps, out)
+    return out
+
+
+def vorticity(pts, v, n, nb):
+    """The first half of ``Simulation._vorticity`` (eq. 2.37) after ``_density``: omega."""
+    _, _, gs = pair_weights(pts, n, nb)
+    omega = np.empty((n, 3))
+    pairs.vorticity_pairs(pts[:n], v, n, nb.offsets, nb.indices, gs, omega)
+    return omega
+
+
+def confinement(pts, v, n, nb, omega, eps_vort, dt):
+    """The second half of ``Simulation._vorticity`` (eq. 2.38) after ``_density``, for a given
+    omega: v += dt eps_vort (N x omega), in place."""
+    _, _, gs = pair_weights(pts, n, nb)
+    pairs.confinement_pairs(pts[:n], v, n, nb.offsets, nb.indices, gs, omega, eps_vort, dt)
+
+
+def _density_direct(pts, n, nb, psi, h):
+    rho = np.empty(n)
+    pbf.density(pts, n, nb.offsets, nb.indices, M, psi, h, rho)
+    return rho
+
+
+#: Every form of eq. 2.2 the solver runs: ``_density`` without XSPH and vorticity (the direct
+#: kernel), ``_density`` with them (keeping the pairs' weights), and the density the PBF lambda
+#: pass sums for C (eq. 2.33).
+DENSITY_FORMS = {
+    "direct": _density_direct,
+    "kept-weights": lambda pts, n, nb, psi, h: pair_weights(pts, n, nb, psi, h)[0],
+    "pbf-lambda": lambda pts, n, nb, psi, h: pbf_iteration(pts, n, nb, psi, 1.0, h=h)[0],
+}
 
 
 def lattice(side, spacing=A, centre=(0.0, 0.0, 0.0)):
@@ -158,26 +227,22 @@ def test_kernel_gradients_sum_to_zero_over_a_symmetric_neighbourhood():
     # the PBF correction of the centre particle vanishes (its symmetric partners share lambda)
     n = len(pts)
     nb = neighbours(pts, n)
-    rho, lam, cc, dp = np.empty(n), np.empty(n), np.empty(n), np.empty((n, 3))
-    pbf.constraint_lambda(pts, n, nb.offsets, nb.indices, M, np.zeros(0), H, RHO0, 1e-6, rho, lam, cc)
-    pbf.constraint_delta(pts, n, nb.offsets, nb.indices, M, np.zeros(0), H, RHO0, lam, 1.0, 0.0, 1.0, dp)
+    _, _, _, dp = pbf_iteration(pts, n, nb, np.zeros(0), 1.0)
     assert np.abs(dp).max() > 1e-3
     np.testing.assert_allclose(dp[c], 0.0, atol=1e-12 * np.abs(dp).max())
     # a uniform flow has no vorticity anywhere
     v = np.tile([0.3, -1.2, 2.0], (n, 1))
-    omega = np.empty((n, 3))
-    pbf.vorticity(pts, v, n, nb.offsets, nb.indices, H, omega)
-    np.testing.assert_allclose(omega, 0.0, atol=1e-9)
+    np.testing.assert_allclose(vorticity(pts, v, n, nb), 0.0, atol=1e-9)
 
 
 # --------------------------------------------------------------------------- density, eqs. 2.2 and 2.17
-def test_density_eq_2_2_hand_sum():
+@pytest.mark.parametrize("form", DENSITY_FORMS)
+def test_density_eq_2_2_hand_sum(form):
     rng = np.random.default_rng(2)
     pts = rng.uniform(-0.15, 0.15, (12, 3))
     n = len(pts)
     nb = neighbours(pts, n)
-    rho = np.empty(n)
-    pbf.density(pts, n, nb.offsets, nb.indices, M, np.zeros(0), H, rho)
+    rho = DENSITY_FORMS[form](pts, n, nb, np.zeros(0), H)
     d2 = ((pts[:, None] - pts[None]) ** 2).sum(-1)
     np.testing.assert_allclose(rho, M * W(d2).sum(1), rtol=1e-13)  # self included: W(0)
 
@@ -188,8 +253,9 @@ def floor_layer(half, spacing=A):
     return np.stack([gx.ravel(), np.full(gx.size, -0.5 * spacing), gz.ravel()], 1)
 
 
+@pytest.mark.parametrize("form", DENSITY_FORMS)
 @pytest.mark.parametrize("rho0", [1.0, 2.5])
-def test_floor_lattice_site_sees_rest_density_from_the_floor(rho0):
+def test_floor_lattice_site_sees_rest_density_from_the_floor(rho0, form):
     """eq. 2.17 (Akinci 2012): psi_b = rho0 V_b with V_b = 1 / sum_b' W.  A point at the site
     of an interior boundary particle therefore gets exactly rho0 from the floor: its density
     is its own m W(0) plus rho0, whatever the lattice, h or rho0."""
@@ -200,8 +266,7 @@ def test_floor_lattice_site_sees_rest_density_from_the_floor(rho0):
     pts = np.vstack([layer[b0][None], layer])
     nb = neighbours(pts, 1, h)
     assert nb.offsets[1] == 9  # its boundary neighbours: the coincident one and 8 around it
-    rho = np.empty(1)
-    pbf.density(pts, 1, nb.offsets, nb.indices, M, psi, h, rho)
+    rho = DENSITY_FORMS[form](pts, 1, nb, psi, h)
     assert rho[0] - M * float(W(0.0, h)) == pytest.approx(rho0, rel=1e-12)
 
 
@@ -282,12 +347,14 @@ def test_floor_clamp_stops_a_falling_particle_at_the_floor(iterations):
 
 
 # --------------------------------------------------------------------------- PBF, eqs. 2.33-2.36
-def thesis_pbf(pts, n, psi, rho0, eps, mass, unit_mass):
+def thesis_pbf(pts, n, psi, rho0, eps, mass, unit_mass, scorr_k=0.0):
     """eqs. 2.33-2.36 typed from METHOD.md.  ``unit_mass``: the thesis as printed (Macklin's
     unit-mass gradient, grad_k C_i = (1/rho0) grad W, masses counted in units of the particle
     mass: 1 for a fluid particle, psi_b / m for a boundary one); otherwise every neighbour's
     term carries its mass (m_j or psi_b).  Boundary particles (index >= n) add to rho_i and
-    to grad_{p_i} C_i, have no lambda of their own and are not moved."""
+    to grad_{p_i} C_i, have no lambda of their own and are not moved.  ``scorr_k``: Macklin &
+    Mueller 2013's tensile term in eq. 2.36, s_corr = -k (W(p_i - p_j) / W(dq))^4 with
+    dq = 0.2 h, added to every pair's lambda_i + lambda_j (METHOD.md 9.5; not in the thesis)."""
     mj = np.concatenate([np.full(n, mass), psi])
     mj_grad = mj / mass if unit_mass else mj
     lam, C = np.zeros(n), np.zeros(n)
@@ -309,7 +376,8 @@ def thesis_pbf(pts, n, psi, rho0, eps, mass, unit_mass):
         near = np.flatnonzero(r2 < H * H)
         near = near[near != i]
         lam_j = np.array([lam[j] if j < n else 0.0 for j in near])
-        dp[i] = ((mj_grad[near] * (lam[i] + lam_j))[:, None] * grad_W(d[near])).sum(0) / rho0  # eq. 2.36
+        s_corr = -scorr_k * (W(r2[near]) / W((0.2 * H) ** 2)) ** 4
+        dp[i] = ((mj_grad[near] * (lam[i] + lam_j + s_corr))[:, None] * grad_W(d[near])).sum(0) / rho0  # eq. 2.36
     return C, lam, dp
 
 
@@ -322,12 +390,8 @@ def pbf_case(seed=3, n=30, floor=True):
     return np.vstack([fluid, bpts]), n, psi
 
 
-def code_pbf(pts, n, psi, relaxation, eps=1e-6, rho0=RHO0):
-    nb = neighbours(pts, n)
-    rho, lam, c, dp = np.empty(n), np.empty(n), np.empty(n), np.empty((n, 3))
-    pbf.constraint_lambda(pts, n, nb.offsets, nb.indices, M, psi, H, rho0, eps, rho, lam, c)
-    pbf.constraint_delta(pts, n, nb.offsets, nb.indices, M, psi, H, rho0, lam, relaxation, 0.0,
-                         poly6((0.2 * H) ** 2, H), dp)
+def code_pbf(pts, n, psi, relaxation, eps=1e-6, rho0=RHO0, scorr_k=0.0):
+    rho, c, lam, dp = pbf_iteration(pts, n, neighbours(pts, n), psi, relaxation, eps, rho0, scorr_k=scorr_k)
     return c, lam, dp, rho
 
 
@@ -364,6 +428,19 @@ def test_pbf_epsilon_and_rest_density_enter_as_printed():
         np.testing.assert_allclose(dp_code, dp, rtol=1e-9, atol=1e-12 * np.abs(dp).max())
 
 
+@pytest.mark.parametrize("floor", [False, True])
+def test_pbf_tensile_term_s_corr_enters_the_correction_as_macklin_writes_it(floor):
+    """Macklin's s_corr (METHOD.md 9.5, at its usual k = 0.1): the correction of eq. 2.36 with
+    lambda_i + lambda_j + s_corr, s_corr = -k (W / W(0.2 h))^4; lambda itself unchanged."""
+    pts, n, psi = pbf_case(floor=floor)
+    _, lam, dp = thesis_pbf(pts, n, psi, RHO0, 1e-6, M, unit_mass=False, scorr_k=0.1)
+    _, _, dp_plain = thesis_pbf(pts, n, psi, RHO0, 1e-6, M, unit_mass=False)
+    _, lam_code, dp_code, _ = code_pbf(pts, n, psi, 1.0, scorr_k=0.1)
+    assert np.abs(dp - dp_plain).max() > 0.1 * np.abs(dp).max()  # a case where s_corr matters
+    np.testing.assert_allclose(lam_code, lam, rtol=1e-10)
+    np.testing.assert_allclose(dp_code, dp, rtol=1e-9, atol=1e-12 * np.abs(dp).max())
+
+
 def test_simulation_density_constraint_stage_moves_by_the_thesis_correction():
     """The solver's stage: one iteration, mass-consistent, on a compressed pair of particles
     above the floor; then the density error it reports is the mean |C| before the move."""
@@ -392,9 +469,7 @@ def test_xsph_two_particles_move_towards_each_other_by_the_stated_fraction(r):
     eps = 1e-4
     x = np.array([[0.0, 1.0, 0.0], [r, 1.0, 0.0], [5.0, 1.0, 0.0]])  # the third is out of reach
     v = np.array([[1.0, 2.0, -3.0], [-0.5, 7.0, 1.0], [9.0, 9.0, 9.0]])
-    nb = neighbours(x, 3)
-    out = np.empty_like(v)
-    pbf.xsph(x, v, 3, nb.offsets, nb.indices, H, eps, out)
+    out = xsph(x, v, 3, neighbours(x, 3), eps)
     f = eps * float(W(r * r))
     assert 1e-4 < f < 0.2
     np.testing.assert_allclose(out[0] - out[1], (1 - 2 * f) * (v[0] - v[1]), rtol=1e-12)
@@ -433,8 +508,7 @@ def test_vorticity_of_a_rigid_rotation_is_twice_its_angular_velocity(Omega):
     c = centre_index(pts)
     v = rotation(pts, Omega, (0.5, 2.0, -1.0))
     nb = neighbours(pts, n)
-    omega = np.empty((n, 3))
-    pbf.vorticity(pts, v, n, nb.offsets, nb.indices, H, omega)
+    omega = vorticity(pts, v, n, nb)
     d = np.delete(pts, c, 0) - pts[c]
     K = (d * grad_W(-d)).sum() / 3.0  # grad_i W(x_i - x_j), x_i - x_j = -d
     assert K > 0
@@ -462,7 +536,7 @@ def test_confinement_pushes_along_N_cross_omega_and_spins_the_vortex_up():
     n = len(pts)
     eps, dt = 0.02, 0.001
     out = v.copy()
-    pbf.confinement(pts, out, n, nb.offsets, nb.indices, H, omega, eps, dt)
+    confinement(pts, out, n, nb, omega, eps, dt)
     dv = out - v
     on_axis = [i for i in range(n) if pts[i, 0] > 0.05 and abs(pts[i, 1]) < 1e-12 and abs(pts[i, 2]) < 1e-12]
     assert len(on_axis) == 3

@@ -1,9 +1,11 @@
 """Position Based Fluids (eqs. 2.33-2.36): the constraint iterations on a compressed block,
-and the thesis-literal relaxation factor against the mass-consistent one (METHOD.md 9.2)."""
+and the thesis-literal relaxation factor against the mass-consistent one (METHOD.md 9.2).
+The iterations are the solver's (``Simulation._density_constraint``): the pair kernels of
+:mod:`flamecli.sph.pairs`, the lambda pass keeping each pair's weights for the delta pass."""
 import numpy as np
 import pytest
 
-from flamecli.sph import pbf
+from flamecli.sph import pairs, pbf
 from flamecli.sph.kernels import poly6, support_radius
 from flamecli_plugins.neighbours.brute import BruteNeighbours
 
@@ -23,12 +25,14 @@ def iterate(pts, relaxation, iterations):
     pts = pts.copy()
     nbrs = BruteNeighbours().find(pts, H, n)
     rho, lam, c, dp = np.empty(n), np.empty(n), np.empty(n), np.empty((n, 3))
+    w, gs = pairs.PairBuffers().take(len(nbrs.indices))
     errors, deltas = [], []
     for _ in range(iterations):
-        pbf.constraint_lambda(pts, n, nbrs.offsets, nbrs.indices, M, np.zeros(0), H, RHO0, 1e-6, rho, lam, c)
+        pairs.constraint_lambda_pairs(pts, n, nbrs.offsets, nbrs.indices, M, np.zeros(0), H, RHO0, 1e-6, rho, lam,
+                                      c, False, w, gs)
         errors.append(np.abs(c).mean())
-        pbf.constraint_delta(pts, n, nbrs.offsets, nbrs.indices, M, np.zeros(0), H, RHO0, lam, relaxation, 0.0,
-                             poly6((0.2 * H) ** 2, H), dp)
+        pairs.constraint_delta_pairs(pts, n, nbrs.offsets, nbrs.indices, M, np.zeros(0), RHO0, lam, relaxation,
+                                     0.0, poly6((0.2 * H) ** 2, H), w, gs, dp)
         deltas.append(dp.copy())
         pbf.apply_delta(pts, n, dp)
     return np.array(errors), deltas, pts
