@@ -1,19 +1,34 @@
-"""The kernels rewritten for speed against the direct kernels they replace (bit-identical, on
-a cloud with floor boundary particles), and the speed benchmarks at tiny sizes so that the
-commands cannot rot.  Nothing here times anything: speed is measured by ``flame bench``."""
+"""The kernels rewritten for speed against the kernels they replace (bit-identical, on a cloud
+with floor boundary particles): the pair kernels of :mod:`flamecli.sph.pairs` against the direct
+forms kept in tests/sph/pbf_before.py, the heat assembly against its per-pair form below; and
+the speed benchmarks at tiny sizes so that the commands cannot rot.  Nothing here times
+anything: speed is measured by ``flame bench``."""
+import importlib.util
 import math
+from pathlib import Path
 
 import numba as nb
 import numpy as np
 import pytest
 
-from flamecli.sph import jit, pbf
+from flamecli.sph import jit, pairs, pbf
 from flamecli.sph.kernels import poly6, support_radius
 from flamecli_plugins.neighbours.grid import GridNeighbours
 
 M, RHO0 = 0.001, 1000.0
 H = support_radius(M, RHO0, 30)
 SPACING = (M / RHO0) ** (1 / 3)
+
+
+def _previous_kernels():
+    """tests/sph/pbf_before.py, the direct kernels the pair kernels replaced."""
+    spec = importlib.util.spec_from_file_location("pbf_before", Path(__file__).with_name("pbf_before.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+before = _previous_kernels()
 
 
 def cloud(seed=0, side=9):
@@ -43,20 +58,21 @@ def case(request):
 
 @pytest.mark.parametrize("scorr_k", [0.0, 0.001])
 def test_constraint_with_kept_weights_is_bit_identical(case, scorr_k):
+    """eqs. 2.33-2.36: the pair kernels equal the direct ones they replaced (pbf_before.py)."""
     pts, n, psi, _, nb = case
     scorr_w = poly6((0.2 * H) ** 2, H)
     direct = [np.empty(n), np.empty(n), np.empty(n), np.empty((n, 3))]
     kept = [np.empty(n), np.empty(n), np.empty(n), np.empty((n, 3))]
-    w, gs = pbf.PairBuffers().take(len(nb.indices))
+    w, gs = pairs.PairBuffers().take(len(nb.indices))
     for _ in range(3):  # positions move between iterations: the weights are kept within one
         rho, lam, c, dp = direct
-        pbf.constraint_lambda(pts, n, nb.offsets, nb.indices, M, psi, H, RHO0, 1e-6, rho, lam, c)
-        pbf.constraint_delta(pts, n, nb.offsets, nb.indices, M, psi, H, RHO0, lam, 0.001, scorr_k, scorr_w, dp)
+        before.constraint_lambda(pts, n, nb.offsets, nb.indices, M, psi, H, RHO0, 1e-6, rho, lam, c)
+        before.constraint_delta(pts, n, nb.offsets, nb.indices, M, psi, H, RHO0, lam, 0.001, scorr_k, scorr_w, dp)
         rho2, lam2, c2, dp2 = kept
-        pbf.constraint_lambda_pairs(pts, n, nb.offsets, nb.indices, M, psi, H, RHO0, 1e-6, rho2, lam2, c2,
-                                    scorr_k > 0, w, gs)
-        pbf.constraint_delta_pairs(pts, n, nb.offsets, nb.indices, M, psi, RHO0, lam2, 0.001, scorr_k,
-                                   scorr_w, w, gs, dp2)
+        pairs.constraint_lambda_pairs(pts, n, nb.offsets, nb.indices, M, psi, H, RHO0, 1e-6, rho2, lam2, c2,
+                                      scorr_k > 0, w, gs)
+        pairs.constraint_delta_pairs(pts, n, nb.offsets, nb.indices, M, psi, RHO0, lam2, 0.001, scorr_k,
+                                     scorr_w, w, gs, dp2)
         for a, b in zip(direct, kept):
             np.testing.assert_array_equal(a, b)
         assert 0 < np.abs(dp).max() < SPACING  # a real, stable correction
@@ -69,24 +85,24 @@ def test_velocity_stages_with_kept_weights_are_bit_identical(case):
     args = (pts, n, nb.offsets, nb.indices, M, psi, H)
     rho, rho2 = np.empty(n), np.empty(n)
     pbf.density(*args, rho)
-    w, gs = pbf.PairBuffers().take(len(nb.indices))
-    pbf.density_pairs(*args, rho2, w, gs)
+    w, gs = pairs.PairBuffers().take(len(nb.indices))
+    pairs.density_pairs(*args, rho2, w, gs)
     np.testing.assert_array_equal(rho, rho2)
 
     v_direct, v_kept = np.empty_like(v0), np.empty_like(v0)
-    pbf.xsph(x, v0, n, nb.offsets, nb.indices, H, 0.01, v_direct)
-    pbf.xsph_pairs(v0, n, nb.offsets, nb.indices, w, 0.01, v_kept)
+    before.xsph(x, v0, n, nb.offsets, nb.indices, H, 0.01, v_direct)
+    pairs.xsph_pairs(v0, n, nb.offsets, nb.indices, w, 0.01, v_kept)
     np.testing.assert_array_equal(v_direct, v_kept)
     assert not np.array_equal(v_direct, v0)
 
     om, om2 = np.empty_like(v0), np.empty_like(v0)
-    pbf.vorticity(x, v0, n, nb.offsets, nb.indices, H, om)
-    pbf.vorticity_pairs(x, v0, n, nb.offsets, nb.indices, gs, om2)
+    before.vorticity(x, v0, n, nb.offsets, nb.indices, H, om)
+    pairs.vorticity_pairs(x, v0, n, nb.offsets, nb.indices, gs, om2)
     np.testing.assert_array_equal(om, om2)
 
     va, vb = v0.copy(), v0.copy()
-    pbf.confinement(x, va, n, nb.offsets, nb.indices, H, om, 0.05, 0.01)
-    pbf.confinement_pairs(x, vb, n, nb.offsets, nb.indices, gs, om2, 0.05, 0.01)
+    before.confinement(x, va, n, nb.offsets, nb.indices, H, om, 0.05, 0.01)
+    pairs.confinement_pairs(x, vb, n, nb.offsets, nb.indices, gs, om2, 0.05, 0.01)
     np.testing.assert_array_equal(va, vb)
     assert not np.array_equal(va, v0)
 
@@ -96,17 +112,17 @@ def test_kept_weights_kernels_agree_serial_and_parallel(case):
     out = []
     for dispatch in (jit.PARALLEL, jit.SERIAL):  # the parallel compilation, then the serial one
         rho = np.empty(n)
-        w, gs = pbf.PairBuffers().take(len(nb.indices))
-        pbf.density_pairs(pts, n, nb.offsets, nb.indices, M, psi, H, rho, w, gs, dispatch=dispatch)
+        w, gs = pairs.PairBuffers().take(len(nb.indices))
+        pairs.density_pairs(pts, n, nb.offsets, nb.indices, M, psi, H, rho, w, gs, dispatch=dispatch)
         om = np.empty_like(v0)
-        pbf.vorticity_pairs(pts[:n], v0, n, nb.offsets, nb.indices, gs, om, dispatch=dispatch)
+        pairs.vorticity_pairs(pts[:n], v0, n, nb.offsets, nb.indices, gs, om, dispatch=dispatch)
         out.append((rho, w.copy(), gs.copy(), om))
     for a, b in zip(*out):
         np.testing.assert_array_equal(a, b)
 
 
 def test_pair_buffers_grow_and_reuse():
-    buf = pbf.PairBuffers()
+    buf = pairs.PairBuffers()
     w, gs = buf.take(10)
     assert w.shape == gs.shape == (10,) and not np.shares_memory(w, gs)
     w[:] = 1.0
