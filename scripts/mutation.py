@@ -69,7 +69,8 @@ class Mutant:
         return BASE_TESTS
 
 
-P, K, HT, TH, S = "flamecli/sph/pbf.py", "flamecli/sph/kernels.py", "flamecli/sph/heat.py", "plugins/thermal/solvers.py", "flamecli/solver.py"
+P, PR, K = "flamecli/sph/pbf.py", "flamecli/sph/pairs.py", "flamecli/sph/kernels.py"
+HT, TH, S = "flamecli/sph/heat.py", "plugins/thermal/solvers.py", "flamecli/solver.py"
 
 MUTANTS: tuple[Mutant, ...] = (
     # ---- kernels, eqs. 2.14-2.16
@@ -80,7 +81,7 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("kern-spiky-sign", K, "2.15", "Spiky gradient sign flipped",
            "return -45.0 / (math.pi * h ** 6)", "return 45.0 / (math.pi * h ** 6)"),
     Mutant("kern-visc-lap", K, "2.16", "viscosity Laplacian h^5 instead of h^6",
-           "return 45.0 / (math.pi * h ** 6) * (h - r)", "return 45.0 / (math.pi * h ** 5) * (h - r)"),
+           "return 45.0 / (math.pi * h ** 6)", "return 45.0 / (math.pi * h ** 5)", after="def viscosity_coef"),
     # ---- boundary and density, eqs. 2.2, 2.17
     Mutant("pbf-bvol-noself", P, "2.17", "boundary volume sum leaves out b itself",
            "if r2 < h2:\n                s += poly6(r2, h)", "if 0.0 < r2 < h2:\n                s += poly6(r2, h)",
@@ -109,46 +110,80 @@ MUTANTS: tuple[Mutant, ...] = (
            "if pts[i, 1] < 0.0:", "if pts[i, 1] < -1e300:", after="def predict"),
     Mutant("pbf-velocity-sign", P, "2.26", "v = (x - p)/dt",
            "v[i, a] = (pts[i, a] - x[i, a]) * inv", "v[i, a] = (x[i, a] - pts[i, a]) * inv"),
-    # ---- density constraint, eqs. 2.33-2.36
-    Mutant("pbf-C-sign", P, "2.33", "C = 1 - rho/rho0",
+    # ---- density constraint, eqs. 2.33-2.36 (sph/pairs.py: the forms the solver runs)
+    Mutant("pairs-lambda-density-noself", PR, "2.2/2.33", "the constraint's density without the self term",
+           "s = mass * w0", "s = 0.0", after="def constraint_lambda_pairs"),
+    Mutant("pairs-lambda-floor-mass", PR, "2.17/2.33-2.34", "boundary particles counted with the fluid mass in C and grad C",
+           "mj = mass if j < n else psi[j - n]", "mj = mass", after="def constraint_lambda_pairs"),
+    Mutant("pairs-C-sign", PR, "2.33", "C = 1 - rho/rho0",
            "c = s / rho0 - 1.0", "c = 1.0 - s / rho0"),
-    Mutant("pbf-lambda-sign", P, "2.35", "lambda without its minus sign (the thesis's own typo, METHOD 9.3)",
+    Mutant("pairs-grad-no-rho0", PR, "2.34", "grad C without its 1/rho0",
+           "g = gsc * mj * inv_rho0", "g = gsc * mj"),
+    Mutant("pairs-lambda-sign", PR, "2.35", "lambda without its minus sign (the thesis's own typo, METHOD 9.3)",
            "lam_out[i] = -c / (", "lam_out[i] = c / ("),
-    Mutant("pbf-lambda-no-kii", P, "2.35", "denominator without the k = i term",
+    Mutant("pairs-lambda-no-kii", PR, "2.35", "denominator without the k = i term",
            "sum_sq + gx * gx + gy * gy + gz * gz + eps", "sum_sq + eps"),
-    Mutant("pbf-lambda-floor-in-sum", P, "2.35", "fixed boundary particles counted in the sum over movable k",
+    Mutant("pairs-lambda-floor-in-sum", PR, "2.35", "fixed boundary particles counted in the sum over movable k",
            "if j < n:\n                sum_sq += g * g * r2", "if True:\n                sum_sq += g * g * r2"),
-    Mutant("pbf-delta-lambda-minus", P, "2.36", "lambda_i - lambda_j",
+    Mutant("pairs-lambda-eps-doubled", PR, "2.35", "eps_pbf counted twice in the denominator",
+           "gz * gz + eps)", "gz * gz + 2.0 * eps)"),
+    Mutant("pairs-lambda-kept-gs-sign", PR, "2.36", "the spiky scale kept for the delta pass with its sign flipped",
+           "gs_out[e] = gsc", "gs_out[e] = -gsc"),
+    Mutant("pairs-delta-lambda-minus", PR, "2.36", "lambda_i - lambda_j",
            "coef = lam[i] + lam[j]", "coef = lam[i] - lam[j]"),
-    Mutant("pbf-delta-no-floor", P, "2.36", "floor particles do not push",
+    Mutant("pairs-delta-no-floor", PR, "2.36", "floor particles do not push",
            "coef = lam[i]\n                mj = psi[j - n]", "coef = 0.0\n                mj = psi[j - n]"),
-    Mutant("pbf-delta-swapped-dy", P, "2.36", "p_j - p_i in the y component of the correction",
-           "dy = pts[i, 1] - pts[j, 1]", "dy = pts[j, 1] - pts[i, 1]", after="def constraint_delta"),
-    Mutant("pbf-delta-no-relaxation", P, "2.36 / METHOD 9.2", "relaxation factor ignored (y component)",
+    Mutant("pairs-delta-floor-mass", PR, "2.17/2.36", "floor particles push with the fluid mass",
+           "coef = lam[i]\n                mj = psi[j - n]", "coef = lam[i]\n                mj = mass"),
+    Mutant("pairs-delta-swapped-dy", PR, "2.36", "p_j - p_i in the y component of the correction",
+           "dy = pts[i, 1] - pts[j, 1]", "dy = pts[j, 1] - pts[i, 1]", after="def constraint_delta_pairs"),
+    Mutant("pairs-delta-no-rho0", PR, "2.36", "the correction without its 1/rho0",
+           "g = gs[e] * coef * mj * inv_rho0", "g = gs[e] * coef * mj"),
+    Mutant("pairs-delta-no-relaxation", PR, "2.36 / METHOD 9.2", "relaxation factor ignored (y component)",
            "dp[i, 1] = relaxation * ay", "dp[i, 1] = ay"),
+    Mutant("pairs-scorr-sign", PR, "2.36 / METHOD 9.5", "s_corr added with the wrong sign (attracts)",
+           "coef -= scorr_k * q * q * q * q", "coef += scorr_k * q * q * q * q"),
+    Mutant("pairs-scorr-power", PR, "2.36 / METHOD 9.5", "s_corr's exponent 3 instead of Macklin's 4",
+           "coef -= scorr_k * q * q * q * q", "coef -= scorr_k * q * q * q"),
     Mutant("pbf-apply-sign", P, "2.36", "Jacobi update p -= dp",
            "pts[i, a] += dp[i, a]", "pts[i, a] -= dp[i, a]"),
+    # ---- density with kept weights, eq. 2.2 (read by XSPH and vorticity)
+    Mutant("pairs-density-noself", PR, "2.2", "density without the self term (the kept-weights form)",
+           "s = mass * w0", "s = 0.0", after="def density_pairs"),
+    Mutant("pairs-density-nofloor-mass", PR, "2.2/2.17", "boundary particles counted with the fluid mass (kept-weights form)",
+           "s += (mass if j < n else psi[j - n]) * w", "s += mass * w", after="def density_pairs"),
+    Mutant("pairs-density-kept-w-doubled", PR, "2.13", "the Poly6 weight kept for XSPH doubled",
+           "w_out[e] = w\n", "w_out[e] = 2.0 * w\n", after="def density_pairs"),
+    Mutant("pairs-density-kept-gs-sign", PR, "2.37-2.38", "the spiky scale kept for vorticity and confinement with its sign flipped",
+           "gs_out[e] = spiky_grad_scale_c(", "gs_out[e] = -spiky_grad_scale_c(", after="def density_pairs"),
     # ---- XSPH, eq. 2.13
-    Mutant("pbf-xsph-sign", P, "2.13", "XSPH pushes velocities apart (y component)",
+    Mutant("pairs-xsph-sign", PR, "2.13", "XSPH pushes velocities apart (y component)",
            "v_out[i, 1] = v[i, 1] + c * sy", "v_out[i, 1] = v[i, 1] - c * sy"),
-    Mutant("pbf-xsph-no-vi", P, "2.13", "v_j instead of v_j - v_i (x component)",
-           "sx += (v[j, 0] - v[i, 0]) * w", "sx += v[j, 0] * w"),
+    Mutant("pairs-xsph-no-vi", PR, "2.13", "v_j instead of v_j - v_i (x component)",
+           "sx += (v[j, 0] - v[i, 0]) * we", "sx += v[j, 0] * we"),
+    Mutant("pairs-xsph-z-dropped", PR, "2.13", "the z component not smoothed",
+           "v_out[i, 2] = v[i, 2] + c * sz", "v_out[i, 2] = v[i, 2]"),
     # ---- vorticity and confinement, eqs. 2.37-2.38
-    Mutant("pbf-vort-grad-sign", P, "2.37", "grad_{p_i} W instead of grad_{p_j} W",
-           "s = -spiky_grad_scale_c(", "s = spiky_grad_scale_c(", after="def vorticity"),
-    Mutant("pbf-vort-cross-swap", P, "2.37", "one component of v_ij x grad W with its factors swapped",
+    Mutant("pairs-vort-grad-sign", PR, "2.37", "grad_{p_i} W instead of grad_{p_j} W",
+           "s = -gs[e]  # grad_{p_j}", "s = gs[e]  # grad_{p_j}"),
+    Mutant("pairs-vort-cross-swap", PR, "2.37", "one component of v_ij x grad W with its factors swapped",
            "oy += uz * gx - ux * gz", "oy += ux * gz - uz * gx"),
-    Mutant("pbf-conf-eta-sign", P, "2.38", "N points away from the vortex core (spins down)",
+    Mutant("pairs-vort-no-vi", PR, "2.37", "v_j instead of v_ij = v_j - v_i (x component)",
+           "ux = v[j, 0] - v[i, 0]", "ux = v[j, 0]"),
+    Mutant("pairs-conf-eta-sign", PR, "2.38", "N points away from the vortex core (spins down)",
            "* (wj - wi)", "* (wi - wj)"),
-    Mutant("pbf-conf-cross-swap", P, "2.38", "z component of N x omega reversed",
+    Mutant("pairs-conf-cross-swap", PR, "2.38", "z component of N x omega reversed",
            "(nx * omega[i, 1] - ny * omega[i, 0])", "(ny * omega[i, 0] - nx * omega[i, 1])"),
-    Mutant("pbf-conf-no-dt", P, "2.38", "confinement applied as a velocity, not an acceleration",
-           "+= dt * eps_vort *", "+= eps_vort *", after="def confinement", count=0),
+    Mutant("pairs-conf-no-dt", PR, "2.38", "confinement applied as a velocity, not an acceleration",
+           "+= dt * eps_vort *", "+= eps_vort *", after="def confinement_pairs", count=0),
+    Mutant("pairs-conf-eta-dx-swapped", PR, "2.38", "p_j - p_i in the x component of eta = grad |omega|",
+           "ex += s * (x[i, 0] - x[j, 0])", "ex += s * (x[j, 0] - x[i, 0])"),
     # ---- heat, eqs. 2.39-2.46
     Mutant("heat-harmonic-factor", HT, "2.39", "harmonic mean 2 k k/(k+k) instead of 4",
            "hk = 4.0 * (kp * kq) / ksum", "hk = 2.0 * (kp * kq) / ksum"),
     Mutant("heat-rho-index", HT, "2.44", "1/rho_q^2 instead of 1/(rho_p rho_q)",
-           "(inv_rho[p] * inv_rho[q])", "(inv_rho[q] * inv_rho[q])"),
+           "(inv_rho[p] * inv_rho[q])", "(inv_rho[q] * inv_rho[q])",
+           after="def assemble_csr", count=0),
     Mutant("heat-offdiag-sign", HT, "2.44", "off-diagonal entries of L with the wrong sign",
            "data[jj] = -a", "data[jj] = a"),
     Mutant("thermal-explicit-sign", TH, "2.40", "explicit Euler T + L T",
@@ -239,8 +274,9 @@ def environment(copy: Path, jit: bool) -> dict[str, str]:
 
 
 def check_imports_from(copy: Path, env: dict[str, str]) -> None:
-    code = ("import flamecli, flamecli.sph.pbf, flamecli_plugins.thermal.solvers as t, flamecli_presets as pr;"
-            "print(flamecli.sph.pbf.__file__); print(t.__file__); print(pr.__file__)")
+    code = ("import flamecli, flamecli.sph.pbf, flamecli.sph.pairs, flamecli_plugins.thermal.solvers as t,"
+            " flamecli_presets as pr; print(flamecli.sph.pbf.__file__); print(flamecli.sph.pairs.__file__);"
+            " print(t.__file__); print(pr.__file__)")
     out = subprocess.run([sys.executable, "-c", code], cwd=copy, env=env, capture_output=True, text=True,
                          check=True).stdout.split()
     for path in out:
@@ -300,10 +336,16 @@ def write_report(path: Path, rows: list[dict], args, baseline: dict | None) -> N
         *[f"Rows from {', '.join(sorted({r['rev'] for r in rows if r.get('baseline') == note}))}: "
           f"unmutated copy {note}." for note in sorted({r["baseline"] for r in rows if r.get("baseline")})],
         "",
-        "Scope: the mutants cover the PBF and velocity stages (`flamecli/sph/pbf.py`), the SPH kernels",
+        "Scope: the mutants cover the PBF and velocity stages as the solver runs them: the pair kernels of",
+        "`flamecli/sph/pairs.py` (density constraint, the density that keeps the pairs' weights, XSPH,",
+        "vorticity, confinement; `pairs-*`) and the other stages in `flamecli/sph/pbf.py` (boundary volumes,",
+        "the direct density, external force, prediction, Jacobi update, velocity; `pbf-*`); the SPH kernels",
         "(`flamecli/sph/kernels.py`), the heat operator's assembly (`flamecli/sph/heat.py`), the explicit",
         "scheme (`plugins/thermal/solvers.py`) and the solver's own stages (`flamecli/solver.py`: emission,",
-        "the external force's call, the floor, cooling, deletion). Not mutated here: the CG/AMG",
+        "the external force's call, the floor, cooling, deletion). Until 9b948a9 the PBF and velocity",
+        "mutants (`pbf-lambda-*`, `pbf-delta-*`, `pbf-xsph-*`, `pbf-vort-*`, `pbf-conf-*`, `pbf-C-sign`)",
+        "mutated the direct forms in pbf.py, which production no longer ran; those forms are now",
+        "tests/sph/pbf_before.py, and the mutants are the `pairs-*` rows. Not mutated here: the CG/AMG",
         "solvers' internals (guarded by tests/sph/test_heat.py's agreement with a dense solve), the",
         "neighbour searches (guarded by their bit-for-bit agreement with brute force), measurement,",
         "control, mappers and rendering.",
