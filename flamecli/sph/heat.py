@@ -78,6 +78,11 @@ def assemble(
         raise ValueError(f"k ({len(k_arr)}) must cover the {n} fluid particles")
     if int(nbrs.offsets[n]) + n > np.iinfo(np.int32).max:
         raise ValueError("heat operator too large for int32 CSR indices")
+    # Every particle of the flames has the one conductivity the emitter gives it: then the
+    # harmonic mean of eq. 2.39 is the same for every pair and is evaluated once, not per
+    # pair (the same expression, so the same bits; the general path reads k_p, k_q).
+    k_fluid = k_arr[:n]
+    uniform = n > 0 and bool(k_fluid.min() == k_fluid.max())
     data, indices, indptr = assemble_csr(
         np.ascontiguousarray(x, dtype=np.float64),
         np.ascontiguousarray(rho, dtype=np.float64),
@@ -89,6 +94,7 @@ def assemble(
         nbrs.offsets,
         nbrs.indices,
         n,
+        uniform,
         dispatch=dispatch,
     )
     L = sp.csr_matrix((data, indices, indptr), shape=(n, n))
@@ -98,7 +104,7 @@ def assemble(
 
 
 @kernel
-def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid):
+def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, uniform_k=False):
     """CSR arrays ``(data, indices, indptr)`` of ``L`` (see :func:`assemble`), rows in parallel.
 
     eq. 2.44 with the thesis's typos read as intended (``Delta`` is dt, ``C`` is c)::
@@ -108,6 +114,11 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid):
     evaluated as ``(dt m / c) * hk * lapW * (1/rho_p * 1/rho_q)`` with
     ``hk = 4 (k_p k_q)/(k_p + k_q)``: every product is commutative in p and q, so
     ``a_pq == a_qp`` holds bit for bit and ``m (I + L)`` is exactly symmetric.
+
+    ``uniform_k``: the caller asserts that ``k`` holds one value for all ``n_fluid``
+    particles; ``(dt m / c) * hk`` is then evaluated once with ``k_p = k_q = k[0]``, the same
+    operations in the same order as per pair, so the same bits, without the per-pair division
+    and the gather of ``k_q`` (docs/speed.md).
     """
     n = n_fluid
     inv_rho = np.empty(n)
@@ -129,6 +140,14 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid):
     data = np.empty(nnz, dtype=np.float64)
     coef = dt * mass / c
     lap_c = viscosity_coef(h)  # eq. 2.16's constant, once (not per pair)
+    coef_hk = 0.0  # (dt m / c) * hk, once, where k is uniform
+    conducting = True  # k_p + k_q != 0, for every pair, where k is uniform
+    if uniform_k and n > 0:
+        k0 = k[0]
+        ksum0 = k0 + k0
+        conducting = ksum0 != 0.0
+        if conducting:
+            coef_hk = coef * (4.0 * (k0 * k0) / ksum0)
     # pass 2: columns (sorted), then values in column order
     for p in nb.prange(n):
         start = indptr[p]
@@ -159,12 +178,16 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid):
             dy = yp - x[q, 1]
             dz = zp - x[q, 2]
             r = math.sqrt(dx * dx + dy * dy + dz * dz)
-            kq = k[q]
-            ksum = kp + kq
             a = 0.0
-            if ksum != 0.0:
-                hk = 4.0 * (kp * kq) / ksum  # harmonic-mean conductivity of eq. 2.39
-                a = coef * hk * viscosity_laplacian_c(r, h, lap_c) * (inv_rho[p] * inv_rho[q])  # eq. 2.44
+            if uniform_k:
+                if conducting:
+                    a = coef_hk * viscosity_laplacian_c(r, h, lap_c) * (inv_rho[p] * inv_rho[q])  # eq. 2.44
+            else:
+                kq = k[q]
+                ksum = kp + kq
+                if ksum != 0.0:
+                    hk = 4.0 * (kp * kq) / ksum  # harmonic-mean conductivity of eq. 2.39
+                    a = coef * hk * viscosity_laplacian_c(r, h, lap_c) * (inv_rho[p] * inv_rho[q])  # eq. 2.44
             data[jj] = -a
             diag += a
         data[diag_at] = diag

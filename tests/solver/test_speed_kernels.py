@@ -1,0 +1,76 @@
+"""Kernels rewritten for speed (issue 14) against the kernels they replace, bit for bit: the heat
+assembly's uniform-conductivity path against its per-pair path.  Nothing here times anything:
+speed is measured by ``flame bench`` (docs/speed.md)."""
+import numpy as np
+import pytest
+
+from flamecli.sph import heat, jit
+from flamecli.sph.kernels import support_radius
+from flamecli_plugins.neighbours.grid import GridNeighbours
+
+M, RHO0 = 0.001, 1000.0
+H = support_radius(M, RHO0, 30)
+SPACING = (M / RHO0) ** (1 / 3)
+DISPATCHES = [jit.PARALLEL, jit.SERIAL]  # the parallel compilation, then the serial one
+
+
+def bits(a):
+    """The array's bits: ``assert_array_equal`` alone takes -0.0 for 0.0."""
+    a = np.ascontiguousarray(a)
+    return a.view(np.int64) if a.dtype == np.float64 else a
+
+
+def cloud(seed=0, side=9):
+    """A jittered, slightly compressed lattice above one layer of floor points (indices >= n)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(side) * 0.9 * SPACING
+    fluid = np.stack(np.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3)
+    fluid += rng.uniform(-0.2, 0.2, fluid.shape) * SPACING
+    fluid[:, 1] = np.abs(fluid[:, 1])
+    b = np.arange(-2, side + 2) * SPACING
+    bx, bz = np.meshgrid(b, b, indexing="ij")
+    floor = np.stack([bx.ravel(), np.full(bx.size, -0.5 * SPACING), bz.ravel()], 1)
+    return np.ascontiguousarray(np.vstack([fluid, floor])), len(fluid)
+
+
+# --------------------------------------------------------------------------- heat assembly
+# 0.1 (the scene's default) and 0.05 are values where 4 k^2 / (2 k) != 2 k in floating point:
+# a "simplified" harmonic mean would fail here.
+@pytest.mark.parametrize("k", [0.1, 0.05, 0.5, 1.0 / 3.0, 3.0, 0.0])
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_heat_assembly_uniform_k_equals_the_per_pair_path(k, dispatch):
+    pts, n = cloud(3)
+    nbrs = GridNeighbours().find(pts, H, n)
+    assert (nbrs.indices >= n).any(), "the cloud must touch its floor (adiabatic: skipped)"
+    rng = np.random.default_rng(4)
+    x = pts[:n].copy()
+    rho = RHO0 * rng.uniform(0.8, 1.2, n)
+    k_arr = np.full(n, k)
+    # the per-pair path (the kernel before this round), forced
+    want = heat.assemble_csr(x, rho, k_arr, M, 1000.0, H, 0.01, nbrs.offsets, nbrs.indices, n, False,
+                             dispatch=dispatch)
+    if k > 0:
+        assert np.count_nonzero(want[0]) > n  # real off-diagonal entries
+    for given in (k, k_arr):  # a scalar and a uniform array both take the uniform path
+        L = heat.assemble(x, rho, given, M, 1000.0, H, 0.01, nbrs, n, dispatch=dispatch).L
+        got = heat.assemble_csr(x, rho, k_arr, M, 1000.0, H, 0.01, nbrs.offsets, nbrs.indices, n, True,
+                                dispatch=dispatch)
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(bits(a), bits(b))
+        for a, b in zip((L.data, L.indices, L.indptr), want):
+            np.testing.assert_array_equal(bits(a), bits(b))
+
+
+def test_heat_assembly_mixed_k_keeps_the_per_pair_path():
+    """One particle of another conductivity: the uniform path would be wrong, and is not taken."""
+    pts, n = cloud(5)
+    nbrs = GridNeighbours().find(pts, H, n)
+    x = pts[:n].copy()
+    rho = np.full(n, RHO0)
+    k = np.full(n, 0.1)
+    k[n // 2] = 0.4
+    want = heat.assemble_csr(x, rho, k, M, 1000.0, H, 0.01, nbrs.offsets, nbrs.indices, n, False)
+    wrong = heat.assemble_csr(x, rho, k, M, 1000.0, H, 0.01, nbrs.offsets, nbrs.indices, n, True)
+    assert not np.array_equal(wrong[0], want[0])
+    L = heat.assemble(x, rho, k, M, 1000.0, H, 0.01, nbrs, n).L
+    np.testing.assert_array_equal(bits(L.data), bits(want[0]))
