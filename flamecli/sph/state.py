@@ -6,7 +6,10 @@ Live particles are always ``[0, n)``; arrays beyond ``n`` are spare capacity.  T
 """
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
+
+from .jit import DEFAULT, Dispatch, kernel
 
 FIELDS_VEC = ("x", "v", "x_prev")
 FIELDS_SCALAR = ("T", "rho", "k")
@@ -21,6 +24,7 @@ class ParticleState:
         self.n = 0
         self._cap = 0
         self._arrays: dict[str, np.ndarray] = {}
+        self._scratch = np.zeros(0)  # permute's gather buffer, grown on demand
         self.reallocations = 0
         self._allocate(max(16, int(capacity)))
 
@@ -94,10 +98,37 @@ class ParticleState:
             self.n = len(idx)
         return removed
 
-    def permute(self, order: np.ndarray) -> None:
-        """Reorder the live particles: particle ``i`` becomes the old ``order[i]``."""
+    def permute(self, order: np.ndarray, dispatch: Dispatch = DEFAULT) -> None:
+        """Reorder the live particles: particle ``i`` becomes the old ``order[i]``.
+
+        Every step, in the solver's reorder stage: each array is gathered by one compiled loop
+        into a kept buffer and copied back in place (so views of the arrays stay valid), where
+        NumPy's ``arr[order]`` allocated a fresh array per field (docs/speed.md)."""
+        n = self.n
+        order = np.asarray(order)
+        if order.shape != (n,):
+            raise ValueError(f"order has shape {order.shape}, not ({n},)")
+        if self._scratch.shape[0] < 3 * n:
+            self._scratch = np.empty(3 * self._cap)
         for arr in self._arrays.values():
-            arr[: self.n] = arr[order]
+            rows = arr.reshape(arr.shape[0], -1)  # a scalar field as one column
+            scratch = self._scratch[: n * rows.shape[1]].reshape(n, rows.shape[1])
+            gather_rows(order, rows, scratch, dispatch=dispatch)
 
     def as_dict(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name).copy() for name in self._arrays}
+
+
+@kernel
+def gather_rows(order, rows, scratch):
+    """``rows[:n] = rows[order]`` through ``scratch`` (``n = len(order)``, a permutation of
+    ``range(n)``): a gather, so bit-identical to NumPy's for any thread count."""
+    n = order.shape[0]
+    width = rows.shape[1]
+    for i in nb.prange(n):
+        src = order[i]
+        for a in range(width):
+            scratch[i, a] = rows[src, a]
+    for i in nb.prange(n):
+        for a in range(width):
+            rows[i, a] = scratch[i, a]

@@ -1,10 +1,12 @@
 """Kernels rewritten for speed (issue 14) against the kernels they replace, bit for bit: the heat
-assembly's uniform-conductivity path against its per-pair path.  Nothing here times anything:
+assembly's uniform-conductivity path against its per-pair path, and the state's compiled
+permutation (the reorder stage) against NumPy's fancy indexing.  Nothing here times anything:
 speed is measured by ``flame bench`` (docs/speed.md)."""
 import numpy as np
 import pytest
 
 from flamecli.sph import heat, jit
+from flamecli.sph.state import ParticleState
 from flamecli.sph.kernels import support_radius
 from flamecli_plugins.neighbours.grid import GridNeighbours
 
@@ -74,3 +76,35 @@ def test_heat_assembly_mixed_k_keeps_the_per_pair_path():
     assert not np.array_equal(wrong[0], want[0])
     L = heat.assemble(x, rho, k, M, 1000.0, H, 0.01, nbrs, n).L
     np.testing.assert_array_equal(bits(L.data), bits(want[0]))
+
+
+# --------------------------------------------------------------------------- the reorder's gather
+def _state(n, seed):
+    rng = np.random.default_rng(seed)
+    s = ParticleState(capacity=16)
+    for count in (n // 3, n - n // 3):  # two appends, then spare rows beyond n
+        s.append(rng.normal(size=(count, 3)), rng.normal(size=(count, 3)), rng.uniform(300, 1500, count), 0.1)
+    s.reserve(2 * s.capacity)
+    s.x_prev[:] = rng.normal(size=(n, 3))
+    s.rho[:] = rng.uniform(0.5, 1.5, n)
+    s.k[:] = rng.uniform(0.0, 1.0, n)
+    s.T[::5] = -0.0  # a signed zero keeps its sign
+    return s
+
+
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+@pytest.mark.parametrize("n", [1, 7, 1000])
+def test_permute_equals_numpy_fancy_indexing(n, dispatch):
+    s = _state(n, n)
+    order = np.random.default_rng(1).permutation(n)
+    want = {name: arr.copy() for name, arr in s._arrays.items()}
+    for arr in want.values():
+        arr[:n] = arr[order]  # the permutation before this round
+    view = s.x  # a view taken before: it sees the permuted particles
+    s.permute(order, dispatch=dispatch)
+    assert s.capacity > n
+    for name, arr in s._arrays.items():
+        np.testing.assert_array_equal(bits(arr), bits(want[name]), err_msg=name)  # spare rows untouched too
+    assert np.shares_memory(view, s._arrays["x"]) and np.array_equal(view, want["x"][:n])
+    with pytest.raises(ValueError):
+        s.permute(order[:-1])
