@@ -40,6 +40,10 @@ RENDER_PARAMS: tuple[Param, ...] = (
           "", 0, 256, kind=int, group="render"),
     Param("kernel_max_scale", 1.5, "the adaptive kernel widens by at most this factor (a lone "
           "particle far from the flame stays a small, faint splat)", "", 1.0, 10.0, group="render"),
+    Param("shutter", 0.5, "motion blur: the fraction of each frame's interval the camera's shutter "
+          "is open (0.5, a 180-degree shutter, the cinema's default), over which every particle is "
+          "drawn along its path, so the fast, stretched gas of the flame's upper half is streaks "
+          "and tongues, not dots; 0: instants (no blur)", "", 0.0, 1.0, group="render"),
     Param("t_cool", 0.0, "temperature at the ramp's cool end; 0: the burnout temperature T_min",
           "K", 0.0, 1e5, group="render"),
     Param("visible_temperature", 0.0, "particles hotter than this are what the picture shows "
@@ -67,6 +71,7 @@ class RenderSettings:
     kernel_scale: float
     kernel_neighbours: int
     kernel_max_scale: float
+    shutter: float
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -91,4 +96,5 @@ def resolve_settings(values: Mapping[str, Any], sim_params: Mapping[str, Any],
     return RenderSettings(float(voxel), float(merged["render.margin"]), float(merged["render.opacity"]),
                           float(t_cool), float(t_hot), float(t_vis),
                           float(merged["render.exposure"]), float(merged["render.kernel_scale"]),
-                          int(merged["render.kernel_neighbours"]), float(merged["render.kernel_max_scale"]))
+                          int(merged["render.kernel_neighbours"]), float(merged["render.kernel_max_scale"]),
+                          float(merged["render.shutter"]))

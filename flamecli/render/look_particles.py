@@ -66,18 +66,24 @@ def look_of_particle_snapshots(positions: Sequence[np.ndarray], temperatures: Se
                                visible_temperature: float, view, support_radius: float,
                                times: Sequence[float], emitter_radius: float | None = None,
                                radiance: tuple[float, float] | None = None,
-                               radii: Sequence[np.ndarray] | None = None) -> dict[str, Any]:
+                               radii: Sequence[np.ndarray] | None = None,
+                               shares: Sequence[np.ndarray] | None = None) -> dict[str, Any]:
     """The look metrics of the particles behind each frame: those hotter than
     ``visible_temperature``, drawn as discs (:func:`particle_images`) and thresholded as frames
     are (what ``flame render`` reports as ``look.particles`` and ``flame look --particles``).
     With ``radiance = (T_amb, T0)`` each disc weighs its gas's net radiance
     (:func:`net_radiance`; decision: the simulation's own glow, so the cooling top of a flame
     counts as little as it shines, whatever the renderer does with it); without, 1.  ``radii``:
-    each particle's kernel radius, as the render splatted it (default ``support_radius``)."""
+    each particle's kernel radius, as the render splatted it (default ``support_radius``);
+    ``shares``: each point's share of its particle's gas where the render drew a particle as
+    several motion-blur samples (:func:`flamecli.render.volume.motion_samples`; default 1)."""
     masks = [np.asarray(t) > visible_temperature for t in temperatures]
     visible = [np.asarray(x)[m] for x, m in zip(positions, masks)]
     weights = None if radiance is None else [net_radiance(np.asarray(t)[m], *radiance)
                                              for t, m in zip(temperatures, masks)]
+    if shares is not None:
+        cut = [np.asarray(w, np.float64)[m] for w, m in zip(shares, masks)]
+        weights = cut if weights is None else [w * c for w, c in zip(weights, cut)]
     visible_radii = None if radii is None else [np.asarray(r)[m] for r, m in zip(radii, masks)]
     images = particle_images(visible, view, support_radius, weights, visible_radii)
     out = metrics_from_luminance(images, list(times)[:len(images)], emitter_radius)
@@ -110,9 +116,11 @@ def _draw_discs(image, row, col, rad, weight):  # pragma: no cover - compiled
 def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
                    visible_temperature: float, support_radius: float,
                    radiance: tuple[float, float] | None = None,
-                   radii: Sequence[np.ndarray] | None = None) -> None:
-    """The particles behind each frame (positions and temperatures, float32), written
-    atomically beside the frames for ``flame look --particles``."""
+                   radii: Sequence[np.ndarray] | None = None,
+                   shares: Sequence[np.ndarray] | None = None) -> None:
+    """The particles behind each frame (positions and temperatures, float32; with their kernel
+    radii and motion-blur shares where given), written atomically beside the frames for
+    ``flame look --particles``."""
     from .output import atomic_write
 
     counts = np.array([len(x) for x in snapshots], dtype=np.int64)
@@ -126,7 +134,9 @@ def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatur
         support_radius=np.float64(support_radius),
         **({"radiance": np.array(radiance, dtype=np.float64)} if radiance is not None else {}),
         **({"radius": np.concatenate([np.asarray(r, np.float32).reshape(-1) for r in radii])}
-           if radii else {})))
+           if radii else {}),
+        **({"share": np.concatenate([np.asarray(w, np.float32).reshape(-1) for w in shares])}
+           if shares else {})))
 
 
 def look_of_particles(folder: str | Path) -> dict[str, Any]:
@@ -155,10 +165,12 @@ def look_of_particles(folder: str | Path) -> dict[str, Any]:
     x, T, off = data["x"], data["T"], data["offsets"]
     frames = range(len(off) - 1)
     radii = [data["radius"][off[i]:off[i + 1]] for i in frames] if "radius" in data else None
+    shares = [data["share"][off[i]:off[i + 1]] for i in frames] if "share" in data else None
     return look_of_particle_snapshots([x[off[i]:off[i + 1]] for i in frames], [T[off[i]:off[i + 1]] for i in frames],
                                       float(data["visible_temperature"]), view, float(data["support_radius"]),
                                       [float(f["time"]) for f in manifest["frames"]], emitter_radius_of(manifest),
-                                      tuple(map(float, data["radiance"])) if "radiance" in data else None, radii)
+                                      tuple(map(float, data["radiance"])) if "radiance" in data else None, radii,
+                                      shares)
 
 
 def agreement(pixels: Mapping[str, Any], particles: Mapping[str, Any]) -> dict[str, Any]:

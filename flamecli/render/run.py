@@ -29,7 +29,7 @@ from .camera import Camera, box_corners, fit_camera
 from .colour import Transfer, parse_ramp, to_srgb8
 from .select import select_renderer
 from ..config.render import resolve_settings
-from .volume import VolumeGrid, adaptive_radii, splat_particles
+from .volume import VolumeGrid, adaptive_radii, motion_samples, splat_particles
 from .options import (DEFAULT_FPS, FPS_RANGE, SIZE_LIMITS, frame_schedule, number_in, parse_camera, parse_flipbook,
                       parse_preview, parse_size, positive_int)
 
@@ -174,16 +174,29 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
         snaps_x: list[np.ndarray] = []
         snaps_T: list[np.ndarray] = []
         snaps_r: list[np.ndarray] = []  # each frame's kernel radii (the particle silhouette's too)
+        snaps_w: list[np.ndarray] = []  # each sample's share of its particle's gas (motion blur)
+        # the camera's shutter, open for render.shutter of each frame's interval (docs/look.md, 15)
+        interval = 1.0 / fps if steps is None and every is None else (schedule[1] - schedule[0] if n_frames > 1
+                                                                          else schedule[0]) * float(sim.dt)
+        shutter_time = rs.shutter * interval
         progress = Progress(n_frames, "simulating", quiet=quiet)
         try:
             for offset in schedule:
                 t0 = time.perf_counter()
                 sim.run(start_step + offset - int(sim.step_index), callback=step_callback)
                 stage["simulate"] += time.perf_counter() - t0
-                snaps_x.append(np.asarray(sim.state.x, dtype=np.float32).copy())
-                snaps_T.append(np.asarray(sim.state.T, dtype=np.float32).copy())
-                snaps_r.append(adaptive_radii(snaps_x[-1].astype(np.float64), splat_radius,
-                                              rs.kernel_neighbours, rs.kernel_max_scale))
+                x_now = np.asarray(sim.state.x, dtype=np.float32).astype(np.float64)
+                r_now = adaptive_radii(x_now, splat_radius, rs.kernel_neighbours, rs.kernel_max_scale)
+                v_now = getattr(sim.state, "v", None)  # a plugin's state may have none: no blur
+                if v_now is None and shutter_time > 0.0:
+                    output.stderr_warn("flame render: the simulation state has no velocities: no motion blur")
+                    shutter_time = 0.0
+                x_now, owner, share = motion_samples(x_now, v_now if v_now is not None else np.zeros_like(x_now),
+                                                     r_now, shutter_time)
+                snaps_x.append(x_now.astype(np.float32))
+                snaps_T.append(np.asarray(sim.state.T, dtype=np.float32)[owner])
+                snaps_r.append(r_now[owner])
+                snaps_w.append(share)
                 frames.append({"file": output.FRAME_PATTERN.format(len(frames)), "step": int(sim.step_index),
                                "time": float(sim.time) - time_after_preroll, "sim_time": float(sim.time),
                                "particles": int(sim.state.n)})
@@ -233,7 +246,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
             for i, frame in enumerate(frames):
                 t1 = time.perf_counter()
                 x, T = snaps_x[i].astype(np.float64), snaps_T[i].astype(np.float64)
-                volume = splat_particles(grid, x, T, radii=snaps_r[i], **splat_args)
+                volume = splat_particles(grid, x, T, radii=snaps_r[i], weights=snaps_w[i], **splat_args)
                 frame["clipped_particles"] = volume.clipped
                 t2 = time.perf_counter()
                 image = engine.render(volume, cam, transfer, (width, height))
@@ -277,10 +290,10 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     look = look_of_frames(images, times, radius)
     glow = (rs.t_cool, rs.t_hot)  # as the ramp's opacity: nothing at the cool end (burnout)
     look_particles = look_of_particle_snapshots(snaps_x, snaps_T, t_vis, cam.view((width, height)), splat_radius,
-                                                times, radius, glow, snaps_r)
-    save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, splat_radius, glow, snaps_r)
+                                                times, radius, glow, snaps_r, snaps_w)
+    save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, splat_radius, glow, snaps_r, snaps_w)
     stage["look"] = time.perf_counter() - t0
-    del images, snaps_x, snaps_T, snaps_r, visible
+    del images, snaps_x, snaps_T, snaps_r, snaps_w, visible
     preview_name = None
     if preview_kind:
         t0 = time.perf_counter()

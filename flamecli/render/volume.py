@@ -25,11 +25,13 @@ import numpy as np
 
 from ..config.params import BadInput
 
-#: Voxels per side of an empty-space-skipping block (see :func:`block_occupancy`).
 #: How far beyond the outermost particles (in support radii) the default camera frames.
 VISIBLE_REACH = 0.5
+#: Voxels per side of an empty-space-skipping block (see :func:`block_occupancy`).
 BLOCK_SHIFT = 2
 BLOCK = 1 << BLOCK_SHIFT
+#: The most samples a particle's motion blur is drawn with (:func:`motion_samples`).
+MAX_MOTION_SAMPLES = 8
 
 
 @dataclass(frozen=True)
@@ -154,17 +156,18 @@ def block_occupancy(filled: np.ndarray, block: int = BLOCK) -> np.ndarray:
 
 
 @nb.njit(fastmath=True, error_model="numpy", cache=True)
-def _splat(x, t, origin, voxel, nx, ny, nz, radii, weight, rho, rhot):  # pragma: no cover - compiled
+def _splat(x, t, origin, voxel, nx, ny, nz, radii, weights, rho, rhot):  # pragma: no cover - compiled
     # One z-plane of voxels at a time, particles in order.  Single-threaded on purpose: it
     # takes about 2 ms for the default flame, and a parallel region this short cost 4-8 ms
     # whenever the other core was busy (the simulation, or any other process).  The
     # innermost loop is branch-free (the kernel is clamped at zero outside the support)
     # so that it vectorises.  ``radii[p]`` is particle p's kernel radius (see
     # :func:`adaptive_radii`); the kernel stays normalised, so a wider splat spreads the same gas.
+    # ``weights[p]`` is its m / rho0 (a motion sample's share of it, :func:`motion_samples`).
     n = x.shape[0]
     poly6 = np.empty(n)  # each particle's normalisation, once (not once a z-plane)
     for p in range(n):
-        poly6[p] = weight * 315.0 / (64.0 * math.pi * radii[p] ** 9)  # eq. 2.14, times m / rho0
+        poly6[p] = weights[p] * 315.0 / (64.0 * math.pi * radii[p] ** 9)  # eq. 2.14, times m / rho0
     for k in range(nz):
         zc = origin[2] + (k + 0.5) * voxel
         for p in range(n):
@@ -217,11 +220,43 @@ def adaptive_radii(positions: np.ndarray, radius: float, neighbours: int = 0,
     return np.clip(d[:, 0], radius, radius * max_scale)
 
 
+def motion_samples(positions: np.ndarray, velocities: np.ndarray, radii: np.ndarray, shutter_time: float,
+                   max_samples: int = MAX_MOTION_SAMPLES) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Motion blur: each particle as ``K`` samples spread evenly along the path it travels while
+    the shutter is open, ``x + v (s - 1/2) shutter_time`` for ``s`` the samples' midpoints in
+    [0, 1] (the shutter centred on the frame's time), each carrying ``1/K`` of its gas.
+    ``K = ceil(|v| shutter_time / (r / 2))`` (at least 1, at most ``max_samples``): the fewest
+    samples no two of which are farther apart than half the particle's kernel radius ``r``, so
+    the path is drawn as one smooth streak (a path under ``r / 2`` stays one splat).  Returns
+    the samples' positions, the index of the particle each belongs to (to take its temperature
+    and radius) and its weight ``1/K``.
+
+    Decision (docs/look.md): a camera's shutter is open for part of each frame (180 degrees,
+    half the frame interval, is the cinema's default, and what `render.shutter` 0.5 means), and
+    in that time the gas of a flame's upper half rises farther than the spacing of its stretched
+    particles: drawn as instants they are a column of dots; blurred as the camera sees them,
+    streaks that merge into tongues.  The light is conserved (the weights sum to 1 a particle)."""
+    x = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    v = np.asarray(velocities, dtype=np.float64).reshape(-1, 3)
+    r = np.asarray(radii, dtype=np.float64).reshape(-1)
+    if shutter_time <= 0.0 or len(x) == 0:
+        return x, np.arange(len(x)), np.ones(len(x))
+    path = v * shutter_time
+    k = np.clip(np.ceil(np.linalg.norm(path, axis=1) / (0.5 * r)), 1, max(int(max_samples), 1)).astype(np.int64)
+    owner = np.repeat(np.arange(len(x)), k)
+    first = np.concatenate([[0], np.cumsum(k)[:-1]])
+    s = (np.arange(len(owner)) - first[owner] + 0.5) / k[owner] - 0.5  # midpoints of K equal parts, centred
+    return x[owner] + s[:, None] * path[owner], owner, 1.0 / k[owner]
+
+
 def splat_particles(grid: VolumeGrid, positions: np.ndarray, temperatures: np.ndarray, *,
                     support_radius: float, particle_mass: float, rest_density: float,
-                    t_cool: float, t_hot: float, radii: np.ndarray | None = None) -> Volume:
+                    t_cool: float, t_hot: float, radii: np.ndarray | None = None,
+                    weights: np.ndarray | None = None) -> Volume:
     """Splat particles into ``grid`` (see the module docstring for the formulas); ``radii``
-    (one a particle, from :func:`adaptive_radii`) override ``support_radius``."""
+    (one a particle, from :func:`adaptive_radii`) override ``support_radius``; ``weights``
+    (one a particle, default 1) scale each one's gas (a motion sample's share,
+    :func:`motion_samples`)."""
     x = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 3)
     T = np.asarray(temperatures, dtype=np.float64).reshape(-1)
     if len(T) != len(x):
@@ -238,11 +273,15 @@ def splat_particles(grid: VolumeGrid, positions: np.ndarray, temperatures: np.nd
     radii = np.ascontiguousarray(radii, dtype=np.float64).reshape(-1)
     if len(radii) != len(x):
         raise ValueError(f"{len(x)} positions but {len(radii)} kernel radii")
+    share = np.ones(len(x)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    if len(share) != len(x):
+        raise ValueError(f"{len(x)} positions but {len(share)} weights")
     if len(x):
-        _splat(x, t, grid.lo, grid.voxel, nx, ny, nz, radii, float(particle_mass / rest_density), rho, rhot)
+        _splat(x, t, grid.lo, grid.voxel, nx, ny, nz, radii, share * float(particle_mass / rest_density), rho, rhot)
     out = np.stack([rho, rhot], axis=-1)
-    outside = np.any((x < grid.lo) | (x > grid.hi), axis=1).sum() if len(x) else 0
-    return Volume(grid, out, clipped=int(outside))
+    # clipped gas, in particles (a motion sample counts as its share; any part of one counts)
+    outside = share[np.any((x < grid.lo) | (x > grid.hi), axis=1)].sum() if len(x) else 0.0
+    return Volume(grid, out, clipped=int(math.ceil(outside - 1e-9)))
 
 
 def volume_from_fields(density: np.ndarray, t: np.ndarray, origin, voxel: float) -> Volume:
