@@ -39,6 +39,8 @@ _CELLS_PER_BLOCK = 16  # a unit of parallel work and of scratch reservation
 _RANK_SORT_MAX = 256  # longest row sorted by ranks (measured crossover with quicksort ~300)
 _BLOCKS_PER_CHUNK = 4  # blocks a thread takes at a time (dynamic scheduling: balance)
 _JIT = dict(cache=True)  # no fastmath: the distance test must round as the contract says
+_U0 = np.uint64(0)
+_U1 = np.uint64(1)
 
 
 
@@ -179,34 +181,41 @@ def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, 
         buf_y = np.empty(cap)
         buf_z = np.empty(cap)
         buf_j = np.empty(cap, dtype=np.int32)
-        hit = np.empty(cap, dtype=np.bool_)
+        hit = np.empty(cap, dtype=np.uint64)
         row = np.empty(cap, dtype=np.int32)
+        fl = np.empty(cap, dtype=np.int32)  # a row's floor points, to rank among themselves
         pos = block_start[b]
         room = True
+        # Unsigned indices in the loops over a stencil: numba checks a signed index for
+        # wrap-around (a negative index counts from the end), which keeps LLVM from
+        # vectorising these short loops; nothing here is negative.
         for c in range(first, last):
             if not todo[c - first]:
                 continue
             # the stencil's points, copied once for all the cell's queries
-            t = 0
+            t = _U0
             for r in range(9):
-                for m in range(run_start[c, r], run_stop[c, r]):
+                for m in range(np.uint64(run_start[c, r]), np.uint64(run_stop[c, r])):
                     buf_x[t] = sx[m]
                     buf_y[t] = sy[m]
                     buf_z[t] = sz[m]
                     buf_j[t] = order[m]
-                    t += 1
-            n_cand = size[c]
+                    t += _U1
+            n_cand = np.uint64(size[c])
             # Query points stored in the grid's cell order (``cell_order``) copy into a stencil
             # whose query points (j < n_query) are ascending: every compacted row then has its
             # j < n_query ascending already, and only its other points (a floor, after all
-            # of them in j) need ranking.
+            # of them in j) need ranking, among themselves.
             ascending = True
-            last = -1
+            floor = False
+            last_j = -1
             for t in range(n_cand):
                 j = np.int64(buf_j[t])
                 if j < n_query:
-                    ascending &= j > last
-                    last = j
+                    ascending &= j > last_j
+                    last_j = j
+                else:
+                    floor = True
             for k in range(occ_start[c], occ_start[c + 1]):
                 i = order[k]
                 if i >= n_query or (recompute and kept_at[i] >= 0):
@@ -218,50 +227,55 @@ def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, 
                     dx = xi - buf_x[t]
                     dy = yi - buf_y[t]
                     dz = zi - buf_z[t]
-                    hit[t] = dx * dx + dy * dy + dz * dz < r2
-                hit[own[c] + k - occ_start[c]] = False  # j != i
-                count = 0
+                    hit[t] = np.uint64(dx * dx + dy * dy + dz * dz < r2)
+                hit[own[c] + k - occ_start[c]] = _U0  # j != i
+                count = _U0
                 for t in range(n_cand):  # branch-free compaction
                     row[count] = buf_j[t]
                     count += hit[t]
                 if recompute:
-                    base = offsets[i]
+                    base = np.uint64(offsets[i])
                     dest = out
                 else:
-                    counts[i] = count
-                    room = room and pos + count <= block_start[b + 1]
+                    counts[i] = np.int64(count)
+                    room = room and pos + np.int64(count) <= block_start[b + 1]
                     if not room:
                         kept_at[i] = -1
                         continue
                     kept_at[i] = pos
-                    base = pos
+                    base = np.uint64(pos)
                     dest = scratch
-                    pos += count
+                    pos += np.int64(count)
                 # Ascending j.  Rank sort for short rows (values are distinct and >= 0):
                 # at ~30 its branch-free comparisons beat an insertion sort's branches;
                 # it is quadratic, so long rows (compressed fluid) take a quicksort.
-                if ascending:
-                    n_low = 0
+                if ascending and not floor:  # sorted as it stands
                     for a in range(count):
-                        n_low += row[a] < n_query
-                    low = 0
+                        dest[base + a] = row[a]
+                elif ascending:
+                    low = _U0
+                    n_floor = _U0
                     for a in range(count):
-                        v = np.int64(row[a])
+                        v = row[a]
                         if v < n_query:
                             dest[base + low] = v
-                            low += 1
-                        else:  # ranked among the others, after every query point
-                            rank = n_low
-                            for q in range(count):
-                                rank += (np.int64(row[q]) < v) & (row[q] >= n_query)
-                            dest[base + rank] = v
+                            low += _U1
+                        else:
+                            fl[n_floor] = v
+                            n_floor += _U1
+                    for a in range(n_floor):  # ranked among the floor points, after every query point
+                        v = fl[a]
+                        rank = low
+                        for q in range(n_floor):
+                            rank += np.uint64(fl[q] < v)
+                        dest[base + rank] = v
                 elif count <= _RANK_SORT_MAX:
                     for a in range(count):
                         v = np.int64(row[a])
                         rank = 0
                         for q in range(count):
                             rank -= (np.int64(row[q]) - v) >> 63  # 1 where row[q] < v
-                        dest[base + rank] = v
+                        dest[base + np.uint64(rank)] = v
                 else:
                     row[:count].sort()
                     dest[base : base + count] = row[:count]
@@ -273,9 +287,10 @@ def _copy_rows(scratch, kept_at, offsets, out):
     for i in nb.prange(kept_at.shape[0]):
         src = kept_at[i]
         if src >= 0:
-            base = offsets[i]
-            count = offsets[i + 1] - base
-            out[base : base + count] = scratch[src : src + count]
+            base = np.uint64(offsets[i])
+            from_ = np.uint64(src)
+            for a in range(np.uint64(offsets[i + 1]) - base):  # unsigned: no wrap-around checks
+                out[base + a] = scratch[from_ + a]
 
 
 # --------------------------------------------------------------------------- the plugin

@@ -1,7 +1,11 @@
 """Kernels rewritten for speed (issue 14) against the kernels they replace, bit for bit: the heat
-assembly's uniform-conductivity path against its per-pair path, and the state's compiled
-permutation (the reorder stage) against NumPy's fancy indexing.  Nothing here times anything:
+assembly's uniform-conductivity path against its per-pair path, the state's compiled
+permutation (the reorder stage) against NumPy's fancy indexing, and the grid search against its
+row kernels before the unsigned-index round (tests/solver/grid_before.py).  Nothing here times anything:
 speed is measured by ``flame bench`` (docs/speed.md)."""
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -108,3 +112,53 @@ def test_permute_equals_numpy_fancy_indexing(n, dispatch):
     assert np.shares_memory(view, s._arrays["x"]) and np.array_equal(view, want["x"][:n])
     with pytest.raises(ValueError):
         s.permute(order[:-1])
+
+
+# --------------------------------------------------------------------------- the grid search's rows
+def _grid_before():
+    """tests/solver/grid_before.py: the grid search with its row kernels at e278df4."""
+    spec = importlib.util.spec_from_file_location("grid_before", Path(__file__).with_name("grid_before.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+grid_before = _grid_before()
+
+
+def _in_cell_order(pts, n):
+    """The fluid points stored in the grid's cell order (as the solver's reorder stores them),
+    the floor after them: every stencil's query points ascend (the search's sorted-row paths)."""
+    order = GridNeighbours().cell_order(pts, H, n)
+    return np.ascontiguousarray(np.vstack([pts[:n][order], pts[n:]]))
+
+
+def _grid_clouds():
+    pts, n = cloud(7)
+    yield "lattice order (the rank sort), floor", pts, n
+    yield "cell order, floor (the floor ranked among itself)", _in_cell_order(pts, n), n
+    yield "cell order, no floor (rows sorted as they stand)", _in_cell_order(pts[:n], n), n
+    yield "cell order, queries only part of the fluid", _in_cell_order(pts, n)[: n + 40], n - 60
+    dense, m = cloud(8, side=8)
+    dense[:m] *= 0.35  # compressed: rows of several hundred, past the rank sort (the quicksort)
+    yield "compressed, lattice order", dense, m
+    yield "compressed, cell order", _in_cell_order(dense, m), m
+    far = pts.copy()
+    far[: n // 2] += 1e4  # two clusters far apart: a sparse box (no dense cell table)
+    yield "sparse box", far, n
+
+
+@pytest.mark.parametrize("share", [0.0, 0.25, 1.0])  # 0: most blocks overflow (pass 2 recomputes)
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_grid_rows_equal_the_previous_kernels(share, dispatch):
+    seen_long = False
+    for label, pts, n in _grid_clouds():
+        want = grid_before.find(pts, H, n, share)
+        search = GridNeighbours()
+        search.dispatch = dispatch
+        search._share = share
+        got = search.find(pts, H, n)
+        np.testing.assert_array_equal(got.offsets, want[0], err_msg=label)
+        np.testing.assert_array_equal(got.indices, want[1], err_msg=label)
+        seen_long |= int(np.diff(want[0]).max()) > 256
+    assert seen_long, "a row must be long enough for the quicksort path"
