@@ -22,6 +22,12 @@ from .kernels import poly6_c, poly6_coef, spiky_coef, spiky_grad_scale_c
 # recomputed: storing them measured slower than gathering x_j again; docs/speed.md).  Every
 # stored value is the very expression the direct kernel evaluates, used in the same order, so
 # the results are bit-identical to the direct kernels of :mod:`flamecli.sph.pbf` (tests/sph/test_speed.py checks it).
+#
+# The loops index by unsigned integers (``np.uint64`` of an entry e and of a neighbour j, both
+# never negative) and keep particle i's own values in locals: numba checks every signed index
+# for wrap-around (a negative index counts from the end), a compare and a select per load
+# that LLVM cannot drop, and it reloads x_i on every pair because the stores to the pair
+# buffers might alias it.  Neither changes a value or the order of a sum (docs/speed.md).
 class PairBuffers:
     """The solver's per-pair working arrays for one neighbour list: the Poly6 weight ``w``
     (eq. 2.14) and the spiky gradient scale ``gs`` (eq. 2.15: grad W = gs (x_i - x_j)) of
@@ -60,13 +66,17 @@ def constraint_lambda_pairs(pts, n, offsets, indices, mass, psi, h, rho0, eps, r
         gy = 0.0
         gz = 0.0
         sum_sq = 0.0
-        for e in range(offsets[i], offsets[i + 1]):
+        xi = pts[i, 0]
+        yi = pts[i, 1]
+        zi = pts[i, 2]
+        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
             j = indices[e]
-            dx = pts[i, 0] - pts[j, 0]
-            dy = pts[i, 1] - pts[j, 1]
-            dz = pts[i, 2] - pts[j, 2]
+            ju = np.uint64(j)
+            dx = xi - pts[ju, 0]
+            dy = yi - pts[ju, 1]
+            dz = zi - pts[ju, 2]
             r2 = dx * dx + dy * dy + dz * dz
-            mj = mass if j < n else psi[j - n]
+            mj = mass if j < n else psi[np.uint64(j - n)]
             w = poly6_c(r2, h2, wc)
             gsc = spiky_grad_scale_c(math.sqrt(r2), h, sc)
             gs_out[e] = gsc
@@ -95,17 +105,22 @@ def constraint_delta_pairs(pts, n, offsets, indices, mass, psi, rho0, lam, relax
         ax = 0.0
         ay = 0.0
         az = 0.0
-        for e in range(offsets[i], offsets[i + 1]):
+        lam_i = lam[i]
+        xi = pts[i, 0]
+        yi = pts[i, 1]
+        zi = pts[i, 2]
+        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
             j = indices[e]
-            dx = pts[i, 0] - pts[j, 0]
-            dy = pts[i, 1] - pts[j, 1]
-            dz = pts[i, 2] - pts[j, 2]
+            ju = np.uint64(j)
+            dx = xi - pts[ju, 0]
+            dy = yi - pts[ju, 1]
+            dz = zi - pts[ju, 2]
             if j < n:
-                coef = lam[i] + lam[j]
+                coef = lam_i + lam[ju]
                 mj = mass
             else:
-                coef = lam[i]
-                mj = psi[j - n]
+                coef = lam_i
+                mj = psi[np.uint64(j - n)]
             if scorr_k > 0.0:
                 q = w[e] / scorr_w
                 coef -= scorr_k * q * q * q * q
@@ -129,16 +144,20 @@ def density_pairs(pts, n, offsets, indices, mass, psi, h, rho_out, w_out, gs_out
     w0 = poly6_c(0.0, h2, wc)
     for i in nb.prange(n):
         s = mass * w0
-        for e in range(offsets[i], offsets[i + 1]):
+        xi = pts[i, 0]
+        yi = pts[i, 1]
+        zi = pts[i, 2]
+        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
             j = indices[e]
-            dx = pts[i, 0] - pts[j, 0]
-            dy = pts[i, 1] - pts[j, 1]
-            dz = pts[i, 2] - pts[j, 2]
+            ju = np.uint64(j)
+            dx = xi - pts[ju, 0]
+            dy = yi - pts[ju, 1]
+            dz = zi - pts[ju, 2]
             r2 = dx * dx + dy * dy + dz * dz
             w = poly6_c(r2, h2, wc)
             w_out[e] = w
             gs_out[e] = spiky_grad_scale_c(math.sqrt(r2), h, sc)
-            s += (mass if j < n else psi[j - n]) * w
+            s += (mass if j < n else psi[np.uint64(j - n)]) * w
         rho_out[i] = s
 
 
@@ -149,17 +168,21 @@ def xsph_pairs(v, n, offsets, indices, w, c, v_out):
         sx = 0.0
         sy = 0.0
         sz = 0.0
-        for e in range(offsets[i], offsets[i + 1]):
+        vx = v[i, 0]
+        vy = v[i, 1]
+        vz = v[i, 2]
+        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
             j = indices[e]
+            ju = np.uint64(j)
             if j >= n:
                 continue
             we = w[e]
-            sx += (v[j, 0] - v[i, 0]) * we
-            sy += (v[j, 1] - v[i, 1]) * we
-            sz += (v[j, 2] - v[i, 2]) * we
-        v_out[i, 0] = v[i, 0] + c * sx
-        v_out[i, 1] = v[i, 1] + c * sy
-        v_out[i, 2] = v[i, 2] + c * sz
+            sx += (v[ju, 0] - vx) * we
+            sy += (v[ju, 1] - vy) * we
+            sz += (v[ju, 2] - vz) * we
+        v_out[i, 0] = vx + c * sx
+        v_out[i, 1] = vy + c * sy
+        v_out[i, 2] = vz + c * sz
 
 
 @kernel
@@ -169,17 +192,24 @@ def vorticity_pairs(x, v, n, offsets, indices, gs, omega):
         ox = 0.0
         oy = 0.0
         oz = 0.0
-        for e in range(offsets[i], offsets[i + 1]):
+        xi = x[i, 0]
+        yi = x[i, 1]
+        zi = x[i, 2]
+        vx = v[i, 0]
+        vy = v[i, 1]
+        vz = v[i, 2]
+        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
             j = indices[e]
+            ju = np.uint64(j)
             if j >= n:
                 continue
             s = -gs[e]  # grad_{p_j}
-            gx = s * (x[i, 0] - x[j, 0])
-            gy = s * (x[i, 1] - x[j, 1])
-            gz = s * (x[i, 2] - x[j, 2])
-            ux = v[j, 0] - v[i, 0]
-            uy = v[j, 1] - v[i, 1]
-            uz = v[j, 2] - v[i, 2]
+            gx = s * (xi - x[ju, 0])
+            gy = s * (yi - x[ju, 1])
+            gz = s * (zi - x[ju, 2])
+            ux = v[ju, 0] - vx
+            uy = v[ju, 1] - vy
+            uz = v[ju, 2] - vz
             ox += uy * gz - uz * gy
             oy += uz * gx - ux * gz
             oz += ux * gy - uy * gx
@@ -191,20 +221,26 @@ def vorticity_pairs(x, v, n, offsets, indices, gs, omega):
 @kernel
 def confinement_pairs(x, v, n, offsets, indices, gs, omega, eps_vort, dt):
     """:func:`confinement` (eq. 2.38) from the spiky scales :func:`density_pairs` kept."""
+    norm_omega = np.empty(n)  # |omega_j|, once a particle rather than once a pair
     for i in nb.prange(n):
-        wi = math.sqrt(omega[i, 0] ** 2 + omega[i, 1] ** 2 + omega[i, 2] ** 2)
+        norm_omega[i] = math.sqrt(omega[i, 0] ** 2 + omega[i, 1] ** 2 + omega[i, 2] ** 2)
+    for i in nb.prange(n):
+        wi = norm_omega[i]
         ex = 0.0
         ey = 0.0
         ez = 0.0
-        for e in range(offsets[i], offsets[i + 1]):
+        xi = x[i, 0]
+        yi = x[i, 1]
+        zi = x[i, 2]
+        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
             j = indices[e]
+            ju = np.uint64(j)
             if j >= n:
                 continue
-            wj = math.sqrt(omega[j, 0] ** 2 + omega[j, 1] ** 2 + omega[j, 2] ** 2)
-            s = gs[e] * (wj - wi)
-            ex += s * (x[i, 0] - x[j, 0])
-            ey += s * (x[i, 1] - x[j, 1])
-            ez += s * (x[i, 2] - x[j, 2])
+            s = gs[e] * (norm_omega[ju] - wi)
+            ex += s * (xi - x[ju, 0])
+            ey += s * (yi - x[ju, 1])
+            ez += s * (zi - x[ju, 2])
         norm = math.sqrt(ex * ex + ey * ey + ez * ez)
         if norm <= 1e-12 * (wi + 1e-300):
             continue

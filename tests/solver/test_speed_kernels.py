@@ -1,7 +1,8 @@
 """Kernels rewritten for speed (issue 14) against the kernels they replace, bit for bit: the heat
 assembly's uniform-conductivity path against its per-pair path, the state's compiled
-permutation (the reorder stage) against NumPy's fancy indexing, and the grid search against its
-row kernels before the unsigned-index round (tests/solver/grid_before.py).  Nothing here times anything:
+permutation (the reorder stage) against NumPy's fancy indexing, and the grid search and the pair
+kernels against their forms before the unsigned-index round (tests/solver/grid_before.py,
+tests/solver/pairs_before.py).  Nothing here times anything:
 speed is measured by ``flame bench`` (docs/speed.md)."""
 import importlib.util
 from pathlib import Path
@@ -9,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flamecli.sph import heat, jit
+from flamecli.sph import heat, jit, pairs, pbf
+from flamecli.sph.kernels import poly6
 from flamecli.sph.state import ParticleState
 from flamecli.sph.kernels import support_radius
 from flamecli_plugins.neighbours.grid import GridNeighbours
@@ -115,15 +117,16 @@ def test_permute_equals_numpy_fancy_indexing(n, dispatch):
 
 
 # --------------------------------------------------------------------------- the grid search's rows
-def _grid_before():
-    """tests/solver/grid_before.py: the grid search with its row kernels at e278df4."""
-    spec = importlib.util.spec_from_file_location("grid_before", Path(__file__).with_name("grid_before.py"))
+def _before(name):
+    """tests/solver/NAME.py: a kernel module as it was before a speed round."""
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
-grid_before = _grid_before()
+grid_before = _before("grid_before")
+pairs_before = _before("pairs_before")
 
 
 def _in_cell_order(pts, n):
@@ -162,3 +165,46 @@ def test_grid_rows_equal_the_previous_kernels(share, dispatch):
         np.testing.assert_array_equal(got.indices, want[1], err_msg=label)
         seen_long |= int(np.diff(want[0]).max()) > 256
     assert seen_long, "a row must be long enough for the quicksort path"
+
+
+# --------------------------------------------------------------------------- the pair kernels
+def _pair_runs(mod, pts, n, psi, vel, nbrs, keep_w, scorr_k, dispatch):
+    """Every pair kernel of ``mod`` (today's sph/pairs.py or pairs_before.py) as the solver's
+    stages chain them: three constraint iterations, then density, XSPH, vorticity, confinement."""
+    pts = pts.copy()
+    off, ind = nbrs.offsets, nbrs.indices
+    w, gs = np.zeros(len(ind)), np.zeros(len(ind))
+    rho, lam, c, dp = np.empty(n), np.empty(n), np.empty(n), np.empty((n, 3))
+    out = []
+    for _ in range(3):
+        mod.constraint_lambda_pairs(pts, n, off, ind, M, psi, H, RHO0, 1e-6, rho, lam, c, keep_w, w, gs,
+                                    dispatch=dispatch)
+        mod.constraint_delta_pairs(pts, n, off, ind, M, psi, RHO0, lam, 0.001, scorr_k,
+                                   poly6((0.2 * H) ** 2, H), w, gs, dp, dispatch=dispatch)
+        out += [rho.copy(), lam.copy(), c.copy(), gs.copy(), dp.copy()]
+        pbf.apply_delta(pts, n, dp)
+    mod.density_pairs(pts, n, off, ind, M, psi, H, rho, w, gs, dispatch=dispatch)
+    v_new = np.empty_like(vel)
+    mod.xsph_pairs(vel, n, off, ind, w, 0.01, v_new, dispatch=dispatch)
+    omega = np.empty_like(vel)
+    mod.vorticity_pairs(pts[:n], v_new, n, off, ind, gs, omega, dispatch=dispatch)
+    mod.confinement_pairs(pts[:n], v_new, n, off, ind, gs, omega, 0.05, 0.01, dispatch=dispatch)
+    return out + [rho, w, gs, omega, v_new]
+
+
+@pytest.mark.parametrize("order", ["lattice", "cell"])
+@pytest.mark.parametrize("scorr_k", [0.0, 0.001])
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_pair_kernels_equal_the_previous_kernels(order, scorr_k, dispatch):
+    pts, n = cloud(9)
+    if order == "cell":
+        pts = _in_cell_order(pts, n)
+    psi = RHO0 * pbf.boundary_volumes(pts[n:], H)
+    vel = np.random.default_rng(10).normal(0.0, 0.3, (n, 3))
+    nbrs = GridNeighbours().find(pts, H, n)
+    assert (nbrs.indices >= n).any(), "the cloud must touch its floor"
+    want = _pair_runs(pairs_before, pts, n, psi, vel, nbrs, scorr_k > 0, scorr_k, dispatch)
+    got = _pair_runs(pairs, pts, n, psi, vel, nbrs, scorr_k > 0, scorr_k, dispatch)
+    for k, (a, b) in enumerate(zip(got, want)):
+        np.testing.assert_array_equal(bits(a), bits(b), err_msg=f"output {k}")
+    assert np.abs(want[-1] - vel).max() > 0 and np.abs(want[-2]).max() > 0  # real XSPH, confinement, vorticity
