@@ -31,6 +31,8 @@ from .jit import DEFAULT, Dispatch, kernel
 from .kernels import viscosity_coef, viscosity_laplacian_c
 from ..interfaces import HeatProblem, NeighbourList
 
+_U1 = np.uint64(1)
+
 
 
 # --------------------------------------------------------------------------- assembly
@@ -127,9 +129,8 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, unifo
     for p in nb.prange(n):
         inv_rho[p] = 1.0 / rho[p]
         count = 1
-        for jj in range(offsets[p], offsets[p + 1]):
-            if nbr_indices[jj] < n:
-                count += 1
+        for jj in range(np.uint64(offsets[p]), np.uint64(offsets[p + 1])):  # unsigned: see below
+            count += nbr_indices[jj] < n
         length[p] = count
     indptr = np.empty(n + 1, dtype=np.int32)
     indptr[0] = 0
@@ -148,32 +149,59 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, unifo
         conducting = ksum0 != 0.0
         if conducting:
             coef_hk = coef * (4.0 * (k0 * k0) / ksum0)
-    # pass 2: columns (sorted), then values in column order
+    # pass 2: columns (sorted), then values in column order.  Unsigned entry and column
+    # indices throughout: numba checks a signed index for wrap-around (a negative index counts
+    # from the end), a compare and a select per load (see _row_dot in plugins/thermal/kernels.py).
     for p in nb.prange(n):
-        start = indptr[p]
+        start = np.uint64(indptr[p])
+        stop = np.uint64(indptr[p + 1])
+        # The search's rows ascend in j (its contract): p is merged in at its place.  A row
+        # that does not ascend is sorted by insertion instead (the same columns).
         m = start
-        indices[m] = p
-        m += 1
-        for jj in range(offsets[p], offsets[p + 1]):
+        diag_at = start
+        placed = False
+        ascending = True
+        last = -1
+        for jj in range(np.uint64(offsets[p]), np.uint64(offsets[p + 1])):
             q = nbr_indices[jj]
             if q < n:  # boundary neighbours skipped: adiabatic floor
-                # insertion sort: neighbour rows are short (~30-40) and often already sorted
-                pos = m
-                while pos > start and indices[pos - 1] > q:
-                    indices[pos] = indices[pos - 1]
-                    pos -= 1
-                indices[pos] = q
-                m += 1
+                ascending &= q > last
+                last = q
+                if q > p and not placed:
+                    diag_at = m
+                    indices[m] = p
+                    m += _U1
+                    placed = True
+                indices[m] = q
+                m += _U1
+        if not placed:
+            diag_at = m
+            indices[m] = p
+        if not ascending:
+            m = start
+            indices[m] = p
+            m += _U1
+            for jj in range(np.uint64(offsets[p]), np.uint64(offsets[p + 1])):
+                q = nbr_indices[jj]
+                if q < n:
+                    # insertion sort: neighbour rows are short (~30-40)
+                    pos = m
+                    while pos > start and indices[pos - _U1] > q:
+                        indices[pos] = indices[pos - _U1]
+                        pos -= _U1
+                    indices[pos] = q
+                    m += _U1
+            for jj in range(start, stop):
+                if indices[jj] == p:
+                    diag_at = jj
         kp = k[p]
         xp, yp, zp = x[p, 0], x[p, 1], x[p, 2]
-        # unsigned entry and column indices: no wraparound checks (see _row_dot)
-        diag_at = np.uint64(start)
+        inv_rho_p = inv_rho[p]
         diag = 0.0
-        for jj in range(np.uint64(start), np.uint64(indptr[p + 1])):
-            q = np.uint64(indices[jj])
-            if q == p:
-                diag_at = jj
+        for jj in range(start, stop):
+            if jj == diag_at:
                 continue
+            q = np.uint64(indices[jj])
             dx = xp - x[q, 0]
             dy = yp - x[q, 1]
             dz = zp - x[q, 2]
@@ -181,13 +209,13 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, unifo
             a = 0.0
             if uniform_k:
                 if conducting:
-                    a = coef_hk * viscosity_laplacian_c(r, h, lap_c) * (inv_rho[p] * inv_rho[q])  # eq. 2.44
+                    a = coef_hk * viscosity_laplacian_c(r, h, lap_c) * (inv_rho_p * inv_rho[q])  # eq. 2.44
             else:
                 kq = k[q]
                 ksum = kp + kq
                 if ksum != 0.0:
                     hk = 4.0 * (kp * kq) / ksum  # harmonic-mean conductivity of eq. 2.39
-                    a = coef * hk * viscosity_laplacian_c(r, h, lap_c) * (inv_rho[p] * inv_rho[q])  # eq. 2.44
+                    a = coef * hk * viscosity_laplacian_c(r, h, lap_c) * (inv_rho_p * inv_rho[q])  # eq. 2.44
             data[jj] = -a
             diag += a
         data[diag_at] = diag

@@ -1,8 +1,8 @@
 """Kernels rewritten for speed (issue 14) against the kernels they replace, bit for bit: the heat
 assembly's uniform-conductivity path against its per-pair path, the state's compiled
-permutation (the reorder stage) against NumPy's fancy indexing, and the grid search and the pair
-kernels against their forms before the unsigned-index round (tests/solver/grid_before.py,
-tests/solver/pairs_before.py).  Nothing here times anything:
+permutation (the reorder stage) against NumPy's fancy indexing, and the grid search, the pair
+kernels and the heat assembly against their forms before the unsigned-index round
+(tests/solver/grid_before.py, pairs_before.py, heat_before.py).  Nothing here times anything:
 speed is measured by ``flame bench`` (docs/speed.md)."""
 import importlib.util
 from pathlib import Path
@@ -127,6 +127,7 @@ def _before(name):
 
 grid_before = _before("grid_before")
 pairs_before = _before("pairs_before")
+heat_before = _before("heat_before")
 
 
 def _in_cell_order(pts, n):
@@ -208,3 +209,35 @@ def test_pair_kernels_equal_the_previous_kernels(order, scorr_k, dispatch):
     for k, (a, b) in enumerate(zip(got, want)):
         np.testing.assert_array_equal(bits(a), bits(b), err_msg=f"output {k}")
     assert np.abs(want[-1] - vel).max() > 0 and np.abs(want[-2]).max() > 0  # real XSPH, confinement, vorticity
+
+
+# --------------------------------------------------------------------------- the heat assembly
+def _shuffled_rows(nbrs, seed):
+    """The same neighbour sets with every row in a random order (the assembly's insertion path)."""
+    rng = np.random.default_rng(seed)
+    indices = nbrs.indices.copy()
+    for i in range(len(nbrs.offsets) - 1):
+        a, b = nbrs.offsets[i], nbrs.offsets[i + 1]
+        indices[a:b] = rng.permutation(indices[a:b])
+    return nbrs.offsets, indices
+
+
+@pytest.mark.parametrize("rows", ["ascending", "shuffled"])
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_heat_assembly_equals_the_previous_kernel(rows, dispatch):
+    pts, n = cloud(11)
+    for order in ("lattice", "cell"):
+        p = _in_cell_order(pts, n) if order == "cell" else pts
+        nbrs = GridNeighbours().find(p, H, n)
+        offsets, indices = (nbrs.offsets, nbrs.indices) if rows == "ascending" else _shuffled_rows(nbrs, 12)
+        rng = np.random.default_rng(13)
+        rho = RHO0 * rng.uniform(0.8, 1.2, n)
+        k_mixed = rng.uniform(0.0, 0.5, n)
+        k_mixed[::7] = 0.0  # pairs whose conductivities sum to zero
+        for k, uniform in ((np.full(n, 0.1), True), (np.full(n, 0.0), True), (k_mixed, False)):
+            args = (p[:n].copy(), rho, k, M, 1000.0, H, 0.01, offsets, indices, n, uniform)
+            want = heat_before.assemble_csr(*args, dispatch=dispatch)
+            got = heat.assemble_csr(*args, dispatch=dispatch)
+            for a, b in zip(got, want):
+                np.testing.assert_array_equal(bits(a), bits(b), err_msg=f"{order}, k uniform {uniform}")
+    assert np.count_nonzero(want[0]) > n  # real off-diagonal entries
