@@ -28,9 +28,7 @@ class FireStages:
 
     def _entrainment(self) -> None:
         s = self.state
-        nb = self._nbrs
-        normals = np.empty((s.n, 3))
-        fire.inward_normals(s.x, s.n, nb.offsets, nb.indices, self.h, normals, dispatch=self.dispatch)
+        normals = fire.axial_normals(s.x, self.h)  # towards the axis, u_r ~ -r within h of it
         s.x[:] += self.dt * fire.entrainment_velocity(s.v, self._exposure(), normals, self.params["entrainment"])
 
     def _flow_rng(self, salt: int) -> np.random.Generator:

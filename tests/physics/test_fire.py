@@ -66,21 +66,25 @@ def test_surface_cooling_cools_an_isolated_particle_faster_than_one_in_the_bulk_
     assert T_long.min() >= T_amb
 
 
-def test_entrainment_points_inwards_at_alpha_times_the_rise_speed():
-    # a column of gas and a ring of exposed particles around it, all rising at 2 m/s
+def test_entrainment_flows_towards_the_axis_at_alpha_times_the_rise_speed():
+    # a column of gas around the axis, off centre, and a ring of exposed particles around the
+    # axis, all rising at 2 m/s: the air flows in radially, towards the axis (MTT), not
+    # towards the nearest gas (the column sits to one side of the ring)
     rng = np.random.default_rng(0)
-    core = rng.uniform(-0.15, 0.15, (400, 3)) + [0.0, 1.0, 0.0]
+    core = rng.uniform(-0.15, 0.15, (400, 3)) + [0.1, 1.0, 0.0]
     phi = np.linspace(0, 2 * np.pi, 16, endpoint=False)
     ring = np.stack([0.25 * np.cos(phi), np.full(16, 1.0), 0.25 * np.sin(phi)], axis=1)
     x = np.vstack([core, ring])
     rho, nbrs = densities(x)
     e = fire.exposure(rho, nbrs.offsets, nbrs.indices)
-    normals = np.empty((len(x), 3))
-    fire.inward_normals(x, len(x), nbrs.offsets, nbrs.indices, H, normals)
+    normals = fire.axial_normals(x, H)
     radial = ring[:, [0, 2]] / np.linalg.norm(ring[:, [0, 2]], axis=1, keepdims=True)
     inward = -(normals[-16:, [0, 2]] * radial).sum(axis=1)
-    assert inward.min() > 0.9, "the ring is carried towards the column"
+    np.testing.assert_allclose(inward, 1.0, rtol=1e-12, err_msg="the ring is carried straight at the axis")
     assert np.all(normals[:, 1] == 0), "entrainment is horizontal"
+    # within the reach of the axis the inflow falls linearly to nothing: u_r ~ -r
+    near = np.array([[0.5 * H, 1.0, 0.0], [0.0, 1.0, 0.25 * H], [0.0, 1.0, 0.0]])
+    np.testing.assert_allclose(fire.axial_normals(near, H), [[-0.5, 0, 0], [0, 0, -0.25], [0, 0, 0]])
     v = np.zeros_like(x)
     v[:, 1] = 2.0
     v[-1, 1] = -1.0  # falling gas entrains nothing
@@ -88,6 +92,10 @@ def test_entrainment_points_inwards_at_alpha_times_the_rise_speed():
     speed = np.linalg.norm(u, axis=1)
     assert speed[-2] == pytest.approx(0.1 * 2.0 * e[-2]) and speed[-1] == 0.0
     assert e[-2] > e[:400].mean(), "the ring is more exposed than the core"
+    # a step as long as reach / speed carries gas at most onto the axis, never across it
+    moved = near[:2] + (H / 2.0) * fire.entrainment_velocity(np.tile([0.0, 2.0, 0.0], (2, 1)), np.ones(2),
+                                                              fire.axial_normals(near[:2], H), 1.0)
+    assert np.all(moved[:, [0, 2]] * near[:2, [0, 2]] >= -1e-15)
 
 
 def test_puffing_rings_flow_up_inside_down_outside_and_pinch_below():
