@@ -48,6 +48,17 @@ def spiky_grad_scale_c(r: float, h: float, coef: float) -> float:
 
 
 @nb.njit(**_JIT)
+def spiky_grad_scale_v(r: float, h: float, coef: float) -> float:
+    """:func:`spiky_grad_scale_c`, the same value bit for bit (NaN included), with no branch
+    around its division: numba guards a division by a possible zero with a branch that keeps
+    a loop over pairs from vectorising, so the divisor is 1 where the result is 0."""
+    outside = r >= h or r <= 0.0
+    d = h - r
+    s = coef * d * d / (1.0 if outside else r)
+    return 0.0 if outside else s
+
+
+@nb.njit(**_JIT)
 def spiky_grad_scale(r: float, h: float) -> float:
     """eq. 2.15 as a scalar: grad W(r, h) = s(|r|) * r with s = -45 / (pi h^6) (h - |r|)^2 / |r|.
 

@@ -11,7 +11,7 @@ import numba as nb
 import numpy as np
 
 from .jit import kernel
-from .kernels import poly6_c, poly6_coef, spiky_coef, spiky_grad_scale_c
+from .kernels import poly6_c, poly6_coef, spiky_coef, spiky_grad_scale_v
 
 
 # --------------------------------------------------------------------------- per-pair geometry
@@ -52,24 +52,40 @@ class PairBuffers:
 @kernel
 def constraint_lambda_pairs(pts, n, offsets, indices, mass, psi, h, rho0, eps, rho_out, lam_out,
                             c_out, keep_w, w_out, gs_out):
-    """:func:`constraint_lambda` (eqs. 2.33-2.35), also keeping each pair's spiky scale (and,
-    with ``keep_w``, its Poly6 weight) for :func:`constraint_delta_pairs` at the same
-    positions."""
+    """:func:`constraint_lambda` (eqs. 2.33-2.35), also keeping each pair's spiky scale and
+    Poly6 weight for :func:`constraint_delta_pairs` at the same positions (``w_out``, one entry
+    a pair, is written whatever ``keep_w`` says: the pass's own scratch where s_corr is off)."""
     h2 = h * h
     wc = poly6_coef(h)
     sc = spiky_coef(h)
     inv_rho0 = 1.0 / rho0
     w0 = poly6_c(0.0, h2, wc)
     for i in nb.prange(n):
+        xi = pts[i, 0]
+        yi = pts[i, 1]
+        zi = pts[i, 2]
+        first = np.uint64(offsets[i])
+        stop = np.uint64(offsets[i + 1])
+        # Three passes over the row: r^2 of each pair (the gathers), then both kernel weights
+        # over the row in one loop that LLVM vectorises (the square root and the division,
+        # the pass's dearest operations, four pairs at a time), then the sums in the row's
+        # order.  Each value is the same expression as in one pass, so the same bits.
+        for e in range(first, stop):
+            ju = np.uint64(indices[e])
+            dx = xi - pts[ju, 0]
+            dy = yi - pts[ju, 1]
+            dz = zi - pts[ju, 2]
+            gs_out[e] = dx * dx + dy * dy + dz * dz  # r^2, for the next loop
+        for e in range(first, stop):
+            r2 = gs_out[e]
+            w_out[e] = poly6_c(r2, h2, wc)
+            gs_out[e] = spiky_grad_scale_v(math.sqrt(r2), h, sc)
         s = mass * w0
         gx = 0.0
         gy = 0.0
         gz = 0.0
         sum_sq = 0.0
-        xi = pts[i, 0]
-        yi = pts[i, 1]
-        zi = pts[i, 2]
-        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
+        for e in range(first, stop):
             j = indices[e]
             ju = np.uint64(j)
             dx = xi - pts[ju, 0]
@@ -77,13 +93,8 @@ def constraint_lambda_pairs(pts, n, offsets, indices, mass, psi, h, rho0, eps, r
             dz = zi - pts[ju, 2]
             r2 = dx * dx + dy * dy + dz * dz
             mj = mass if j < n else psi[np.uint64(j - n)]
-            w = poly6_c(r2, h2, wc)
-            gsc = spiky_grad_scale_c(math.sqrt(r2), h, sc)
-            gs_out[e] = gsc
-            if keep_w:
-                w_out[e] = w
-            s += mj * w  # eq. 2.2
-            g = gsc * mj * inv_rho0  # eq. 2.34
+            s += mj * w_out[e]  # eq. 2.2
+            g = gs_out[e] * mj * inv_rho0  # eq. 2.34
             gx += g * dx
             gy += g * dy
             gz += g * dz
@@ -143,21 +154,26 @@ def density_pairs(pts, n, offsets, indices, mass, psi, h, rho_out, w_out, gs_out
     sc = spiky_coef(h)
     w0 = poly6_c(0.0, h2, wc)
     for i in nb.prange(n):
-        s = mass * w0
         xi = pts[i, 0]
         yi = pts[i, 1]
         zi = pts[i, 2]
-        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
-            j = indices[e]
-            ju = np.uint64(j)
+        first = np.uint64(offsets[i])
+        stop = np.uint64(offsets[i + 1])
+        # as in constraint_lambda_pairs: r^2, then the weights vectorised, then the sum
+        for e in range(first, stop):
+            ju = np.uint64(indices[e])
             dx = xi - pts[ju, 0]
             dy = yi - pts[ju, 1]
             dz = zi - pts[ju, 2]
-            r2 = dx * dx + dy * dy + dz * dz
-            w = poly6_c(r2, h2, wc)
-            w_out[e] = w
-            gs_out[e] = spiky_grad_scale_c(math.sqrt(r2), h, sc)
-            s += (mass if j < n else psi[np.uint64(j - n)]) * w
+            gs_out[e] = dx * dx + dy * dy + dz * dz  # r^2, for the next loop
+        for e in range(first, stop):
+            r2 = gs_out[e]
+            w_out[e] = poly6_c(r2, h2, wc)
+            gs_out[e] = spiky_grad_scale_v(math.sqrt(r2), h, sc)
+        s = mass * w0
+        for e in range(first, stop):
+            j = indices[e]
+            s += (mass if j < n else psi[np.uint64(j - n)]) * w_out[e]
         rho_out[i] = s
 
 

@@ -1,6 +1,7 @@
-"""The pair kernels of flamecli/sph/pairs.py before the unsigned-index round (at 5e7a9b2), kept
-as the reference: tests/solver/test_speed_kernels.py checks that today's kernels equal them bit
-for bit, serial and parallel.  Nothing in flamecli/ imports this file.  Its docstring then:
+"""The pair kernels of flamecli/sph/pairs.py before the unsigned-index round (at 5e7a9b2; one pass
+a row), kept as the reference: tests/solver/test_speed_kernels.py checks that today's kernels
+(unsigned indices, the lambda and density kernels in three passes a row) equal them bit for
+bit, serial and parallel.  Nothing in flamecli/ imports this file.  Its docstring then:
 
 The PBF and velocity stages from per-pair kernel weights kept within a step (thesis eqs.
 2.2, 2.13, 2.33-2.38): the forms the solver runs.  The direct forms they replace, which

@@ -193,17 +193,25 @@ def _pair_runs(mod, pts, n, psi, vel, nbrs, keep_w, scorr_k, dispatch):
     return out + [rho, w, gs, omega, v_new]
 
 
-@pytest.mark.parametrize("order", ["lattice", "cell"])
+@pytest.mark.parametrize("order", ["lattice", "cell", "moved"])
 @pytest.mark.parametrize("scorr_k", [0.0, 0.001])
 @pytest.mark.parametrize("dispatch", DISPATCHES)
 def test_pair_kernels_equal_the_previous_kernels(order, scorr_k, dispatch):
+    """Since the unsigned-index round (6e89a37) and the three-pass lambda and density kernels
+    after it.  "moved": a few coincident points (r = 0, where the spiky gradient is 0) and
+    listed pairs pushed beyond h before the kernels run (both weights 0)."""
     pts, n = cloud(9)
     if order == "cell":
         pts = _in_cell_order(pts, n)
     psi = RHO0 * pbf.boundary_volumes(pts[n:], H)
     vel = np.random.default_rng(10).normal(0.0, 0.3, (n, 3))
+    if order == "moved":
+        pts[1:6] = pts[0]  # coincident points
     nbrs = GridNeighbours().find(pts, H, n)
     assert (nbrs.indices >= n).any(), "the cloud must touch its floor"
+    if order == "moved":
+        pts = pts.copy()
+        pts[n // 2 : n // 2 + 40] += 0.6 * H  # listed pairs now beyond h
     want = _pair_runs(pairs_before, pts, n, psi, vel, nbrs, scorr_k > 0, scorr_k, dispatch)
     got = _pair_runs(pairs, pts, n, psi, vel, nbrs, scorr_k > 0, scorr_k, dispatch)
     for k, (a, b) in enumerate(zip(got, want)):
@@ -241,3 +249,18 @@ def test_heat_assembly_equals_the_previous_kernel(rows, dispatch):
             for a, b in zip(got, want):
                 np.testing.assert_array_equal(bits(a), bits(b), err_msg=f"{order}, k uniform {uniform}")
     assert np.count_nonzero(want[0]) > n  # real off-diagonal entries
+
+
+def test_the_branch_free_spiky_scale_equals_the_kernel():
+    """kernels.spiky_grad_scale_v (the pair loops' vectorisable form) against spiky_grad_scale_c,
+    bit for bit, at and around the ends of its support, signed zeros and non-finite r."""
+    from flamecli.sph.kernels import spiky_coef, spiky_grad_scale_c, spiky_grad_scale_v
+
+    sc = spiky_coef(H)
+    rng = np.random.default_rng(14)
+    rs = [0.0, -0.0, 5e-324, 1e-300, H, np.nextafter(H, 0.0), np.nextafter(H, 1.0), 2 * H, -H,
+          np.nan, np.inf, -np.inf, *rng.uniform(0.0, 1.2 * H, 200)]
+    for r in rs:
+        want = np.float64(spiky_grad_scale_c(r, H, sc))
+        got = np.float64(spiky_grad_scale_v(r, H, sc))
+        assert bits(np.array([got])) == bits(np.array([want])), r
