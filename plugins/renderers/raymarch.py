@@ -20,11 +20,13 @@ class RaymarchRenderer:
     name = "raymarch"
     version = "1"
     params = (
-        Param("step", 1.0, "sample spacing along each ray, in voxels (smaller: closer to the "
+        # 2 voxels (was 1): on the default preset's standard render every look metric moved by
+        # under 2% (flicker 1.1%, the most) for 1.2x less marching (docs/speed.md)
+        Param("step", 2.0, "sample spacing along each ray, in voxels (smaller: closer to the "
               "exact integral, slower)", "voxels", 0.01, 16.0, group="raymarch"),
     )
 
-    def __init__(self, step: float = 1.0, **_ignored: Any) -> None:
+    def __init__(self, step: float = 2.0, **_ignored: Any) -> None:
         self.step = float(step)
 
     def check(self) -> dict:
