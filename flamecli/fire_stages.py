@@ -28,7 +28,14 @@ class FireStages:
 
     def _entrainment(self) -> None:
         s = self.state
-        normals = fire.axial_normals(s.x, self.h)  # towards the axis, u_r ~ -r within h of it
+        nb = self._nbrs
+        share = self.params["entrainment_axial"]
+        axial = fire.axial_normals(s.x, self.h) if share > 0.0 else None  # u_r ~ -r within h of the axis
+        local = None
+        if share < 1.0:
+            local = np.empty((s.n, 3))
+            fire.inward_normals(s.x, s.n, nb.offsets, nb.indices, self.h, local, dispatch=self.dispatch)
+        normals = fire.entrainment_directions(local, axial, share)
         s.x[:] += self.dt * fire.entrainment_velocity(s.v, self._exposure(), normals, self.params["entrainment"])
 
     def _flow_rng(self, salt: int) -> np.random.Generator:

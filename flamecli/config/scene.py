@@ -105,8 +105,12 @@ CORE_PARAMS: tuple[Param, ...] = (
           "90th percentile); the edges and the top burn out first, so the flame narrows to a "
           "tip; 0: off", "1/s", 0.0, 1e4, group=_x),
     Param("entrainment", 0.1, "alpha of the air the rising plume entrains (Morton, Taylor & "
-          "Turner 1956: about 0.1): exposed gas is carried towards the flame's axis at alpha v_y e; "
+          "Turner 1956: about 0.1): exposed gas is carried inwards at alpha v_y e; "
           "0: off", "", 0.0, 2.0, group=_x),
+    Param("entrainment_axial", 0.5, "share of the entrained inflow directed at the flame's axis "
+          "(MTT's radial inflow: a calm flame), the rest towards the nearest gas (a thinner, "
+          "pointed tip, but its sparse gas clumps and flickers); docs/look.md, decision 16",
+          "", 0.0, 1.0, group=_x),
     Param("puffing", 0.0, "circulation of the vortex rings shed at f = 0.48 sqrt(g / D) "
           "(Cetegen & Ahmed 1993), in units of sqrt(g D) D; the mapper sets it from turbulence "
           "(puffing_gain); 0: off", "", 0.0, 10.0, group=_x),

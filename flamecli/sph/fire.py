@@ -20,8 +20,10 @@ is modelled here from the gas particles' own state:
   (``T_amb + (T - T_amb) exp(-k_s e_i dt)``: never below T_amb, stable for any dt).  The
   edges and the thinning top burn out first, so the flame narrows to a tip;
 * **entrainment**: the rising plume draws air in at ``alpha`` times its rise speed (Morton,
-  Taylor & Turner 1956, alpha about 0.1): exposed gas is carried horizontally towards the
-  flame's axis (:func:`axial_normals`) at ``alpha max(v_y, 0) e_i``;
+  Taylor & Turner 1956, alpha about 0.1): exposed gas is carried horizontally at
+  ``alpha max(v_y, 0) e_i``, partly towards the flame's axis (:func:`axial_normals`), partly
+  towards the bulk (the local inward normal ``sum_j (x_j - x_i) W_ij``,
+  :func:`inward_normals`), in the shares of ``entrainment_axial``;
 * **puffing**: the toroidal vortices that buoyancy rolls up at a flame's edge and that pinch
   it periodically.  They do not emerge here (no ambient air to roll up), so this stage ties
   them to the measured law (Cetegen & Ahmed 1993): rings of radius R are shed at the emitter
@@ -45,6 +47,7 @@ import numba as nb
 import numpy as np
 
 from .jit import kernel
+from .kernels import poly6_c, poly6_coef
 
 #: The percentile of the flame's SPH densities that counts as "fully surrounded" ...
 SURFACE_PERCENTILE = 90.0
@@ -110,11 +113,8 @@ def axial_normals(x: np.ndarray, reach: float) -> np.ndarray:
     the converging flow ``u_r ~ -r`` and a step shorter than ``reach / speed`` never carries
     gas across the axis.
 
-    Decision (docs/look.md, 16): the plume's entrained air flows in radially, towards its axis
-    (Morton, Taylor & Turner 1956), not towards the nearest gas: the local direction (the
-    horizontal part of ``sum_j (x_j - x_i) W_ij``) pulled the sparse gas of the tip into
-    clumps, and the calm default flame flickered 7% (standard set-up, seeds 3 and 4:
-    0.072 / 0.076, 4-5 Hz noise); towards the axis, 0.042 / 0.040."""
+    Decision (docs/look.md, 16): MTT's entrained air flows in radially, towards the plume's
+    axis; :func:`entrainment_directions` mixes this with the local surface normal."""
     out = np.zeros((len(x), 3))
     if len(x):
         r = np.hypot(x[:, 0], x[:, 2])
@@ -122,6 +122,52 @@ def axial_normals(x: np.ndarray, reach: float) -> np.ndarray:
         out[:, 0] = -x[:, 0] * scale
         out[:, 2] = -x[:, 2] * scale
     return out
+
+
+@kernel
+def inward_normals(x, n, offsets, indices, h, out):
+    """Unit horizontal direction towards the gas around each particle: the (x, z) part of
+    ``sum_j (x_j - x_i) W(x_i - x_j, h)`` over fluid neighbours, normalised (0 where none)."""
+    coef = poly6_coef(h)
+    h2 = h * h
+    for i in nb.prange(n):
+        sx = 0.0
+        sz = 0.0
+        for e in range(offsets[i], offsets[i + 1]):
+            j = indices[e]
+            if j >= n:
+                continue
+            dx = x[j, 0] - x[i, 0]
+            dy = x[j, 1] - x[i, 1]
+            dz = x[j, 2] - x[i, 2]
+            w = poly6_c(dx * dx + dy * dy + dz * dz, h2, coef)
+            sx += dx * w
+            sz += dz * w
+        norm = math.sqrt(sx * sx + sz * sz)
+        if norm > 0.0:
+            out[i, 0] = sx / norm
+            out[i, 1] = 0.0
+            out[i, 2] = sz / norm
+        else:
+            out[i, 0] = 0.0
+            out[i, 1] = 0.0
+            out[i, 2] = 0.0
+
+
+def entrainment_directions(local: np.ndarray, axial: np.ndarray, axial_share: float) -> np.ndarray:
+    """The inflow's direction: ``w n_local + (1 - w) n_axis`` with ``w = 1 - axial_share``.
+
+    Decision (docs/look.md, 16): towards the nearest gas alone (:func:`inward_normals`),
+    the inflow thins the tip into a point but pulls its sparse gas into clumps that form and
+    break (the calm default flickered 5.4%, 1.26 pieces, standard set-up, seed 3); towards
+    the axis alone (:func:`axial_normals`, MTT's radial inflow) the flame is calm (3.2%, 1.03)
+    but its tip blunt (tip width 0.152, candle taper 0.37).  Half of each (the default):
+    4.0%, 1.07 pieces, taper 0.336, tip 0.114; candle 0.339 / 0.124, 3.4%."""
+    if axial_share <= 0.0:
+        return local
+    if axial_share >= 1.0:
+        return axial
+    return (1.0 - axial_share) * local + axial_share * axial
 
 
 def entrainment_velocity(v: np.ndarray, e: np.ndarray, normals: np.ndarray, alpha: float) -> np.ndarray:

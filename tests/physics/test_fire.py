@@ -98,6 +98,31 @@ def test_entrainment_flows_towards_the_axis_at_alpha_times_the_rise_speed():
     assert np.all(moved[:, [0, 2]] * near[:2, [0, 2]] >= -1e-15)
 
 
+def test_entrainment_towards_the_nearest_gas_and_the_mix_of_the_two_directions():
+    # the column off centre: the local normal points at it, not at the axis
+    rng = np.random.default_rng(0)
+    core = rng.uniform(-0.15, 0.15, (400, 3)) + [0.1, 1.0, 0.0]
+    stray = np.array([[0.1, 1.0, 0.3], [0.1, 1.0, -0.3]])  # beside the column, off the axis's line
+    x = np.vstack([core, stray])
+    rho, nbrs = densities(x)
+    local = np.empty((len(x), 3))
+    fire.inward_normals(x, len(x), nbrs.offsets, nbrs.indices, H, local)
+    assert local[-2, 2] < -0.9 and local[-1, 2] > 0.9, "towards the column"
+    assert np.all(local[:, 1] == 0)
+    axial = fire.axial_normals(x, H)
+    assert axial[-2, 0] < 0 and axial[-1, 0] < 0, "towards the axis, which is not where the column is"
+    assert fire.entrainment_directions(local, axial, 0.0) is local
+    assert fire.entrainment_directions(local, axial, 1.0) is axial
+    half = fire.entrainment_directions(local, axial, 0.5)
+    np.testing.assert_allclose(half, 0.5 * local + 0.5 * axial)
+    quarter = fire.entrainment_directions(local, axial, 0.25)
+    np.testing.assert_allclose(quarter, 0.75 * local + 0.25 * axial)
+    # the stage: off at alpha 0, and its share parameter in the scene
+    from flamecli.config.scene import CORE_PARAMS
+    share = next(p for p in CORE_PARAMS if p.name == "entrainment_axial")
+    assert share.low == 0.0 and share.high == 1.0
+
+
 def test_puffing_rings_flow_up_inside_down_outside_and_pinch_below():
     rng = np.random.default_rng(1)
     puff = fire.Puffing(strength=1.0, radius=0.3, gravity=9.8, base_height=0.0, rng=rng)
