@@ -197,25 +197,34 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, unifo
         kp = k[p]
         xp, yp, zp = x[p, 0], x[p, 1], x[p, 2]
         inv_rho_p = inv_rho[p]
+        # Three passes over the row, as in sph/pairs.py's lambda pass: r^2 of each entry
+        # (the gathers), then eq. 2.16's Laplacian over the row in a loop LLVM vectorises
+        # (the square root, four entries at a time), then the entries and the diagonal's sum
+        # in column order.  The same expressions, so the same bits.
+        for jj in range(start, stop):
+            q = np.uint64(indices[jj])
+            dx = xp - x[q, 0]
+            dy = yp - x[q, 1]
+            dz = zp - x[q, 2]
+            data[jj] = dx * dx + dy * dy + dz * dz
+        for jj in range(start, stop):
+            r = math.sqrt(data[jj])
+            data[jj] = 0.0 if r >= h else lap_c * (h - r)  # viscosity_laplacian_c, branch-free
         diag = 0.0
         for jj in range(start, stop):
             if jj == diag_at:
                 continue
             q = np.uint64(indices[jj])
-            dx = xp - x[q, 0]
-            dy = yp - x[q, 1]
-            dz = zp - x[q, 2]
-            r = math.sqrt(dx * dx + dy * dy + dz * dz)
             a = 0.0
             if uniform_k:
                 if conducting:
-                    a = coef_hk * viscosity_laplacian_c(r, h, lap_c) * (inv_rho_p * inv_rho[q])  # eq. 2.44
+                    a = coef_hk * data[jj] * (inv_rho_p * inv_rho[q])  # eq. 2.44
             else:
                 kq = k[q]
                 ksum = kp + kq
                 if ksum != 0.0:
                     hk = 4.0 * (kp * kq) / ksum  # harmonic-mean conductivity of eq. 2.39
-                    a = coef * hk * viscosity_laplacian_c(r, h, lap_c) * (inv_rho_p * inv_rho[q])  # eq. 2.44
+                    a = coef * hk * data[jj] * (inv_rho_p * inv_rho[q])  # eq. 2.44
             data[jj] = -a
             diag += a
         data[diag_at] = diag

@@ -233,10 +233,17 @@ def _shuffled_rows(nbrs, seed):
 @pytest.mark.parametrize("rows", ["ascending", "shuffled"])
 @pytest.mark.parametrize("dispatch", DISPATCHES)
 def test_heat_assembly_equals_the_previous_kernel(rows, dispatch):
+    """Since the unsigned-index round (8791a59) and the three passes a row after it.  "moved":
+    coincident points and listed pairs pushed beyond h (a Laplacian of 0) after the search, as
+    the heat stage's end-of-step positions are against the step's neighbour lists."""
     pts, n = cloud(11)
-    for order in ("lattice", "cell"):
-        p = _in_cell_order(pts, n) if order == "cell" else pts
+    for order in ("lattice", "cell", "moved"):
+        p = _in_cell_order(pts, n) if order != "lattice" else pts.copy()
+        if order == "moved":
+            p[1:6] = p[0]
         nbrs = GridNeighbours().find(p, H, n)
+        if order == "moved":
+            p[n // 2 : n // 2 + 40] += 0.6 * H
         offsets, indices = (nbrs.offsets, nbrs.indices) if rows == "ascending" else _shuffled_rows(nbrs, 12)
         rng = np.random.default_rng(13)
         rho = RHO0 * rng.uniform(0.8, 1.2, n)
