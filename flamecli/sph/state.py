@@ -93,8 +93,8 @@ class ParticleState:
         idx = np.flatnonzero(keep)
         removed = self.n - len(idx)
         if removed:
-            for arr in self._arrays.values():
-                arr[: len(idx)] = arr[idx]
+            for arr in self._arrays.values():  # in place, by one compiled loop (was arr[idx]: a fresh array a field)
+                compact_rows(idx, arr.reshape(arr.shape[0], -1))
             self.n = len(idx)
         return removed
 
@@ -132,3 +132,19 @@ def gather_rows(order, rows, scratch):
     for i in nb.prange(n):
         for a in range(width):
             rows[i, a] = scratch[i, a]
+
+
+@nb.njit(cache=True)
+def compact_rows(idx, rows):
+    """``rows[:m] = rows[idx]`` in place (``m = len(idx)``, ``idx`` ascending, so a row is read
+    before it is overwritten), from the first row that moves: a copy, so bit-identical to
+    NumPy's fancy indexing.  Serial: each row may read one that an earlier one moved from."""
+    m = idx.shape[0]
+    width = rows.shape[1]
+    first = 0
+    while first < m and idx[first] == first:
+        first += 1
+    for i in range(first, m):
+        src = np.uint64(idx[i])  # unsigned: no wrap-around checks
+        for a in range(width):
+            rows[i, a] = rows[src, a]

@@ -1,6 +1,7 @@
 """Kernels rewritten for speed (issue 14) against the kernels they replace, bit for bit: the heat
 assembly's uniform-conductivity path against its per-pair path, the state's compiled
-permutation (the reorder stage) against NumPy's fancy indexing, and the grid search, the pair
+permutation (the reorder stage) and compaction (the deletion stage) against NumPy's fancy
+indexing, and the grid search, the pair
 kernels and the heat assembly against their forms before the unsigned-index round
 (tests/solver/grid_before.py, pairs_before.py, heat_before.py).  Nothing here times anything:
 speed is measured by ``flame bench`` (docs/speed.md)."""
@@ -114,6 +115,32 @@ def test_permute_equals_numpy_fancy_indexing(n, dispatch):
     assert np.shares_memory(view, s._arrays["x"]) and np.array_equal(view, want["x"][:n])
     with pytest.raises(ValueError):
         s.permute(order[:-1])
+
+
+@pytest.mark.parametrize("pattern", ["none", "first", "last", "every third", "all", "random"])
+def test_compact_equals_numpy_fancy_indexing(pattern):
+    n = 1000
+    s = _state(n, 2)
+    keep = np.ones(n, dtype=bool)
+    if pattern == "first":
+        keep[0] = False
+    elif pattern == "last":
+        keep[-1] = False
+    elif pattern == "every third":
+        keep[::3] = False
+    elif pattern == "all":
+        keep[:] = False
+    elif pattern == "random":
+        keep = np.random.default_rng(3).random(n) < 0.9
+    want = {name: arr.copy() for name, arr in s._arrays.items()}
+    idx = np.flatnonzero(keep)
+    for arr in want.values():
+        arr[: len(idx)] = arr[idx]  # the compaction before this round
+    view = s.x
+    assert s.compact(keep) == n - len(idx) and s.n == len(idx)
+    for name, arr in s._arrays.items():
+        np.testing.assert_array_equal(bits(arr), bits(want[name]), err_msg=name)  # rows past n untouched too
+    assert np.shares_memory(view, s._arrays["x"])
 
 
 # --------------------------------------------------------------------------- the grid search's rows
