@@ -58,7 +58,10 @@ class CalibratedMapper:
         out = calibration.evaluate(cal, knobs)
         out["emitter_radius"] = radius
         out["emission_rate"] = cal["emission_per_area"] * radius ** 2  # eq. 2.48: n ~ R^2
-        # the unsteady stages beyond the thesis follow the turbulence knob from off to full
-        out["puffing"] = knobs["turbulence"] * fixed["puffing_gain"]
+        # the unsteady stages beyond the thesis follow the turbulence knob from off to full;
+        # puffing as its square (docs/look.md, 17): a calm flame (turbulence <= 0.1) puffs at
+        # most 1% of the full circulation, and the visible flicker, which saturates above
+        # half the full circulation, still rises between 0.5 and 1
+        out["puffing"] = knobs["turbulence"] ** 2 * fixed["puffing_gain"]
         out["curl_noise"] = knobs["turbulence"] * fixed["curl_noise_gain"]
         return out

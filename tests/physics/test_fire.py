@@ -252,3 +252,14 @@ def test_the_luminous_core_follows_its_profile_at_emission(exponent):
     np.testing.assert_allclose(drop, 0.8 * r ** exponent, rtol=1e-12, atol=1e-12)
     assert fire.core_temperature(1.0, 1000.0, 650.0, 0.8, exponent) == pytest.approx(1000.0 - 0.8 * 350.0)
     assert fire.core_temperature(0.5, 1000.0, 650.0, 0.8, exponent) == pytest.approx(1000.0 - 0.8 * 350.0 * 0.5 ** exponent)
+
+
+def test_the_mapper_puffs_as_turbulence_squared():
+    # decision 17 of docs/look.md: calm at 0.1 (1% of the full circulation), full at 1
+    from flamecli.config.presets import load_preset
+
+    scene = load_preset("default")
+    gain = scene.resolve()["puffing_gain"]
+    for t in (0.0, 0.1, 0.5, 1.0):
+        params = scene.with_changes(knobs={"turbulence": t}).resolve()
+        assert params["puffing"] == pytest.approx(t * t * gain), t
