@@ -216,8 +216,71 @@ def adaptive_radii(positions: np.ndarray, radius: float, neighbours: int = 0,
     from scipy.spatial import cKDTree
 
     k = min(int(neighbours), len(x))
-    d, _ = cKDTree(x).query(x, k=[k])  # the k-th nearest, the particle itself the first
-    return np.clip(d[:, 0], radius, radius * max_scale)
+    # Speed (docs/speed.md): most particles (95% of the default flame's) have their k-th
+    # nearest within ``radius``, where the clip gives ``radius`` whatever the distance; a
+    # compiled cell search finds those by counting, and the tree is asked only for the rest.
+    # The count only undercounts (strictly inside a radius shrunk by 1e-12), so a particle
+    # it calls crowded has its k-th nearest within ``radius`` by any rounding: bit-identical.
+    sparse = np.ones(len(x), dtype=bool)
+    if radius > 0 and np.isfinite(x).all():
+        sparse = ~_crowded(x, float(radius), k)
+    if sparse.any():
+        d, _ = cKDTree(x).query(x[sparse], k=[k])  # the k-th nearest, the particle itself the first
+        radii[sparse] = np.clip(d[:, 0], radius, radius * max_scale)
+    return radii
+
+
+@nb.njit(cache=True, nogil=True)
+def _crowded(x, radius, k):  # pragma: no cover - compiled
+    # crowded[p]: at least k points (p itself included) strictly within radius * (1 - 1e-12)
+    # of p (squared distance ``(dx^2 + dy^2) + dz^2``); cells a little wider than the radius,
+    # so the 3 x 3 x 3 cells around p's hold every such point (a point missed by rounding
+    # only leaves p to the exact path)
+    n = x.shape[0]
+    crowded = np.zeros(n, dtype=np.bool_)
+    cell = radius * 1.0001
+    r2 = radius * radius * (1.0 - 1e-12)
+    lo = np.empty(3)
+    span = np.empty(3, dtype=np.int64)
+    cells = 1.0
+    for a in range(3):
+        lo[a] = x[:, a].min()
+        extent = math.floor((x[:, a].max() - lo[a]) / cell) + 1.0
+        cells *= extent
+        if cells > 64.0 * n + 4096.0:  # far-flung points: no grid (every particle takes the exact path)
+            return crowded
+        span[a] = int(extent)
+    keys = np.empty(n, dtype=np.int64)
+    for p in range(n):
+        cx = int(math.floor((x[p, 0] - lo[0]) / cell))
+        cy = int(math.floor((x[p, 1] - lo[1]) / cell))
+        cz = int(math.floor((x[p, 2] - lo[2]) / cell))
+        keys[p] = (cz * span[1] + cy) * span[0] + cx
+    order = np.argsort(keys, kind="mergesort")
+    sorted_keys = keys[order]
+    for p in range(n):
+        cx = int(math.floor((x[p, 0] - lo[0]) / cell))
+        cy = int(math.floor((x[p, 1] - lo[1]) / cell))
+        cz = int(math.floor((x[p, 2] - lo[2]) / cell))
+        count = 0
+        for z in range(max(cz - 1, 0), min(cz + 2, span[2])):
+            for y in range(max(cy - 1, 0), min(cy + 2, span[1])):
+                row = (z * span[1] + y) * span[0]
+                a = np.searchsorted(sorted_keys, row + max(cx - 1, 0))
+                b = np.searchsorted(sorted_keys, row + min(cx + 1, span[0] - 1), side="right")
+                for e in range(a, b):
+                    q = order[e]
+                    dx = x[q, 0] - x[p, 0]
+                    dy = x[q, 1] - x[p, 1]
+                    dz = x[q, 2] - x[p, 2]
+                    if (dx * dx + dy * dy) + dz * dz < r2:
+                        count += 1
+                if count >= k:
+                    break
+            if count >= k:
+                break
+        crowded[p] = count >= k
+    return crowded
 
 
 def motion_samples(positions: np.ndarray, velocities: np.ndarray, radii: np.ndarray, shutter_time: float,

@@ -1,0 +1,59 @@
+"""Render-side functions rewritten for speed (issue 14, docs/speed.md) against their previous
+forms, bit for bit: each ``*_before`` below is the function as it was before the rewrite."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flamecli.render import volume
+
+
+# --------------------------------------------------------------------------- adaptive radii
+def adaptive_radii_before(positions, radius, neighbours=0, max_scale=1.0):
+    """flamecli/render/volume.py's adaptive_radii at 30a8d73: one tree query for every particle."""
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    radii = np.full(len(x), float(radius))
+    if neighbours <= 1 or max_scale <= 1.0 or len(x) < 2:
+        return radii
+    k = min(int(neighbours), len(x))
+    d, _ = cKDTree(x).query(x, k=[k])
+    return np.clip(d[:, 0], radius, radius * max_scale)
+
+
+def _flame_like(n, seed):
+    """A dense base and a stretched, sparse column above it, with a few strays."""
+    rng = np.random.default_rng(seed)
+    base = rng.normal(0.0, 0.08, (n // 2, 3))
+    column = rng.normal(0.0, 0.12, (n - n // 2, 3)) * np.array([1.0, 6.0, 1.0]) + np.array([0.0, 0.8, 0.0])
+    x = np.concatenate([base, column])
+    x[:3] += np.array([[5.0, 0.0, 0.0], [0.0, 9.0, 0.0], [0.0, 0.0, -4.0]])  # strays
+    return x
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("neighbours,max_scale", [(12, 1.5), (24, 2.5), (2, 10.0), (12, 1.0), (0, 1.5)])
+def test_adaptive_radii_equal_previous(seed, neighbours, max_scale):
+    x = _flame_like(1500, seed)
+    for radius in (0.02, 0.14, 0.5):
+        got = volume.adaptive_radii(x, radius, neighbours, max_scale)
+        np.testing.assert_array_equal(got, adaptive_radii_before(x, radius, neighbours, max_scale))
+
+
+def test_adaptive_radii_edge_cases_equal_previous():
+    rng = np.random.default_rng(5)
+    lattice = np.stack(np.meshgrid(*[np.arange(8) * 0.05] * 3, indexing="ij"), -1).reshape(-1, 3)
+    cases = [
+        lattice,  # exact distances on the radius: ties at the boundary
+        np.concatenate([lattice, lattice[:40]]),  # coincident points
+        rng.random((30, 3)),  # fewer points than neighbours
+        np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+        np.array([[0.0, 0.0, 0.0], [1e12, 0.0, 0.0], [0.1, 0.0, 0.0]]),  # far-flung: no grid
+        rng.random((500, 3)) * np.array([1e-3, 1.0, 1e-3]),  # a thin line
+    ]
+    for x in cases:
+        for radius in (0.05, 0.1, 0.0500001, 0.3):
+            for neighbours in (3, 12, 40):
+                got = volume.adaptive_radii(x, radius, neighbours, 1.5)
+                np.testing.assert_array_equal(got, adaptive_radii_before(x, radius, neighbours, 1.5))
