@@ -133,26 +133,53 @@ def corner_occupancy(filled: np.ndarray) -> np.ndarray:
     """``corners[z, y, x]`` is 1 where a sample whose lower interpolation corner is voxel
     ``(x, y, z)`` can touch a filled voxel: that voxel or the next one along any axes (its
     2 x 2 x 2 interpolation corners), as uint8."""
-    m = filled.copy()
-    for axis in range(3):
-        shifted = np.zeros_like(m)
-        src = [slice(None)] * 3
-        dst = [slice(None)] * 3
-        src[axis] = slice(1, None)
-        dst[axis] = slice(0, -1)
-        shifted[tuple(dst)] = m[tuple(src)]
-        m |= shifted
-    return m.astype(np.uint8)
+    return _corners(np.ascontiguousarray(filled, dtype=np.bool_).view(np.uint8))
 
 
 def block_occupancy(filled: np.ndarray, block: int = BLOCK) -> np.ndarray:
     """``blocks[bz, by, bx]`` is 1 where a sample whose lower interpolation corner lies in the
     block can touch a filled voxel: the block's voxels and the next one along each axis."""
-    m = corner_occupancy(filled)
-    pads = [(0, (-s) % block) for s in m.shape]
-    m = np.pad(m, pads)
-    nz, ny, nx = (s // block for s in m.shape)
-    return m.reshape(nz, block, ny, block, nx, block).any(axis=(1, 3, 5)).astype(np.uint8)
+    return _blocks(corner_occupancy(filled), int(block))
+
+
+# Speed (docs/speed.md): the two maps in compiled passes along x, y and z over contiguous rows,
+# not NumPy's shifted copies and its reduction over a six-axis reshape.
+@nb.njit(cache=True, nogil=True)
+def _corners(m):  # pragma: no cover - compiled
+    nz, ny, nx = m.shape
+    out = np.empty((nz, ny, nx), dtype=np.uint8)
+    if out.size == 0:
+        return out
+    for z in range(nz):  # along x: the voxel or the next one
+        for y in range(ny):
+            for x in range(nx - 1):
+                out[z, y, x] = m[z, y, x] | m[z, y, x + 1]
+            out[z, y, nx - 1] = m[z, y, nx - 1]
+    for z in range(nz):  # along y
+        for y in range(ny - 1):
+            for x in range(nx):
+                out[z, y, x] |= out[z, y + 1, x]
+    for z in range(nz - 1):  # along z
+        for y in range(ny):
+            for x in range(nx):
+                out[z, y, x] |= out[z + 1, y, x]
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _blocks(corners, block):  # pragma: no cover - compiled
+    nz, ny, nx = corners.shape
+    bz, by, bx = -(-nz // block), -(-ny // block), -(-nx // block)
+    out = np.zeros((bz, by, bx), dtype=np.uint8)
+    for z in range(nz):
+        for y in range(ny):
+            row = out[z // block, y // block]
+            for b in range(bx):
+                v = np.uint8(0)
+                for x in range(b * block, min(b * block + block, nx)):
+                    v |= corners[z, y, x]
+                row[b] |= v
+    return out
 
 
 @nb.njit(fastmath=True, error_model="numpy", cache=True)

@@ -57,3 +57,46 @@ def test_adaptive_radii_edge_cases_equal_previous():
             for neighbours in (3, 12, 40):
                 got = volume.adaptive_radii(x, radius, neighbours, 1.5)
                 np.testing.assert_array_equal(got, adaptive_radii_before(x, radius, neighbours, 1.5))
+
+
+# --------------------------------------------------------------------------- occupancy maps
+def corner_occupancy_before(filled):
+    """flamecli/render/volume.py's corner_occupancy at 30a8d73 (NumPy's shifted copies)."""
+    m = filled.copy()
+    for axis in range(3):
+        shifted = np.zeros_like(m)
+        src = [slice(None)] * 3
+        dst = [slice(None)] * 3
+        src[axis] = slice(1, None)
+        dst[axis] = slice(0, -1)
+        shifted[tuple(dst)] = m[tuple(src)]
+        m |= shifted
+    return m.astype(np.uint8)
+
+
+def block_occupancy_before(filled, block=volume.BLOCK):
+    """flamecli/render/volume.py's block_occupancy at 30a8d73."""
+    m = corner_occupancy_before(filled)
+    pads = [(0, (-s) % block) for s in m.shape]
+    m = np.pad(m, pads)
+    nz, ny, nx = (s // block for s in m.shape)
+    return m.reshape(nz, block, ny, block, nx, block).any(axis=(1, 3, 5)).astype(np.uint8)
+
+
+@pytest.mark.parametrize("shape", [(0, 3, 0), (4, 0, 2), (1, 1, 1), (2, 3, 5), (9, 8, 7), (17, 33, 12), (49, 151, 49)])
+@pytest.mark.parametrize("density", [0.0, 0.002, 0.05, 0.5, 1.0])
+def test_occupancy_maps_equal_previous(shape, density):
+    rng = np.random.default_rng(sum(shape))
+    filled = rng.random(shape) < density
+    corners = volume.corner_occupancy(filled)
+    assert corners.dtype == np.uint8
+    np.testing.assert_array_equal(corners, corner_occupancy_before(filled))
+    for block in (1, 2, volume.BLOCK, 5):
+        blocks = volume.block_occupancy(filled, block)
+        assert blocks.dtype == np.uint8
+        np.testing.assert_array_equal(blocks, block_occupancy_before(filled, block))
+    # a strided view (as the ray marcher passes its padded volume's density > 0)
+    padded = np.pad(rng.random(shape + (2,)) * (rng.random(shape + (2,)) < density), ((1, 1),) * 3 + ((0, 0),))
+    view = padded[..., 0] > 0
+    np.testing.assert_array_equal(volume.block_occupancy(view), block_occupancy_before(view))
+    np.testing.assert_array_equal(volume.corner_occupancy(view), corner_occupancy_before(view))
