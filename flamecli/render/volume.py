@@ -356,8 +356,7 @@ def splat_particles(grid: VolumeGrid, positions: np.ndarray, temperatures: np.nd
                        f"must be above the cool end")
     t = np.clip((T - t_cool) / (t_hot - t_cool), 0.0, 1.0)
     nx, ny, nz = grid.shape
-    rho = np.zeros((nz, ny, nx), dtype=np.float32)
-    rhot = np.zeros((nz, ny, nx), dtype=np.float32)
+    out = np.zeros((nz, ny, nx, 2), dtype=np.float32)  # the Volume's layout, filled in place
     if radii is None:
         radii = np.full(len(x), float(support_radius))
     radii = np.ascontiguousarray(radii, dtype=np.float64).reshape(-1)
@@ -367,8 +366,9 @@ def splat_particles(grid: VolumeGrid, positions: np.ndarray, temperatures: np.nd
     if len(share) != len(x):
         raise ValueError(f"{len(x)} positions but {len(share)} weights")
     if len(x):
-        _splat(x, t, grid.lo, grid.voxel, nx, ny, nz, radii, share * float(particle_mass / rest_density), rho, rhot)
-    out = np.stack([rho, rhot], axis=-1)
+        # the two channels as views: as np.stack of two arrays, without the copy
+        _splat(x, t, grid.lo, grid.voxel, nx, ny, nz, radii, share * float(particle_mass / rest_density),
+               out[..., 0], out[..., 1])
     # clipped gas, in particles (a motion sample counts as its share; any part of one counts)
     outside = share[np.any((x < grid.lo) | (x > grid.hi), axis=1)].sum() if len(x) else 0.0
     return Volume(grid, out, clipped=int(math.ceil(outside - 1e-9)))
