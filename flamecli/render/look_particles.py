@@ -105,12 +105,19 @@ def _draw_discs(image, row, col, rad, weight):  # pragma: no cover - compiled
                 continue
             half = math.sqrt(rest)  # the disc's columns on this row
             j0, j1 = max(int(math.floor(c0 - half)), 0), min(int(math.ceil(c0 + half)), W - 1)
-            for j in range(j0, j1 + 1):
-                q2 = (di2 + (j - c0) ** 2) * inv
-                if q2 <= 1.0:
-                    # the projected poly6 kernel: int (h^2 - r^2 - z^2)^3 dz ~ (1 - q^2)^(7/2)
-                    t = 1.0 - q2
-                    image[i, j] += weight[p] * (t * t * t * math.sqrt(t))
+            if j1 < j0:  # the chord lies left or right of the image
+                continue
+            line = image[i]
+            wp = weight[p]
+            # branch-free and unsigned-indexed, so that the row vectorises (speed, docs/speed.md):
+            # a pixel outside the disc (q^2 > 1) gets t = 0 and adds wp * 0 = 0, which changes
+            # no bit of a sum of non-negative terms
+            for j in range(np.uint64(j0), np.uint64(j1 + 1)):
+                dc = j - c0
+                q2 = (di2 + dc * dc) * inv
+                # the projected poly6 kernel: int (h^2 - r^2 - z^2)^3 dz ~ (1 - q^2)^(7/2)
+                t = max(1.0 - q2, 0.0)
+                line[j] += wp * (t * t * t * math.sqrt(t))
 
 
 def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],

@@ -170,3 +170,50 @@ def test_splat_equal_previous(seed, voxel_over_h):
     assert vol.data.dtype == np.float32 and vol.data.flags.c_contiguous
     assert vol.data[..., 0].max() > 0
     np.testing.assert_array_equal(vol.data, splat_before(grid, x, T, **kw))
+
+
+# --------------------------------------------------------------------------- the particle look's discs
+@nb.njit(cache=False)
+def _draw_discs_before(image, row, col, rad, weight):  # pragma: no cover - compiled
+    """flamecli/render/look_particles.py's _draw_discs at 30a8d73."""
+    H, W = image.shape
+    for p in range(len(row)):
+        r0, c0, rp = row[p], col[p], rad[p]
+        i0, i1 = max(int(math.floor(r0 - rp)), 0), min(int(math.ceil(r0 + rp)), H - 1)
+        inv = 1.0 / (rp * rp)
+        for i in range(i0, i1 + 1):
+            di2 = (i - r0) ** 2
+            rest = rp * rp - di2
+            if rest < 0.0:
+                continue
+            half = math.sqrt(rest)
+            j0, j1 = max(int(math.floor(c0 - half)), 0), min(int(math.ceil(c0 + half)), W - 1)
+            for j in range(j0, j1 + 1):
+                q2 = (di2 + (j - c0) ** 2) * inv
+                if q2 <= 1.0:
+                    t = 1.0 - q2
+                    image[i, j] += weight[p] * (t * t * t * math.sqrt(t))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_draw_discs_equal_previous(seed):
+    from flamecli.render.look_particles import _draw_discs
+
+    rng = np.random.default_rng(seed)
+    H, W = 97, 61
+    n = 800
+    row = rng.uniform(-10.0, H + 10.0, n)
+    col = rng.uniform(-10.0, W + 10.0, n)
+    row[::9] = np.round(row[::9])  # centres on pixels: q^2 exactly 1 on the disc's edge
+    col[::9] = np.round(col[::9])
+    rad = rng.uniform(0.2, 14.0, n)
+    rad[::11] = rng.integers(1, 6, len(rad[::11]))
+    weight = rng.uniform(0.0, 2.0, n)
+    weight[::13] = 0.0
+    row[:4], col[:4], rad[:4] = [5.0, 5.0, -3.0, 30.0], [-6.0, W + 6.0, 20.0, 20.0], 2.0  # chords off the image
+    a = np.zeros((H, W))
+    b = np.zeros((H, W))
+    _draw_discs(a, row, col, rad, weight)
+    _draw_discs_before(b, row, col, rad, weight)
+    assert a.max() > 0
+    np.testing.assert_array_equal(a, b)
