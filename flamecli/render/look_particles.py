@@ -130,20 +130,35 @@ def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatur
     ``flame look --particles``."""
     from .output import atomic_write
 
+    data = particles_npz(snapshots, temperatures, visible_temperature, support_radius, radiance, radii, shares)
+    atomic_write(path, lambda fh: fh.write(data))
+
+
+def particles_npz(snapshots: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
+                  visible_temperature: float, support_radius: float,
+                  radiance: tuple[float, float] | None = None,
+                  radii: Sequence[np.ndarray] | None = None,
+                  shares: Sequence[np.ndarray] | None = None) -> bytes:
+    """The bytes of :func:`save_particles`'s file (``flame render`` builds them beside the
+    rendering and writes them once every frame is written)."""
+    import io
+
     counts = np.array([len(x) for x in snapshots], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(counts)])
     x = np.concatenate([np.asarray(s, dtype=np.float32).reshape(-1, 3) for s in snapshots]) \
         if snapshots else np.zeros((0, 3), np.float32)
     T = np.concatenate([np.asarray(t, dtype=np.float32).reshape(-1) for t in temperatures]) \
         if temperatures else np.zeros(0, np.float32)
-    atomic_write(path, lambda fh: np.savez_compressed(
-        fh, x=x, T=T, offsets=offsets, visible_temperature=np.float64(visible_temperature),
+    buffer = io.BytesIO()
+    np.savez_compressed(
+        buffer, x=x, T=T, offsets=offsets, visible_temperature=np.float64(visible_temperature),
         support_radius=np.float64(support_radius),
         **({"radiance": np.array(radiance, dtype=np.float64)} if radiance is not None else {}),
         **({"radius": np.concatenate([np.asarray(r, np.float32).reshape(-1) for r in radii])}
            if radii else {}),
         **({"share": np.concatenate([np.asarray(w, np.float32).reshape(-1) for w in shares])}
-           if shares else {})))
+           if shares else {}))
+    return buffer.getvalue()
 
 
 def look_of_particles(folder: str | Path) -> dict[str, Any]:

@@ -16,6 +16,7 @@ voxel grid and the camera are fitted once, to the flame's extent over the whole 
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -116,8 +117,7 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     channels ``temperature``, ``Z``).  A missing library is a
     ``BadInput`` naming the extra to install, raised before the simulation starts.
     """
-    from .look import PARTICLES_FILE, look_of_frames
-    from .look_particles import look_of_particle_snapshots, save_particles
+    from .look import PARTICLES_FILE, luminance, metrics_from_luminance
 
     t_start = time.perf_counter()
     preroll = positive_int("--preroll", preroll, 0)
@@ -156,6 +156,12 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     clip_warned = False
     from ..io import Progress
 
+    # Speed (docs/speed.md): a helper thread writes the PNGs and computes the look meter (the
+    # particle look from the fitted camera on, each frame's luminance as it is rendered) while
+    # this thread renders; the same functions on the same arrays, so the same files and metrics.
+    # The PNG encoder, zlib and the particle look's disc kernel release the GIL, and the
+    # default flame's simulation and splat leave the second core idle.
+    helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flame-render")
     try:
         t0 = time.perf_counter()
         if preroll:
@@ -239,9 +245,13 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
 
         session.begin(grid=grid, camera=cam, size=(width, height), settings=rs, transfer=transfer,
                       engine=engine, frames=frames)
+        times = [f["time"] for f in frames]
+        radius = float(sim.params.get("emitter_radius", 0.0)) or None
+        particle_look = helper.submit(_particle_look, snaps_x, snaps_T, t_vis, cam.view((width, height)),
+                                      splat_radius, times, radius, (rs.t_cool, rs.t_hot), snaps_r, snaps_w)
         # pass 2: render every frame with the one grid, camera and transfer
         progress = Progress(n_frames, "rendering", quiet=quiet)
-        images: list[np.ndarray] = []
+        writes, frame_luminance = [], []  # the helper's jobs, in frame order
         try:
             for i, frame in enumerate(frames):
                 t1 = time.perf_counter()
@@ -253,8 +263,8 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
                 t3 = time.perf_counter()
                 rgba8 = to_srgb8(image)
                 if session.png:
-                    output.write_png(out / frame["file"], rgba8)
-                images.append(rgba8)
+                    writes.append(helper.submit(output.write_png, out / frame["file"], rgba8))
+                frame_luminance.append(helper.submit(luminance, rgba8))
                 t4 = time.perf_counter()
                 session.frame(i, frame, image, volume)  # EXR from the float image, VDB from the voxels
                 stage["export"] += time.perf_counter() - t4
@@ -273,10 +283,17 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
                 progress.update(1)
         finally:
             progress.close()
+        t0 = time.perf_counter()
+        for job in writes:  # every frame on disk (or its error raised) before anything reads them
+            job.result()
+        stage["encode"] += time.perf_counter() - t0
         runtime_info = dict(getattr(engine, "info", {}) or {})
         t0 = time.perf_counter()
         exports_meta = session.end()  # the motion-vector sheet
         stage["export"] += time.perf_counter() - t0
+    except BaseException:
+        helper.shutdown(wait=True, cancel_futures=True)
+        raise
     finally:
         close = getattr(engine, "close", None)
         if close is not None:
@@ -284,16 +301,15 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
 
     span = frames[-1]["time"] - frames[0]["time"]
     seconds_per_frame = span / (n_frames - 1) if n_frames > 1 else (frames[0]["time"] or float(sim.dt))
-    times = [f["time"] for f in frames]
-    radius = float(sim.params.get("emitter_radius", 0.0)) or None
     t0 = time.perf_counter()
-    look = look_of_frames(images, times, radius)
-    glow = (rs.t_cool, rs.t_hot)  # as the ramp's opacity: nothing at the cool end (burnout)
-    look_particles = look_of_particle_snapshots(snaps_x, snaps_T, t_vis, cam.view((width, height)), splat_radius,
-                                                times, radius, glow, snaps_r, snaps_w)
-    save_particles(out / PARTICLES_FILE, snaps_x, snaps_T, t_vis, splat_radius, glow, snaps_r, snaps_w)
+    try:  # what the look meter's two parts still take once the frames are rendered
+        look = metrics_from_luminance([job.result() for job in frame_luminance], times, radius)  # look_of_frames
+        look_particles, particles_file = particle_look.result()
+    finally:
+        helper.shutdown(wait=True, cancel_futures=True)
+    output.atomic_write(out / PARTICLES_FILE, lambda fh: fh.write(particles_file))
     stage["look"] = time.perf_counter() - t0
-    del images, snaps_x, snaps_T, snaps_r, snaps_w, visible
+    del frame_luminance, particle_look, particles_file, snaps_x, snaps_T, snaps_r, snaps_w, visible
     preview_name = None
     if preview_kind:
         t0 = time.perf_counter()
@@ -350,6 +366,18 @@ def run_render(sim_factory: Callable[[], Any], *, steps: int | None = None, ever
     }
     output.write_json(out / output.MANIFEST, manifest)
     return manifest
+
+
+def _particle_look(snaps_x, snaps_T, t_vis: float, view, splat_radius: float, times, radius,
+                   glow: tuple[float, float], snaps_r, snaps_w) -> tuple[dict, bytes]:
+    """The look meter's particle silhouette of the sequence, and the bytes of ``particles.npz``
+    for ``flame look --particles`` (written once every frame is: a failed render leaves
+    neither); ``glow``: the ramp's range, as its opacity (nothing at the cool end)."""
+    from .look_particles import look_of_particle_snapshots, particles_npz
+
+    look = look_of_particle_snapshots(snaps_x, snaps_T, t_vis, view, splat_radius, times, radius, glow,
+                                      snaps_r, snaps_w)
+    return look, particles_npz(snaps_x, snaps_T, t_vis, splat_radius, glow, snaps_r, snaps_w)
 
 
 def _seed(sim) -> int | None:

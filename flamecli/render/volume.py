@@ -182,9 +182,10 @@ def _blocks(corners, block):  # pragma: no cover - compiled
     return out
 
 
-@nb.njit(fastmath=True, error_model="numpy", cache=True)
+@nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
 def _splat(x, t, origin, voxel, nx, ny, nz, radii, weights, rho, rhot):  # pragma: no cover - compiled
-    # One z-plane of voxels at a time, particles in order.  Single-threaded on purpose: it
+    # One z-plane of voxels at a time, particles in order.  Single-threaded on purpose (and
+    # without the GIL, so that flame render's helper thread runs beside it): it
     # takes about 2 ms for the default flame, and a parallel region this short cost 4-8 ms
     # whenever the other core was busy (the simulation, or any other process).  The
     # innermost loop is branch-free (the kernel is clamped at zero outside the support)

@@ -217,3 +217,67 @@ def test_draw_discs_equal_previous(seed):
     _draw_discs_before(b, row, col, rad, weight)
     assert a.max() > 0
     np.testing.assert_array_equal(a, b)
+
+
+# --------------------------------------------------------------------------- the render's helper thread
+class _InlineExecutor:
+    """A stand-in for run_render's helper thread that runs each job at once, in the caller's
+    order (as the serial code did before 30a8d73's successor moved them to the thread)."""
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        job = Future()
+        try:
+            job.set_result(fn(*args))
+        except BaseException as exc:  # pragma: no cover - only when a job fails
+            job.set_exception(exc)
+        return job
+
+    def shutdown(self, wait=True, cancel_futures=False):
+        pass
+
+
+def test_render_with_helper_thread_writes_what_the_serial_order_did(tmp_path, monkeypatch):
+    """run_render writes the PNGs, particles.npz and the look meter on a helper thread: the same
+    frames, the same arrays and the same look as with every job run at once in order; the
+    manifest's frame look is look_of_frames of the written frames."""
+    from test_render import _render
+
+    import flamecli.render.run as run
+    from flamecli.render.look import look_of_folder
+
+    threaded = _render(tmp_path / "threaded", steps=60, every=3)
+    monkeypatch.setattr(run, "ThreadPoolExecutor", _InlineExecutor)
+    inline = _render(tmp_path / "inline", steps=60, every=3)
+    assert len(threaded["frames"]) == 20
+    assert threaded["look"] == inline["look"]
+    look = dict(threaded["look"])
+    look.pop("particles")
+    assert look == look_of_folder(tmp_path / "threaded")
+    for f in threaded["frames"]:
+        assert (tmp_path / "threaded" / f["file"]).read_bytes() == (tmp_path / "inline" / f["file"]).read_bytes()
+    a, b = np.load(tmp_path / "threaded" / "particles.npz"), np.load(tmp_path / "inline" / "particles.npz")
+    assert a.files == b.files
+    for key in a.files:
+        np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_particles_npz_holds_what_save_particles_wrote(tmp_path):
+    import io
+
+    from flamecli.render.look_particles import particles_npz, save_particles
+
+    rng = np.random.default_rng(0)
+    snaps = [rng.random((n, 3)).astype(np.float32) for n in (5, 0, 9)]
+    args = (snaps, [rng.random(len(x)) * 1000 for x in snaps], 700.0, 0.1, (650.0, 1000.0),
+            [rng.random(len(x)) for x in snaps], [rng.random(len(x)) for x in snaps])
+    save_particles(tmp_path / "p.npz", *args)
+    a, b = np.load(tmp_path / "p.npz"), np.load(io.BytesIO(particles_npz(*args)))
+    assert a.files == b.files == ["x", "T", "offsets", "visible_temperature", "support_radius", "radiance",
+                                  "radius", "share"]
+    for key in a.files:
+        np.testing.assert_array_equal(a[key], b[key])
