@@ -13,23 +13,29 @@ from flamecli.config.presets import load_preset
 from flamecli.config.scene import KNOBS
 
 # cal.evaluate of the shipped flamecli/data/calibration.json (thesis time), recorded when
-# `flame calibrate` moved out of cli.py: the file must keep loading and mapping to exactly these.
+# `flame calibrate` moved out of cli.py (updated with each new shipped fit): the file must keep
+# loading and mapping to these.
 SHIPPED = [
     ({"volume": 0.0, "height": 0.5, "spread": 0.0, "turbulence": 0.0},
-     {"cooling_rate": 4232.257116080713, "buoyancy": 0.28651094908497693, "vorticity": 0.004447267446437125}),
+     {"cooling_rate": 3807.550824976616, "buoyancy": 0.2524003998553739, "vorticity": 0.0032164372301413235}),
     ({"volume": 0.2, "height": 0.25, "spread": 0.75, "turbulence": 0.6},
-     {"cooling_rate": 6323.18452023687, "buoyancy": 0.1766215234115914, "vorticity": 0.020957573929192876}),
+     {"cooling_rate": 4999.506227844988, "buoyancy": 0.1173603519297078, "vorticity": 0.019936348806681003}),
     ({"volume": 1.0, "height": 1.0, "spread": 1.0, "turbulence": 1.0},
-     {"cooling_rate": 6968.236747699818, "buoyancy": 0.4408535087609812, "vorticity": 0.023823662136165595}),
+     {"cooling_rate": 6721.260302768409, "buoyancy": 0.4228477489185273, "vorticity": 0.023139157003374374}),
     ({"volume": 0.37, "height": 0.81, "spread": 0.12, "turbulence": 0.93},
-     {"cooling_rate": 6990.119947052178, "buoyancy": 0.6347118420532096, "vorticity": 0.021461358162056358}),
+     {"cooling_rate": 6721.849937112292, "buoyancy": 0.6101360588218717, "vorticity": 0.02116563627535618}),
 ]
 LEVELS = cal.knob_levels([0.0, 0.5, 1.0])
 
 
 @pytest.mark.parametrize("knobs,expected", SHIPPED)
 def test_shipped_calibration_loads_and_gives_the_same_numbers(knobs, expected):
-    assert cal.evaluate(cal.load(), knobs) == expected
+    # to 12 digits, not bit for bit: SciPy's PCHIP can round the last bit differently between
+    # releases (a fresh install gave 6990.119947052179 for ...178)
+    got = cal.evaluate(cal.load(), knobs)
+    assert got.keys() == expected.keys()
+    for key, value in expected.items():
+        assert got[key] == pytest.approx(value, rel=1e-12, abs=0.0), key
 
 
 def write(tmp_path, text, name="plan.toml"):
