@@ -249,7 +249,7 @@ class Simulation(FireStages):
             return
         pts = self._cur_pts
         order = cells.cell_order(pts, self.h, n)  # the same for every neighbour plugin
-        s.permute(order)
+        s.permute(order, dispatch=self.dispatch)
         pts[:n] = pts[order]
 
     def _neighbours(self) -> None:

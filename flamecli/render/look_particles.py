@@ -120,27 +120,15 @@ def _draw_discs(image, row, col, rad, weight):  # pragma: no cover - compiled
                 line[j] += wp * (t * t * t * math.sqrt(t))
 
 
-def save_particles(path: str | Path, snapshots: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
-                   visible_temperature: float, support_radius: float,
-                   radiance: tuple[float, float] | None = None,
-                   radii: Sequence[np.ndarray] | None = None,
-                   shares: Sequence[np.ndarray] | None = None) -> None:
-    """The particles behind each frame (positions and temperatures, float32; with their kernel
-    radii and motion-blur shares where given), written atomically beside the frames for
-    ``flame look --particles``."""
-    from .output import atomic_write
-
-    data = particles_npz(snapshots, temperatures, visible_temperature, support_radius, radiance, radii, shares)
-    atomic_write(path, lambda fh: fh.write(data))
-
-
 def particles_npz(snapshots: Sequence[np.ndarray], temperatures: Sequence[np.ndarray],
                   visible_temperature: float, support_radius: float,
                   radiance: tuple[float, float] | None = None,
                   radii: Sequence[np.ndarray] | None = None,
                   shares: Sequence[np.ndarray] | None = None) -> bytes:
-    """The bytes of :func:`save_particles`'s file (``flame render`` builds them beside the
-    rendering and writes them once every frame is written)."""
+    """The bytes of ``particles.npz``, the particles behind each frame for ``flame look
+    --particles`` (positions and temperatures, float32; with their kernel radii and motion-blur
+    shares where given): ``flame render`` builds them beside the rendering and writes them
+    atomically once every frame is written."""
     import io
 
     counts = np.array([len(x) for x in snapshots], dtype=np.int64)

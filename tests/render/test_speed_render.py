@@ -266,18 +266,21 @@ def test_render_with_helper_thread_writes_what_the_serial_order_did(tmp_path, mo
         np.testing.assert_array_equal(a[key], b[key])
 
 
-def test_particles_npz_holds_what_save_particles_wrote(tmp_path):
+def test_particles_npz_holds_the_snapshots(tmp_path):
     import io
 
-    from flamecli.render.look_particles import particles_npz, save_particles
+    from flamecli.render.look_particles import particles_npz
 
     rng = np.random.default_rng(0)
     snaps = [rng.random((n, 3)).astype(np.float32) for n in (5, 0, 9)]
-    args = (snaps, [rng.random(len(x)) * 1000 for x in snaps], 700.0, 0.1, (650.0, 1000.0),
-            [rng.random(len(x)) for x in snaps], [rng.random(len(x)) for x in snaps])
-    save_particles(tmp_path / "p.npz", *args)
-    a, b = np.load(tmp_path / "p.npz"), np.load(io.BytesIO(particles_npz(*args)))
-    assert a.files == b.files == ["x", "T", "offsets", "visible_temperature", "support_radius", "radiance",
-                                  "radius", "share"]
-    for key in a.files:
-        np.testing.assert_array_equal(a[key], b[key])
+    temps = [rng.random(len(x)) * 1000 for x in snaps]
+    radii = [rng.random(len(x)) for x in snaps]
+    shares = [rng.random(len(x)) for x in snaps]
+    b = np.load(io.BytesIO(particles_npz(snaps, temps, 700.0, 0.1, (650.0, 1000.0), radii, shares)))
+    assert b.files == ["x", "T", "offsets", "visible_temperature", "support_radius", "radiance", "radius", "share"]
+    np.testing.assert_array_equal(b["offsets"], [0, 5, 5, 14])
+    np.testing.assert_array_equal(b["x"], np.concatenate(snaps))
+    for key, parts in (("T", temps), ("radius", radii), ("share", shares)):
+        np.testing.assert_array_equal(b[key], np.concatenate(parts).astype(np.float32))
+    assert float(b["visible_temperature"]) == 700.0 and float(b["support_radius"]) == 0.1
+    np.testing.assert_array_equal(b["radiance"], [650.0, 1000.0])
