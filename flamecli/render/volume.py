@@ -279,17 +279,15 @@ def _crowded(x, radius, k):  # pragma: no cover - compiled
             return crowded
         span[a] = int(extent)
     keys = np.empty(n, dtype=np.int64)
+    cxyz = np.empty((n, 3), dtype=np.int64)  # each point's cell, once
     for p in range(n):
-        cx = int(math.floor((x[p, 0] - lo[0]) / cell))
-        cy = int(math.floor((x[p, 1] - lo[1]) / cell))
-        cz = int(math.floor((x[p, 2] - lo[2]) / cell))
-        keys[p] = (cz * span[1] + cy) * span[0] + cx
+        for a in range(3):
+            cxyz[p, a] = int(math.floor((x[p, a] - lo[a]) / cell))
+        keys[p] = (cxyz[p, 2] * span[1] + cxyz[p, 1]) * span[0] + cxyz[p, 0]
     order = np.argsort(keys, kind="mergesort")
     sorted_keys = keys[order]
     for p in range(n):
-        cx = int(math.floor((x[p, 0] - lo[0]) / cell))
-        cy = int(math.floor((x[p, 1] - lo[1]) / cell))
-        cz = int(math.floor((x[p, 2] - lo[2]) / cell))
+        cx, cy, cz = cxyz[p, 0], cxyz[p, 1], cxyz[p, 2]
         count = 0
         for z in range(max(cz - 1, 0), min(cz + 2, span[2])):
             for y in range(max(cy - 1, 0), min(cy + 2, span[1])):
