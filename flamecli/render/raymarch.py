@@ -28,7 +28,7 @@ import numpy as np
 
 from .camera import View
 from .colour import Transfer
-from .volume import BLOCK, BLOCK_SHIFT, Volume, block_occupancy, corner_occupancy
+from .volume import BLOCK, BLOCK_SHIFT, Volume, occupancy_maps
 
 #: Array reads in the sample loop take unsigned indices: numba then drops the check for
 #: negative (wrap-around) indices (every index there is >= 0; 6% of a frame).
@@ -182,7 +182,8 @@ def _padded(volume: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if cached is None:
         padded = np.pad(volume.data.astype(np.float64), ((1, 1), (1, 1), (1, 1), (0, 0)), mode="edge")
         filled = padded[..., 0] > 0
-        cached = (padded.reshape(-1), block_occupancy(filled), corner_occupancy(filled).reshape(-1))
+        blocks, corners = occupancy_maps(filled)
+        cached = (padded.reshape(-1), blocks, corners.reshape(-1))
         volume._raymarch_cache = cached
     return cached
 

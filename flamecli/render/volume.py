@@ -139,7 +139,14 @@ def corner_occupancy(filled: np.ndarray) -> np.ndarray:
 def block_occupancy(filled: np.ndarray, block: int = BLOCK) -> np.ndarray:
     """``blocks[bz, by, bx]`` is 1 where a sample whose lower interpolation corner lies in the
     block can touch a filled voxel: the block's voxels and the next one along each axis."""
-    return _blocks(corner_occupancy(filled), int(block))
+    return occupancy_maps(filled, block)[0]
+
+
+def occupancy_maps(filled: np.ndarray, block: int = BLOCK) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`block_occupancy` and :func:`corner_occupancy` of ``filled``, the corner map built
+    once for both."""
+    corners = corner_occupancy(filled)
+    return _blocks(corners, int(block)), corners
 
 
 # Speed (docs/speed.md): the two maps in compiled passes along x, y and z over contiguous rows,
