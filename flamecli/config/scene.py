@@ -114,12 +114,12 @@ CORE_PARAMS: tuple[Param, ...] = (
     Param("puffing", 0.0, "circulation of the vortex rings shed at f = 0.48 sqrt(g / D) "
           "(Cetegen & Ahmed 1993), in units of sqrt(g D) D; the mapper sets it from turbulence "
           "(puffing_gain); 0: off", "", 0.0, 10.0, group=_x),
-    Param("puffing_gain", 7.0, "puffing at turbulence 1 (the mapper sets puffing = turbulence^2 "
+    Param("puffing_gain", 3.5, "puffing at turbulence 1 (the mapper sets puffing = turbulence^2 "
           "x this)", "", 0.0, 10.0, group=_x),
     Param("curl_noise", 0.0, "RMS speed of the divergence-free curl noise (Bridson et al. "
           "2007), in units of sqrt(g D); the mapper sets it from turbulence (curl_noise_gain); "
           "0: off", "", 0.0, 10.0, group=_x),
-    Param("curl_noise_gain", 0.1, "curl noise at turbulence 1 (the mapper sets curl_noise = "
+    Param("curl_noise_gain", 0.4, "curl noise at turbulence 1 (the mapper sets curl_noise = "
           "turbulence x this)", "", 0.0, 10.0, group=_x),
     Param("curl_noise_scale", 0.5, "wavelength of the curl noise, as a fraction of the emitter "
           "diameter D", "", 0.01, 100.0, group=_x),

@@ -30,8 +30,9 @@ is modelled here from the gas particles' own state:
   at ``f = St sqrt(g / D)`` (St = 0.48, i.e. 1.5 / sqrt(D) Hz) with a random 15% jitter of
   each period, rise at ``sqrt(g D)`` and carry a circulation ``Gamma = puffing sqrt(g D) D``
   that decays over ``RING_LIFE_PERIODS`` periods.  Each induces the flow of a pair of
-  Lamb-Oseen vortices in its meridian plane (at r = +-R): up inside the ring, down outside,
-  in below it (the neck) and out above it (the bulge);
+  Lamb-Oseen vortices in its meridian plane (at r = +-0.75 R): up inside the ring, down
+  outside, in below it (the neck) and out above it (the bulge).  Each ring is irregular, as a
+  real flame's are: tilted, moved off the axis and lobed (:class:`Puffing`);
 * **curl noise** (Bridson, Hourihan & Nordenstam 2007): art-directed detail from the curl
   of a sum of random Fourier modes, ``u = sum_m (k_m x a_m) cos(k_m . (x - U t y) + w_m t +
   phi_m)``, divergence-free exactly (``k . (k x a) = 0``), scrolled upwards at the rise speed.
@@ -42,6 +43,7 @@ momentum, as an ambient flow carries it.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
@@ -59,6 +61,17 @@ PUFFING_STROUHAL = 0.48
 RING_LIFE_PERIODS = 1.5
 #: Lamb-Oseen core radius of a ring, as a fraction of its radius.
 RING_CORE = 0.5
+#: A ring's radius, as a fraction of the emitter's (decision 18: at the full radius the rings
+#: blew the top of a wide flame out into a mushroom's cap).
+RING_RADIUS = 0.75
+#: The largest tilt of a ring's plane (radians), ...
+RING_TILT = math.radians(20.0)
+#: ... the largest offset of its centre from the emitter's axis (a fraction of the emitter's
+#: radius), ...
+RING_OFFSET = 0.3
+#: ... the relative amplitude of its circulation's azimuthal lobes, and their numbers.
+RING_LOBES = 0.5
+RING_MODES = (2, 3, 4)
 #: Relative jitter of each puffing period (real puffing is periodic, not a metronome).
 PERIOD_JITTER = 0.15
 #: Fourier modes of the curl noise.
@@ -176,11 +189,38 @@ def entrainment_velocity(v: np.ndarray, e: np.ndarray, normals: np.ndarray, alph
 
 
 # --------------------------------------------------------------------------- puffing
+@dataclass(frozen=True)
+class Ring:
+    """One shed ring: its birth time and the irregularity drawn for it at birth."""
+
+    birth: float
+    axis: tuple[float, float]  # the horizontal axis (x, z) it is tilted about, a unit vector
+    tilt: float  # radians
+    offset: tuple[float, float]  # its centre's horizontal offset from the emitter's axis (x, z), m
+    modes: int  # azimuthal lobes of its circulation
+    phase: float  # their azimuth
+
+    def frame(self) -> np.ndarray:
+        """The rotation from the ring's frame (its axis along y) to the world's (Rodrigues)."""
+        kx, kz = self.axis  # the cross-product matrix of (kx, 0, kz)
+        k = np.array([[0.0, -kz, 0.0], [kz, 0.0, -kx], [0.0, kx, 0.0]])
+        return np.eye(3) + math.sin(self.tilt) * k + (1.0 - math.cos(self.tilt)) * (k @ k)
+
+
 class Puffing:
-    """The shed vortex rings (see the module docstring); ``velocity(x, t)`` is their flow."""
+    """The shed vortex rings (see the module docstring); ``velocity(x, t)`` is their flow.
+
+    Each ring is irregular, as a real flame's are (decision 18 in docs/look.md): its plane
+    is tilted by up to ``tilt`` about a random horizontal axis, its centre moved by up to
+    ``offset`` R towards the side it tilts to, and its circulation varies around it as
+    ``Gamma (1 + lobes cos(m phi - psi))``, m drawn from :data:`RING_MODES` (the mean over the
+    ring is Gamma).  Its radius is ``ring_radius`` R.  With tilt, offset and lobes 0 the
+    rings are the axisymmetric ones of decision 6."""
 
     def __init__(self, strength: float, radius: float, gravity: float, base_height: float,
-                 rng: np.random.Generator, strouhal: float = PUFFING_STROUHAL):
+                 rng: np.random.Generator, strouhal: float = PUFFING_STROUHAL, *,
+                 ring_radius: float = RING_RADIUS, tilt: float = RING_TILT, offset: float = RING_OFFSET,
+                 lobes: float = RING_LOBES):
         D = 2.0 * radius
         self.radius = radius
         self.frequency = strouhal * math.sqrt(gravity / D)
@@ -188,47 +228,66 @@ class Puffing:
         self.circulation = strength * self.speed * D
         self.base = base_height
         self.rng = rng
-        self.births: list[float] = []
+        self.ring_radius, self.tilt, self.offset, self.lobes = ring_radius * radius, tilt, offset * radius, lobes
+        self.live: list[Ring] = []
         self._next = 0.0
+
+    @property
+    def births(self) -> list[float]:
+        return [ring.birth for ring in self.live]
+
+    def _shed(self, birth: float) -> Ring:
+        g = self.rng
+        axis = g.normal(size=2)
+        axis /= np.linalg.norm(axis)
+        reach = self.offset * math.sqrt(g.random())  # uniform over the disc of radius offset
+        return Ring(birth, (float(axis[0]), float(axis[1])), self.tilt * g.random(),
+                    (-reach * float(axis[1]), reach * float(axis[0])),
+                    int(g.choice(RING_MODES)), float(g.uniform(0.0, 2.0 * math.pi)))
 
     def _update(self, t: float) -> None:
         period = 1.0 / self.frequency
         while self._next <= t:
-            self.births.append(self._next)
+            self.live.append(self._shed(self._next))
             self._next += period * (1.0 + PERIOD_JITTER * (2.0 * self.rng.random() - 1.0))
         life = RING_LIFE_PERIODS * period
-        self.births = [b for b in self.births if t - b < 6.0 * life]
+        self.live = [ring for ring in self.live if t - ring.birth < 6.0 * life]
+
+    def _state(self, t: float) -> list[tuple[float, float, Ring]]:
+        self._update(t)
+        life = RING_LIFE_PERIODS / self.frequency
+        return [(self.base + self.speed * (t - ring.birth), self.circulation * math.exp(-(t - ring.birth) / life),
+                 ring) for ring in self.live if t >= ring.birth]
 
     def rings(self, t: float) -> list[tuple[float, float]]:
         """(height, circulation) of every live ring at time ``t``."""
-        self._update(t)
-        life = RING_LIFE_PERIODS / self.frequency
-        return [(self.base + self.speed * (t - b), self.circulation * math.exp(-(t - b) / life))
-                for b in self.births if t >= b]
+        return [(height, gamma) for height, gamma, _ in self._state(t)]
 
     def velocity(self, x: np.ndarray, t: float) -> np.ndarray:
         u = np.zeros_like(x)
-        rings = self.rings(t)
-        if not rings or len(x) == 0:
+        if len(x) == 0:
             return u
-        r = np.hypot(x[:, 0], x[:, 2])
-        safe = np.where(r > 1e-12, r, 1.0)
-        cos, sin = np.where(r > 1e-12, x[:, 0] / safe, 0.0), np.where(r > 1e-12, x[:, 2] / safe, 0.0)
-        a, core2 = self.radius, (RING_CORE * self.radius) ** 2
-        ur = np.zeros(len(x))
-        uy = np.zeros(len(x))
-        for height, gamma in rings:
-            dy = x[:, 1] - height
-            for centre, sign in ((a, 1.0), (-a, -1.0)):
+        a, core2 = self.ring_radius, (RING_CORE * self.ring_radius) ** 2
+        for height, gamma, ring in self._state(t):
+            frame = ring.frame()
+            local = (x - np.array([ring.offset[0], height, ring.offset[1]])) @ frame  # world -> ring
+            r = np.hypot(local[:, 0], local[:, 2])
+            safe = np.where(r > 1e-12, r, 1.0)
+            cos, sin = np.where(r > 1e-12, local[:, 0] / safe, 0.0), np.where(r > 1e-12, local[:, 2] / safe, 0.0)
+            phi = np.arctan2(local[:, 2], local[:, 0])
+            dy = local[:, 1]
+            ur = np.zeros(len(x))
+            uy = np.zeros(len(x))
+            for centre, sign, side in ((a, 1.0, 0.0), (-a, -1.0, math.pi)):
+                # each side of the meridian plane is the ring at its own azimuth
+                g = gamma * (1.0 + self.lobes * np.cos(ring.modes * (phi + side) - ring.phase)) if self.lobes else gamma
                 dr = r - centre
                 d2 = dr * dr + dy * dy + 1e-12
                 # a Lamb-Oseen vortex; the rotation (dy, -dr) is up inside the ring (r < a)
-                s = sign * gamma / (2.0 * math.pi * d2) * (1.0 - np.exp(-d2 / core2))
+                s = sign * g / (2.0 * math.pi * d2) * (1.0 - np.exp(-d2 / core2))
                 ur += s * dy
                 uy += s * -dr
-        u[:, 0] = ur * cos
-        u[:, 1] = uy
-        u[:, 2] = ur * sin
+            u += np.stack([ur * cos, uy, ur * sin], axis=1) @ frame.T  # ring -> world
         return u
 
 

@@ -125,7 +125,7 @@ def test_entrainment_towards_the_nearest_gas_and_the_mix_of_the_two_directions()
 
 def test_puffing_rings_flow_up_inside_down_outside_and_pinch_below():
     rng = np.random.default_rng(1)
-    puff = fire.Puffing(strength=1.0, radius=0.3, gravity=9.8, base_height=0.0, rng=rng)
+    puff = fire.Puffing(strength=1.0, radius=0.3, gravity=9.8, base_height=0.0, rng=rng, **REGULAR)
     D = 0.6
     assert puff.frequency == pytest.approx(1.5 / math.sqrt(D), rel=0.01), "Cetegen & Ahmed's law"
     assert puff.circulation == pytest.approx(math.sqrt(9.8 * D) * D)
@@ -155,6 +155,78 @@ def test_puffing_rings_flow_up_inside_down_outside_and_pinch_below():
     assert dvdx - dudy < 0, "omega_z < 0 at the right edge of a hot core"
 
 
+def _puffs(**irregularity):
+    """The same rings (one seed) with the given irregularity, one ring shed so far."""
+    return fire.Puffing(strength=1.0, radius=0.3, gravity=9.8, base_height=0.0, rng=np.random.default_rng(7),
+                        **irregularity)
+
+
+def test_an_irregular_ring_is_the_regular_one_tilted_and_moved():
+    t = 0.05
+    regular = _puffs(ring_radius=fire.RING_RADIUS, tilt=0.0, offset=0.0, lobes=0.0)
+    moved = _puffs(ring_radius=fire.RING_RADIUS, lobes=0.0)
+    (height, _, ring), = moved._state(t)
+    assert ring.tilt > 0 and np.hypot(*ring.offset) > 0, "this seed draws a tilted, moved ring"
+    frame = ring.frame()
+    np.testing.assert_allclose(frame @ frame.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(frame) == pytest.approx(1.0)
+    assert math.acos(frame[1, 1]) == pytest.approx(ring.tilt), "its plane tilted by its tilt"
+    x = np.random.default_rng(8).uniform(-0.6, 0.6, (200, 3)) + [0.0, height, 0.0]
+    centre = np.array([ring.offset[0], height, ring.offset[1]])
+    local = (x - centre) @ frame + [0.0, height, 0.0]  # the points in the regular ring's frame
+    np.testing.assert_allclose(moved.velocity(x, t), regular.velocity(local, t) @ frame.T, atol=1e-12)
+
+
+def test_an_irregular_ring_leans_where_it_is_moved_within_its_bounds():
+    puff = _puffs()
+    rings = [puff._shed(0.0) for _ in range(200)]
+    for ring in rings:
+        assert 0.0 <= ring.tilt <= fire.RING_TILT
+        assert np.hypot(*ring.offset) <= fire.RING_OFFSET * 0.3 + 1e-12
+        assert ring.modes in fire.RING_MODES
+        normal = ring.frame()[:, 1]
+        assert normal[0] * ring.offset[0] + normal[2] * ring.offset[1] >= 0, "leans towards its offset"
+    assert max(ring.tilt for ring in rings) > 0.95 * fire.RING_TILT
+    assert max(np.hypot(*ring.offset) for ring in rings) > 0.95 * fire.RING_OFFSET * 0.3
+    assert {ring.modes for ring in rings} == set(fire.RING_MODES)
+
+
+def test_an_irregular_rings_circulation_has_lobes_about_the_regular_ones():
+    t = 0.05
+    regular = _puffs(tilt=0.0, offset=0.0, lobes=0.0)
+    lobed = _puffs(tilt=0.0, offset=0.0)
+    (height, _, ring), = lobed._state(t)
+    phi = np.linspace(0.0, 2.0 * math.pi, 48, endpoint=False)
+    r = 0.5 * fire.RING_RADIUS * 0.3
+    x = np.stack([r * np.cos(phi), np.full_like(phi, height), r * np.sin(phi)], axis=1)
+    up, base = lobed.velocity(x, t)[:, 1], regular.velocity(x, t)[:, 1]
+    assert np.ptp(base) < 1e-12 * abs(base[0]), "the regular ring is axisymmetric"
+    assert up.mean() == pytest.approx(base[0], rel=1e-12), "the lobes average to the regular circulation"
+    # one azimuthal harmonic, m, of amplitude at most lobes x the regular flow
+    harmonic = np.cos(ring.modes * phi - ring.phase)
+    amplitude = 2.0 * ((up - base[0]) * harmonic).mean()
+    np.testing.assert_allclose(up, base[0] + amplitude * harmonic, atol=1e-12 * abs(base[0]))
+    assert 0.05 * abs(base[0]) < abs(amplitude) <= fire.RING_LOBES * abs(base[0]) * (1 + 1e-12)
+
+
+@pytest.mark.parametrize("modes", [2, 3])
+def test_a_lobed_ring_s_two_sides_meet_on_its_axis(modes):
+    # near the axis both sides of the meridian plane are the ring at opposite azimuths, as far
+    # away: odd lobes cancel there (cos(m (phi + pi)) = -cos(m phi)), even ones add
+    puff = _puffs(tilt=0.0, offset=0.0)
+    puff.live, puff._next = [fire.Ring(0.0, (1.0, 0.0), 0.0, (0.0, 0.0), modes, 0.3)], 1e9
+    regular = _puffs(tilt=0.0, offset=0.0, lobes=0.0)
+    phi = np.linspace(0.0, 2.0 * math.pi, 24, endpoint=False)
+    r, t = 1e-4, 0.05
+    height = puff.rings(t)[0][0]
+    x = np.stack([r * np.cos(phi), np.full_like(phi, height), r * np.sin(phi)], axis=1)
+    up, base = puff.velocity(x, t)[:, 1], regular.velocity(x[:1], t)[0, 1]
+    if modes % 2:
+        assert np.ptp(up) < 1e-3 * abs(base)
+    else:
+        np.testing.assert_allclose(up, base * (1 + fire.RING_LOBES * np.cos(modes * phi - 0.3)), rtol=1e-3)
+
+
 def test_puffing_period_follows_the_law_with_bounded_jitter():
     puff = fire.Puffing(strength=0.5, radius=0.25, gravity=9.8, base_height=0.0, rng=np.random.default_rng(2))
     puff.rings(20.0)
@@ -180,6 +252,10 @@ def test_curl_noise_is_divergence_free_and_has_the_stated_rms_speed():
 
 
 # --------------------------------------------------------------------------- in the solver
+#: Axisymmetric rings at the emitter's radius (decision 6, before decision 18's irregularity).
+REGULAR = dict(ring_radius=1.0, tilt=0.0, offset=0.0, lobes=0.0)
+
+
 def _scene(**overrides):
     return load_preset("default").with_changes(overrides=overrides, seed=5)
 
