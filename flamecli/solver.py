@@ -265,6 +265,7 @@ class Simulation(FireStages):
         scorr_w = poly6((0.2 * self.h) ** 2, self.h)  # Macklin's dq = 0.2 h
         w, gs = self._pairs.take(len(nb.indices))  # the lambda pass's weights, reused by the delta pass
         errors = []
+        cap = p["pbf_max_correction"] * self.h
         for _ in range(p["pbf_iterations"]):
             pairs.constraint_lambda_pairs(pts, n, nb.offsets, nb.indices, mass, self.psi, self.h, rho0,
                                         p["pbf_epsilon"], self.state.rho, lam, c, p["s_corr"] > 0, w, gs,
@@ -273,6 +274,8 @@ class Simulation(FireStages):
             pairs.constraint_delta_pairs(pts, n, nb.offsets, nb.indices, mass, self.psi, rho0,
                                        lam, p["pbf_relaxation"], p["s_corr"], scorr_w, w, gs, dp,
                                        dispatch=self.dispatch)
+            if cap > 0.0:  # beyond the thesis: a trust region for eq. 2.36's step (decision 19)
+                pbf.limit_delta(dp, n, cap, dispatch=self.dispatch)
             pbf.apply_delta(pts, n, dp, dispatch=self.dispatch)
         self.stats.density_error = errors
 

@@ -130,6 +130,10 @@ CORE_PARAMS: tuple[Param, ...] = (
           "(eqs. 2.33-2.36). 0.001 (= m in kg) is the thesis-literal unit-mass form; 1 is "
           "mass-consistent PBF (holds rho0: a liquid-like blob; Jacobi iterations decrease the "
           "density error monotonically up to 0.5 and overshoot at free surfaces above)", "", 0.0, 1.0, group=_s),
+    Param("pbf_max_correction", 0.1, "largest position correction of one constraint iteration, "
+          "as a fraction of the support radius h (beyond the thesis: eq. 2.35's step diverges "
+          "where a particle's neighbours lie at the edge of its support; docs/look.md, "
+          "decision 19); 0: off", "", 0.0, 10.0, group=_s),
     Param("pbf_epsilon", 1e-6, "eps of eq. 2.35 (constraint force mixing)", "", 0.0, 1e6,
           group=_s),
     Param("s_corr", 0.0, "Macklin's tensile-instability correction k (not in the thesis; "

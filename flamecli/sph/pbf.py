@@ -100,6 +100,19 @@ def density(pts, n, offsets, indices, mass, psi, h, rho_out):
 
 
 @kernel
+def limit_delta(dp, n, cap):
+    """Each particle's correction shortened to at most ``cap`` (a length), its direction kept
+    (beyond the thesis: ``pbf_max_correction``; docs/look.md, decision 19)."""
+    cap2 = cap * cap
+    for i in nb.prange(n):
+        d2 = dp[i, 0] * dp[i, 0] + dp[i, 1] * dp[i, 1] + dp[i, 2] * dp[i, 2]
+        if d2 > cap2:
+            s = cap / math.sqrt(d2)
+            for a in range(3):
+                dp[i, a] *= s
+
+
+@kernel
 def apply_delta(pts, n, dp):
     """p* += dp (Jacobi update), then the floor clamp."""
     for i in nb.prange(n):

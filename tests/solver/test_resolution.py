@@ -71,24 +71,25 @@ def test_the_time_step_follows_the_support_radius():
     0.51 at 1 / 4 under the refit); with dt kept it would grow as F^(1/3).
 
     The flame's advection is the 99.5th percentile of |v| dt / h over its particles, the
-    largest of the steps of 0.1 s: the very largest |v| is a few lone particles at the tip about
-    to burn out (T within 2 K of T_min, 3-4 m up), which reach 0.6-1.6 in some steps at any
-    calibration (fifth session: seed 6 under the third session's refit, 29 of 120 steps), so
-    one instant's maximum was a draw of that tail (docs/look.md, decision 2)."""
+    largest of the steps of 0.1 s, compared between resolutions; the stated bound holds for
+    every particle.  Before the constraint's trust region (``pbf_max_correction``, docs/look.md
+    decision 19) a few lone particles at the tip about to burn out reached 0.6-1.6 in some steps
+    (seed 6: 54 of 120 steps; with the region, none, and the largest 0.47)."""
     from flamecli.solver import Simulation
 
-    cfl = {}
+    cfl, fastest = {}, {}
     for F in (1.0, 4.0):
         sim = Simulation(presets.load_preset("default").with_changes(overrides={"resolution": F}, seed=5),
                          threads=1)
         sim.run(int(round(1.2 / sim.dt)))
-        worst = 0.0
+        worst = top = 0.0
         for _ in range(int(round(0.1 / sim.dt))):
             sim.run(1)
             v = np.linalg.norm(sim.state.v[: sim.state.n], axis=1)
             worst = max(worst, float(np.percentile(v, 99.5) * sim.dt / sim.h))
-        cfl[F] = worst
-    assert cfl[1.0] < 0.6 and cfl[4.0] < 0.6  # the stated bound (docs/look.md, decision 2)
+            top = max(top, float(v.max() * sim.dt / sim.h))
+        cfl[F], fastest[F] = worst, top
+    assert fastest[1.0] < 0.6 and fastest[4.0] < 0.6, fastest  # the stated bound (docs/look.md, decision 2)
     assert cfl[4.0] == pytest.approx(cfl[1.0], rel=0.25), cfl
 
 

@@ -86,3 +86,44 @@ def test_boundary_volume_of_a_regular_layer():
     d2 = ((layer - layer[len(layer) // 2]) ** 2).sum(1)
     assert centre == pytest.approx(1.0 / sum(poly6(r2, H) for r2 in d2 if r2 < H * H))
     assert vol.max() > centre  # edge particles have fewer neighbours, so more volume
+
+
+def test_the_trust_region_shortens_only_the_corrections_longer_than_it():
+    rng = np.random.default_rng(0)
+    dp = rng.normal(size=(200, 3)) * rng.uniform(0.0, 2.0, (200, 1))
+    before = dp.copy()
+    cap = 0.8
+    pbf.limit_delta(dp, 150, cap)  # the first n rows only
+    long_ = np.linalg.norm(before[:150], axis=1) > cap
+    assert 10 < long_.sum() < 140
+    np.testing.assert_array_equal(dp[:150][~long_], before[:150][~long_])  # untouched, bit for bit
+    np.testing.assert_allclose(np.linalg.norm(dp[:150][long_], axis=1), cap, rtol=1e-12)
+    unit = lambda a: a / np.linalg.norm(a, axis=1, keepdims=True)  # noqa: E731
+    np.testing.assert_allclose(unit(dp[:150][long_]), unit(before[:150][long_]), rtol=1e-12)
+    np.testing.assert_array_equal(dp[150:], before[150:])
+
+
+def test_eq_2_35_diverges_for_a_pair_at_the_edge_of_its_support_and_the_region_bounds_it():
+    # two particles nearly h apart: the constraint's gradient (h - r)^2 nearly vanishes, so
+    # lambda = -C / (|grad C|^2 + eps) is huge and the correction (lambda grad C) far longer
+    # than h at the thesis's relaxation; the solver's trust region (decision 19) bounds it
+    def correction(r):
+        pts = np.array([[0.0, 1.0, 0.0], [r, 1.0, 0.0]])
+        n = 2
+        nbrs = BruteNeighbours().find(pts, H, n)
+        rho, lam, c, dp = np.empty(n), np.empty(n), np.empty(n), np.empty((n, 3))
+        w, gs = pairs.PairBuffers().take(len(nbrs.indices))
+        pairs.constraint_lambda_pairs(pts, n, nbrs.offsets, nbrs.indices, M, np.zeros(0), H, RHO0, 1e-6, rho, lam,
+                                      c, False, w, gs)
+        pairs.constraint_delta_pairs(pts, n, nbrs.offsets, nbrs.indices, M, np.zeros(0), RHO0, lam, 0.001, 0.0,
+                                     1.0, w, gs, dp)
+        return dp
+
+    steps = {r: np.linalg.norm(correction(r * H)[0]) for r in (0.5, 0.9, 0.98, 0.99, 0.995, 0.999)}
+    assert steps[0.5] < 0.01 * H, steps
+    dp = correction(max(steps, key=steps.get) * H)
+    n = 2
+    assert np.linalg.norm(dp, axis=1).min() > H, "the step diverges"
+    assert dp[0, 0] > 0 > dp[1, 0], "towards each other: the unclamped constraint attracts"
+    pbf.limit_delta(dp, n, 0.1 * H)
+    np.testing.assert_allclose(np.linalg.norm(dp, axis=1), 0.1 * H)
