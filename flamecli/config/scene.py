@@ -217,6 +217,14 @@ RESOLUTION_POWERS = {
 }
 
 
+#: The parameters that act once a step, and the power of dt that keeps their effect per
+#: second under an explicit dt (docs/look.md, decision 20): the PBF correction (eqs.
+#: 2.33-2.36) is a displacement a step that eq. 2.26 keeps as a velocity, an acceleration
+#: ``relaxation x step / dt^2``; XSPH (eq. 2.13) removes a fraction of the velocity
+#: differences a step, a rate ``xsph / dt``.
+PER_STEP_POWERS = {"pbf_relaxation": 2.0, "xsph": 1.0}
+
+
 def to_resolution(values: Mapping[str, Any], factor: float, inverse: bool = False) -> dict[str, Any]:
     """``values`` with every key of :data:`RESOLUTION_POWERS` converted from resolution 1 to
     ``factor`` (or back, ``inverse``)."""
@@ -333,9 +341,15 @@ def resolve(scene: Scene, reg: Registry | None = None) -> Resolved:
         source[key] = "mapper"
     for key, value in to_time_scale({k: values[k] for k in TIME_POWERS}, scale).items():
         values[key] = space[key].coerce(value)
+    nominal_dt = values["dt"]
     for key, value in overrides.items():
         values[key] = value
         source[key] = "override"
+    # the stages that act once a step keep their effect per second under an explicit dt
+    # (docs/look.md, decision 20), as they do under the resolution's dt (RESOLUTION_POWERS)
+    for key, power in PER_STEP_POWERS.items():
+        if key not in overrides:
+            values[key] = values[key] * (values["dt"] / nominal_dt) ** power
     # every value so far is at resolution 1 (explicit ones too): the particles' scale last
     # (the declared ranges hold for the values as given, at resolution 1: a rate at its
     # maximum times F is still that flame; limits.py bounds what a run may cost)
