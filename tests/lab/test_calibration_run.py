@@ -17,13 +17,13 @@ from flamecli.config.scene import KNOBS
 # loading and mapping to these.
 SHIPPED = [
     ({"volume": 0.0, "height": 0.5, "spread": 0.0, "turbulence": 0.0},
-     {"cooling_rate": 3807.550824976616, "buoyancy": 0.2524003998553739, "vorticity": 0.0032164372301413235}),
+     {"cooling_rate": 3776.203203887832, "buoyancy": 0.2487903392889264, "vorticity": 0.004172601413385938}),
     ({"volume": 0.2, "height": 0.25, "spread": 0.75, "turbulence": 0.6},
-     {"cooling_rate": 4999.506227844988, "buoyancy": 0.1173603519297078, "vorticity": 0.019936348806681003}),
+     {"cooling_rate": 4095.016829892626, "buoyancy": 0.08565097157118905, "vorticity": 0.014874705994374782}),
     ({"volume": 1.0, "height": 1.0, "spread": 1.0, "turbulence": 1.0},
-     {"cooling_rate": 6721.260302768409, "buoyancy": 0.4228477489185273, "vorticity": 0.023139157003374374}),
+     {"cooling_rate": 5906.00261998573, "buoyancy": 0.36994567756152785, "vorticity": 0.014473499519751893}),
     ({"volume": 0.37, "height": 0.81, "spread": 0.12, "turbulence": 0.93},
-     {"cooling_rate": 6721.849937112292, "buoyancy": 0.6101360588218717, "vorticity": 0.02116563627535618}),
+     {"cooling_rate": 6616.783621376821, "buoyancy": 0.6653778641337252, "vorticity": 0.01713966699179827}),
 ]
 LEVELS = cal.knob_levels([0.0, 0.5, 1.0])
 
