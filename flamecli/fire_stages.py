@@ -38,6 +38,14 @@ class FireStages:
         normals = fire.entrainment_directions(local, axial, share)
         s.x[:] += self.dt * fire.entrainment_velocity(s.v, self._exposure(), normals, self.params["entrainment"])
 
+    def _carry(self, u: np.ndarray) -> None:
+        """The gas carried by the ambient flow ``u`` for a step, stopped at the floor y = 0 as
+        every other displacement is (``pbf.predict``, ``pbf.apply_delta``): near the emitter a
+        ring's downflow outside it, tilted towards the floor, would carry gas through it."""
+        x = self.state.x
+        x += self.dt * u
+        np.maximum(x[:, 1], 0.0, out=x[:, 1])
+
     def _flow_rng(self, salt: int) -> np.random.Generator:
         # streams of their own: switching a stage on leaves the emitter's draws unchanged
         return np.random.Generator(np.random.PCG64([self.scene.seed, salt]))
@@ -47,7 +55,7 @@ class FireStages:
         if self._rings is None:
             self._rings = fire.Puffing(p["puffing"], p["emitter_radius"], p["gravity"], p["emit_height"],
                                        self._flow_rng(1))
-        self.state.x[:] += self.dt * self._rings.velocity(self.state.x, self.time)
+        self._carry(self._rings.velocity(self.state.x, self.time))
 
     def _curl_noise(self) -> None:
         p = self.params
@@ -56,4 +64,4 @@ class FireStages:
             speed = math.sqrt(p["gravity"] * D)
             self._noise = fire.CurlNoise(p["curl_noise"] * speed, p["curl_noise_scale"] * D, speed,
                                          self._flow_rng(2))
-        self.state.x[:] += self.dt * self._noise.velocity(self.state.x, self.time)
+        self._carry(self._noise.velocity(self.state.x, self.time))

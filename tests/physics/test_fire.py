@@ -339,3 +339,16 @@ def test_the_mapper_puffs_as_turbulence_squared():
     for t in (0.0, 0.1, 0.5, 1.0):
         params = scene.with_changes(knobs={"turbulence": t}).resolve()
         assert params["puffing"] == pytest.approx(t * t * gain), t
+
+
+def test_the_ambient_flows_never_carry_gas_through_the_floor():
+    # every knob at 1: the strongest rings, tilted, shed at the emitter (the stress harness
+    # found 21-55 particles below the floor before the flows stopped at it)
+    scene = load_preset("default").with_changes(knobs=dict(volume=1.0, height=1.0, spread=1.0, turbulence=1.0),
+                                                 overrides={"resolution": 1.0}, seed=0)
+    sim = Simulation(scene, threads=1)
+    lowest = []
+    for _ in range(100):
+        sim.step()
+        lowest.append(float(sim.state.x[:, 1].min()))
+    assert min(lowest) >= 0.0
