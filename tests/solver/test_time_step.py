@@ -5,8 +5,9 @@ The PBF correction of a step (eqs. 2.33-2.36) is a displacement that the velocit
 XSPH (eq. 2.13) removes a fraction of the velocity differences a step, a rate
 ``xsph / dt``.  Under an explicit dt both are rescaled (as dt^2 and dt) so that the flame
 keeps its size and swirl; measured, default preset at resolution 1, seeds 20-21: dt 8 / 10 /
-12 ms give l_y 0.307 / 0.309 / 0.307 and swirl 0.77 / 0.75 / 0.72, against 0.317 / 0.309 /
-0.297 and 0.94 / 0.75 / 0.59 with the per-step values kept.
+12 ms give l_y 0.307 / 0.309 / 0.307 and swirl 0.77 / 0.75 / 0.72.  With the per-step values
+kept, dt 10 -> 12 ms gave l_y 0.309 -> 0.297 and swirl 0.75 -> 0.59; with the relaxation
+scaled as dt (not dt^2), dt 8 / 12 ms gave 0.317 / 0.300 and 0.94 / 0.62.
 """
 from __future__ import annotations
 
