@@ -265,43 +265,37 @@ def adaptive_radii(positions: np.ndarray, radius: float, neighbours: int = 0,
     return radii
 
 
+def _crowded(x: np.ndarray, radius: float, k: int) -> np.ndarray:
+    """``crowded[p]``: at least k points (p itself included) strictly within
+    ``radius * (1 - 1e-12)`` of p, counted over the 3 x 3 x 3 cells around p's in the grid
+    neighbour search's cells (:mod:`flamecli.sph.cells`, cells a little wider than the
+    radius, so they hold every such point).  Where that grid would be too large (far-flung
+    points) no particle counts as crowded and every one takes the exact path."""
+    from ..sph import cells
+
+    lo, cell, dims, n_cells = cells.geometry(x, radius)
+    if n_cells > cells.dense_table_limit(len(x)):
+        return np.zeros(len(x), dtype=bool)
+    ids = cells.cell_ids(x, lo, cell, dims)
+    order, start = cells.counting_sort(ids, n_cells)
+    return _count_crowded(x, radius * radius * (1.0 - 1e-12), k, ids, order, start, dims)
+
+
 @nb.njit(cache=True, nogil=True)
-def _crowded(x, radius, k):  # pragma: no cover - compiled
-    # crowded[p]: at least k points (p itself included) strictly within radius * (1 - 1e-12)
-    # of p (squared distance ``(dx^2 + dy^2) + dz^2``); cells a little wider than the radius,
-    # so the 3 x 3 x 3 cells around p's hold every such point (a point missed by rounding
-    # only leaves p to the exact path)
+def _count_crowded(x, r2, k, ids, order, start, dims):  # pragma: no cover - compiled
+    # squared distance ``(dx^2 + dy^2) + dz^2``; a point missed by rounding only leaves p to
+    # the exact path
     n = x.shape[0]
     crowded = np.zeros(n, dtype=np.bool_)
-    cell = radius * 1.0001
-    r2 = radius * radius * (1.0 - 1e-12)
-    lo = np.empty(3)
-    span = np.empty(3, dtype=np.int64)
-    cells = 1.0
-    for a in range(3):
-        lo[a] = x[:, a].min()
-        extent = math.floor((x[:, a].max() - lo[a]) / cell) + 1.0
-        cells *= extent
-        if cells > 64.0 * n + 4096.0:  # far-flung points: no grid (every particle takes the exact path)
-            return crowded
-        span[a] = int(extent)
-    keys = np.empty(n, dtype=np.int64)
-    cxyz = np.empty((n, 3), dtype=np.int64)  # each point's cell, once
+    nx, ny, nz = dims[0], dims[1], dims[2]
     for p in range(n):
-        for a in range(3):
-            cxyz[p, a] = int(math.floor((x[p, a] - lo[a]) / cell))
-        keys[p] = (cxyz[p, 2] * span[1] + cxyz[p, 1]) * span[0] + cxyz[p, 0]
-    order = np.argsort(keys, kind="mergesort")
-    sorted_keys = keys[order]
-    for p in range(n):
-        cx, cy, cz = cxyz[p, 0], cxyz[p, 1], cxyz[p, 2]
+        c = ids[p]
+        cx, cy, cz = c % nx, (c // nx) % ny, c // (nx * ny)
         count = 0
-        for z in range(max(cz - 1, 0), min(cz + 2, span[2])):
-            for y in range(max(cy - 1, 0), min(cy + 2, span[1])):
-                row = (z * span[1] + y) * span[0]
-                a = np.searchsorted(sorted_keys, row + max(cx - 1, 0))
-                b = np.searchsorted(sorted_keys, row + min(cx + 1, span[0] - 1), side="right")
-                for e in range(a, b):
+        for z in range(max(cz - 1, 0), min(cz + 2, nz)):
+            for y in range(max(cy - 1, 0), min(cy + 2, ny)):
+                row = (z * ny + y) * nx
+                for e in range(start[row + max(cx - 1, 0)], start[row + min(cx + 1, nx - 1) + 1]):
                     q = order[e]
                     dx = x[q, 0] - x[p, 0]
                     dy = x[q, 1] - x[p, 1]

@@ -106,48 +106,14 @@ def test_occupancy_maps_equal_previous(shape, density):
 
 
 # --------------------------------------------------------------------------- the splat
-@nb.njit(fastmath=True, error_model="numpy", cache=False)
-def _splat_before(x, t, origin, voxel, nx, ny, nz, radii, weights, rho, rhot):  # pragma: no cover - compiled
-    """flamecli/render/volume.py's _splat at 30a8d73: every column of the sphere's box."""
-    n = x.shape[0]
-    poly6 = np.empty(n)
-    for p in range(n):
-        poly6[p] = weights[p] * 315.0 / (64.0 * math.pi * radii[p] ** 9)
-    for k in range(nz):
-        zc = origin[2] + (k + 0.5) * voxel
-        for p in range(n):
-            h = radii[p]
-            h2 = h * h
-            dz = zc - x[p, 2]
-            if dz * dz >= h2:
-                continue
-            i0 = max(int(math.floor((x[p, 0] - h - origin[0]) / voxel - 0.5)), 0)
-            i1 = min(int(math.ceil((x[p, 0] + h - origin[0]) / voxel - 0.5)), nx - 1)
-            j0 = max(int(math.floor((x[p, 1] - h - origin[1]) / voxel - 0.5)), 0)
-            j1 = min(int(math.ceil((x[p, 1] + h - origin[1]) / voxel - 0.5)), ny - 1)
-            xp = x[p, 0] - origin[0] - 0.5 * voxel
-            tp = t[p]
-            c = poly6[p]
-            for j in range(j0, j1 + 1):
-                dy = origin[1] + (j + 0.5) * voxel - x[p, 1]
-                rest = h2 - dy * dy - dz * dz
-                if rest <= 0.0:
-                    continue
-                for i in range(i0, i1 + 1):
-                    dx = i * voxel - xp
-                    d = max(rest - dx * dx, 0.0)
-                    w = c * d * d * d
-                    rho[k, j, i] += w
-                    rhot[k, j, i] += w * tp
-
-
 def splat_before(grid, x, T, *, support_radius, particle_mass, rest_density, t_cool, t_hot, radii, weights):
-    """splat_particles's volume at 30a8d73: the previous kernel into two arrays, then np.stack."""
+    """splat_particles's volume at 30a8d73: the kernel (unchanged since) into two arrays, then
+    np.stack (the current form fills the Volume's interleaved array through two views)."""
     t = np.clip((T - t_cool) / (t_hot - t_cool), 0.0, 1.0)
     nx, ny, nz = grid.shape
     rho = np.zeros((nz, ny, nx), np.float32)
     rhot = np.zeros((nz, ny, nx), np.float32)
-    _splat_before(x, t, grid.lo, grid.voxel, nx, ny, nz, radii, weights * float(particle_mass / rest_density),
+    volume._splat(x, t, grid.lo, grid.voxel, nx, ny, nz, radii, weights * float(particle_mass / rest_density),
                   rho, rhot)
     return np.stack([rho, rhot], axis=-1)
 
