@@ -60,6 +60,7 @@ def stop(pool) -> None:
             proc.join(2.0)
             if proc.is_alive():
                 proc.kill()
+                proc.join(2.0)  # reaped before we return
         except Exception:
             pass
 

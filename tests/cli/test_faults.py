@@ -293,13 +293,25 @@ def test_interrupted_parallel_map_ends_its_workers_at_once():
         workers.extend(set(mp.active_children()) - before)
         raise KeyboardInterrupt
 
+    start = time.monotonic()
     with pytest.raises(KeyboardInterrupt):
         parallel_map(time.sleep, [0, 60, 60], 2, progress=interrupt)  # the first result interrupts
+    returned_after = time.monotonic() - start
     assert workers
     for proc in workers:
         proc.join(30)
         # terminated (or killed, if it was still starting), not waited for (exit code 0)
-        assert proc.exitcode in (-signal.SIGTERM, -signal.SIGKILL)
+        assert proc.exitcode in (-signal.SIGTERM, -signal.SIGKILL), (
+            proc, f"parallel_map returned after {returned_after:.1f} s", _process_state(proc.pid))
+
+
+def _process_state(pid: int) -> str:
+    """The kernel's word on a process (for a failure's message): running, zombie, or gone."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return next(line.strip() for line in f if line.startswith("State:"))
+    except (OSError, StopIteration):
+        return "no such process"
 
 
 def test_a_heat_solve_that_stops_above_its_tolerance_says_so_once():

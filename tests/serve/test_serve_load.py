@@ -69,10 +69,11 @@ def test_fifty_clients_lose_no_job_and_health_answers_while_workers_are_busy(tmp
         assert set(ids) <= set(listed)  # no job lost
         counts = server.call("GET", "/health")[1]["jobs"]
         assert sum(counts.values()) == CLIENTS
-        # the rest are cancelled (queued ones at once, running ones within a frame)
+        # the rest are cancelled (queued ones at once, running ones within a frame); a job
+        # may finish between the listing and its DELETE, which then answers "done"
         for job_id in ids:
             if listed[job_id]["state"] in ("queued", "running"):
-                assert server.call("DELETE", f"/jobs/{job_id}")[1]["state"] == "cancelled"
+                assert server.call("DELETE", f"/jobs/{job_id}")[1]["state"] in ("cancelled", "done")
         wait_for(lambda: server.call("GET", "/health")[1]["jobs"]["running"] == 0, 60, 0.2, "no job running")
         final = server.call("GET", "/health")[1]["jobs"]
         assert final["queued"] == 0 and sum(final.values()) == CLIENTS
