@@ -298,11 +298,15 @@ def test_interrupted_parallel_map_ends_its_workers_at_once():
         parallel_map(time.sleep, [0, 60, 60], 2, progress=interrupt)  # the first result interrupts
     returned_after = time.monotonic() - start
     assert workers
+    assert returned_after < 30, "parallel_map waited for the jobs (60 s each)"
     for proc in workers:
         proc.join(30)
-        # terminated (or killed, if it was still starting), not waited for (exit code 0)
-        assert proc.exitcode in (-signal.SIGTERM, -signal.SIGKILL), (
-            proc, f"parallel_map returned after {returned_after:.1f} s", _process_state(proc.pid))
+        # terminated (or killed, if it was still starting), not waited for (exit code 0);
+        # a worker whose status another waiter took (its exit code unknown here) is gone
+        state = _process_state(proc.pid)
+        assert proc.exitcode in (-signal.SIGTERM, -signal.SIGKILL) or (
+            proc.exitcode is None and state == "no such process"), (
+            proc, f"parallel_map returned after {returned_after:.1f} s", state)
 
 
 def _process_state(pid: int) -> str:
