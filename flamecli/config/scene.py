@@ -103,7 +103,13 @@ CORE_PARAMS: tuple[Param, ...] = (
     Param("surface_cooling", 0.0, "heat loss to the air at the flame's surface: dT/dt = -k_s e "
           "(T - T_amb), e the particle's exposure (its density deficit against the flame's "
           "90th percentile); the edges and the top burn out first, so the flame narrows to a "
-          "tip; 0: off", "1/s", 0.0, 1e4, group=_x),
+          "tip and a turbulent flame's loose pockets burn out; the mapper sets it from "
+          "turbulence (surface_cooling_gain); 0: off", "1/s", 0.0, 1e4, group=_x),
+    Param("surface_cooling_gain", 150.0, "surface cooling at turbulence 1, in the thesis's time "
+          "(15 per second at time_scale 10): turbulent mixing at the surface, which sets in "
+          "with the flame's transition to turbulence (the mapper sets surface_cooling = "
+          "clip(2 turbulence - 1, 0, 1) x this: none up to turbulence 0.5; docs/look.md, "
+          "decision 21)", "1/s", 0.0, 1e5, group=_x),
     Param("entrainment", 0.1, "alpha of the air the rising plume entrains (Morton, Taylor & "
           "Turner 1956: about 0.1): exposed gas is carried inwards at alpha v_y e; "
           "0: off", "", 0.0, 2.0, group=_x),
@@ -174,6 +180,8 @@ TIME_POWERS = {
     "vorticity": -1,  # eq. 2.38: eps_vort (N x omega), omega ~ 1/s, applied as an acceleration
     "buoyancy": -2,  # eq. 2.12: an acceleration
     "gravity_scale": -2,
+    "surface_cooling": -1,  # a rate (1/s), as cooling_rate
+    "surface_cooling_gain": -1,
 }
 
 

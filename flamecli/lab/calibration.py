@@ -52,7 +52,7 @@ FORMAT_VERSION = 1
 #: time-step-like numerics that the rates already make irrelevant and drawing-only ones
 _NOT_FINGERPRINTED = {"dt", "particle_radius", "temperature_tolerance", "reorder_every", "emitter_radius", "emission_rate",
                       "buoyancy", "cooling_rate", "vorticity", "time_scale", "puffing", "curl_noise",
-                      "resolution"}  # a calibration holds at every resolution (tested)
+                      "surface_cooling", "resolution"}  # a calibration holds at every resolution (tested)
 FINGERPRINT_KEYS = tuple(p.name for p in CORE_PARAMS if p.name not in _NOT_FINGERPRINTED)
 
 

@@ -64,4 +64,7 @@ class CalibratedMapper:
         # half the full circulation, still rises between 0.5 and 1
         out["puffing"] = knobs["turbulence"] ** 2 * fixed["puffing_gain"]
         out["curl_noise"] = knobs["turbulence"] * fixed["curl_noise_gain"]
+        # and turbulent mixing at the surface from the knob's middle (docs/look.md, 21): the
+        # loose pockets a turbulent flame sheds burn out, a calm one keeps its length
+        out["surface_cooling"] = min(max(2.0 * knobs["turbulence"] - 1.0, 0.0), 1.0) * fixed["surface_cooling_gain"]
         return out

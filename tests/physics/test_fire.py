@@ -341,6 +341,22 @@ def test_the_mapper_puffs_as_turbulence_squared():
         assert params["puffing"] == pytest.approx(t * t * gain), t
 
 
+def test_the_mapper_mixes_at_the_surface_above_the_knobs_middle():
+    # decision 21 of docs/look.md: no surface cooling up to turbulence 0.5, full at 1, in
+    # seconds at the scene's time scale (the gain is a rate, converted like cooling_rate)
+    from flamecli.config.presets import load_preset
+
+    scene = load_preset("default")
+    params = scene.resolve()
+    gain = params["surface_cooling_gain"]
+    assert gain == pytest.approx(150.0 / params["time_scale"])
+    for t, share in ((0.0, 0.0), (0.5, 0.0), (0.75, 0.5), (1.0, 1.0)):
+        params = scene.with_changes(knobs={"turbulence": t}).resolve()
+        assert params["surface_cooling"] == pytest.approx(share * gain), t
+    assert scene.with_changes(knobs={"turbulence": 1.0}, overrides={"surface_cooling_gain": 4.0}).resolve()[
+        "surface_cooling"] == pytest.approx(4.0)  # typed in seconds
+
+
 def test_the_ambient_flows_never_carry_gas_through_the_floor():
     # every knob at 1: the strongest rings, tilted, shed at the emitter (the stress harness
     # found 21-55 particles below the floor before the flows stopped at it)
