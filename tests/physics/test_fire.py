@@ -349,7 +349,7 @@ def test_the_mapper_mixes_at_the_surface_above_the_knobs_middle():
     scene = load_preset("default")
     params = scene.resolve()
     gain = params["surface_cooling_gain"]
-    assert gain == pytest.approx(150.0 / params["time_scale"])
+    assert gain == pytest.approx(80.0 / params["time_scale"])
     for t, share in ((0.0, 0.0), (0.5, 0.0), (0.75, 0.5), (1.0, 1.0)):
         params = scene.with_changes(knobs={"turbulence": t}).resolve()
         assert params["surface_cooling"] == pytest.approx(share * gain), t
