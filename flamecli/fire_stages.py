@@ -24,7 +24,7 @@ class FireStages:
     def _surface_cooling(self) -> None:
         p = self.params
         fire.surface_cooling(self.state.T, self._exposure(), p["surface_cooling"], p["ambient_temperature"],
-                             self.dt)
+                             self.dt, p["surface_cooling_onset"])
 
     def _entrainment(self) -> None:
         s = self.state

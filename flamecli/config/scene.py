@@ -105,8 +105,13 @@ CORE_PARAMS: tuple[Param, ...] = (
           "90th percentile); the edges and the top burn out first, so the flame narrows to a "
           "tip and a turbulent flame's loose pockets burn out; the mapper sets it from "
           "turbulence (surface_cooling_gain); 0: off", "1/s", 0.0, 1e4, group=_x),
-    Param("surface_cooling_gain", 80.0, "surface cooling at turbulence 1, in the thesis's time "
-          "(8 per second at time_scale 10): turbulent mixing at the surface, which sets in "
+    Param("surface_cooling_onset", 0.5, "the exposure below which the surface loses no heat "
+          "(the loss follows clip((e - onset) / (1 - onset), 0, 1)): a flat surface is about 0.5 "
+          "exposed, a loose pocket or a thin tongue more, so at 0.5 the pockets burn out and the "
+          "body keeps its size; 0: every exposed particle (docs/look.md, decision 21)", "", 0.0, 0.95,
+          group=_x),
+    Param("surface_cooling_gain", 300.0, "surface cooling at turbulence 1, in the thesis's time "
+          "(30 per second at time_scale 10): turbulent mixing at the surface, which sets in "
           "with the flame's transition to turbulence (the mapper sets surface_cooling = "
           "clip(2 turbulence - 1, 0, 1) x this: none up to turbulence 0.5; docs/look.md, "
           "decision 21)", "1/s", 0.0, 1e5, group=_x),

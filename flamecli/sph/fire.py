@@ -115,8 +115,14 @@ def core_temperature(r_over_R: np.ndarray, T0: float, T_min: float, c: float,
     return T0 - c * (T0 - T_min) * np.asarray(r_over_R) ** exponent
 
 
-def surface_cooling(T: np.ndarray, e: np.ndarray, rate: float, T_amb: float, dt: float) -> None:
-    """``dT/dt = -rate e (T - T_amb)``, exactly over one step, in place."""
+def surface_cooling(T: np.ndarray, e: np.ndarray, rate: float, T_amb: float, dt: float,
+                    onset: float = 0.0) -> None:
+    """``dT/dt = -rate e' (T - T_amb)``, exactly over one step, in place, with the exposure
+    above its ``onset`` ``e' = clip((e - onset) / (1 - onset), 0, 1)`` (``e`` itself at onset
+    0): at onset 0.5 a flat surface (e about 0.5) keeps its heat and a loose pocket or a thin
+    tongue loses it (decision 21 in docs/look.md)."""
+    if onset > 0.0:
+        e = np.clip((e - onset) / (1.0 - onset), 0.0, 1.0)
     T[:] = T_amb + (T - T_amb) * np.exp(-rate * e * dt)
 
 

@@ -66,6 +66,23 @@ def test_surface_cooling_cools_an_isolated_particle_faster_than_one_in_the_bulk_
     assert T_long.min() >= T_amb
 
 
+@pytest.mark.parametrize("onset", [0.3, 0.5, 0.8])
+def test_surface_cooling_above_its_onset_spares_a_flat_surface_and_burns_a_pocket(onset):
+    # decision 21: the loss follows e' = clip((e - onset) / (1 - onset), 0, 1)
+    e = np.array([0.0, 0.5 * onset, onset, 0.5 * (1.0 + onset), 1.0])
+    rate, T_amb, dt = 5.0, 300.0, 0.02
+    T = np.full(len(e), 1000.0)
+    fire.surface_cooling(T, e, rate, T_amb, dt, onset)
+    assert np.array_equal(T[:3], np.full(3, 1000.0)), "no loss up to the onset"
+    assert T[3] == pytest.approx(300.0 + 700.0 * math.exp(-rate * 0.5 * dt)), "half-way: half the rate"
+    full = np.full(1, 1000.0)
+    fire.surface_cooling(full, np.ones(1), rate, T_amb, dt)
+    assert T[4] == full[0], "an isolated particle loses what it loses without an onset"
+    plain = np.full(len(e), 1000.0)
+    fire.surface_cooling(plain, e, rate, T_amb, dt, 0.0)
+    assert plain[1] < 1000.0 and np.array_equal(plain[[0, 4]], T[[0, 4]]), "onset 0: every exposed particle"
+
+
 def test_entrainment_flows_towards_the_axis_at_alpha_times_the_rise_speed():
     # a column of gas around the axis, off centre, and a ring of exposed particles around the
     # axis, all rising at 2 m/s: the air flows in radially, towards the axis (MTT), not
@@ -349,7 +366,7 @@ def test_the_mapper_mixes_at_the_surface_above_the_knobs_middle():
     scene = load_preset("default")
     params = scene.resolve()
     gain = params["surface_cooling_gain"]
-    assert gain == pytest.approx(80.0 / params["time_scale"])
+    assert gain == pytest.approx(300.0 / params["time_scale"])
     for t, share in ((0.0, 0.0), (0.5, 0.0), (0.75, 0.5), (1.0, 1.0)):
         params = scene.with_changes(knobs={"turbulence": t}).resolve()
         assert params["surface_cooling"] == pytest.approx(share * gain), t
