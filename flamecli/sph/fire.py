@@ -16,9 +16,12 @@ is modelled here from the gas particles' own state:
   thesis-literal PBF holds no particular density); 0 in the bulk, about 0.5 on a flat
   surface, near 1 for an isolated particle;
 * **surface cooling**: heat loss to the air at the flame's surface,
-  ``dT/dt = -k_s e_i (T - T_amb)``, integrated exactly over a step
-  (``T_amb + (T - T_amb) exp(-k_s e_i dt)``: never below T_amb, stable for any dt).  The
-  edges and the thinning top burn out first, so the flame narrows to a tip;
+  ``dT/dt = -k_s e'_i (T - T_amb)``, integrated exactly over a step
+  (``T_amb + (T - T_amb) exp(-k_s e'_i dt)``: never below T_amb, stable for any dt), with the
+  exposure above an onset ``e' = clip((e - onset) / (1 - onset), 0, 1)``.  At onset 0 the
+  edges and the thinning top burn out first, so the flame narrows (and shortens); at 0.5, the
+  default, a flat surface keeps its heat and the loose pockets and thin tongues of a
+  turbulent flame burn out (the mapper switches it on from turbulence 0.5, decision 21);
 * **entrainment**: the rising plume draws air in at ``alpha`` times its rise speed (Morton,
   Taylor & Turner 1956, alpha about 0.1): exposed gas is carried horizontally at
   ``alpha max(v_y, 0) e_i``, partly towards the flame's axis (:func:`axial_normals`), partly
