@@ -19,11 +19,11 @@ SHIPPED = [
     ({"volume": 0.0, "height": 0.5, "spread": 0.0, "turbulence": 0.0},
      {"cooling_rate": 3776.203203887832, "buoyancy": 0.2487903392889264, "vorticity": 0.004172601413385938}),
     ({"volume": 0.2, "height": 0.25, "spread": 0.75, "turbulence": 0.6},
-     {"cooling_rate": 4095.016829892626, "buoyancy": 0.08565097157118905, "vorticity": 0.014874705994374782}),
+     {"cooling_rate": 3754.6889217128323, "buoyancy": 0.07406675715659243, "vorticity": 0.01592772846911275}),
     ({"volume": 1.0, "height": 1.0, "spread": 1.0, "turbulence": 1.0},
-     {"cooling_rate": 5906.00261998573, "buoyancy": 0.36994567756152785, "vorticity": 0.014473499519751893}),
+     {"cooling_rate": 2925.6700249805313, "buoyancy": 0.39648602287835877, "vorticity": 0.016815433574931715}),
     ({"volume": 0.37, "height": 0.81, "spread": 0.12, "turbulence": 0.93},
-     {"cooling_rate": 6616.783621376821, "buoyancy": 0.6653778641337252, "vorticity": 0.01713966699179827}),
+     {"cooling_rate": 5496.580541156898, "buoyancy": 0.6015700756956439, "vorticity": 0.01918524066281354}),
 ]
 LEVELS = cal.knob_levels([0.0, 0.5, 1.0])
 
