@@ -19,11 +19,11 @@ SHIPPED = [
     ({"volume": 0.0, "height": 0.5, "spread": 0.0, "turbulence": 0.0},
      {"cooling_rate": 3776.203203887832, "buoyancy": 0.2487903392889264, "vorticity": 0.004172601413385938}),
     ({"volume": 0.2, "height": 0.25, "spread": 0.75, "turbulence": 0.6},
-     {"cooling_rate": 3754.6889217128323, "buoyancy": 0.07406675715659243, "vorticity": 0.01592772846911275}),
+     {"cooling_rate": 3925.459480832197, "buoyancy": 0.08065330049794275, "vorticity": 0.01645097884825064}),
     ({"volume": 1.0, "height": 1.0, "spread": 1.0, "turbulence": 1.0},
-     {"cooling_rate": 2925.6700249805313, "buoyancy": 0.39648602287835877, "vorticity": 0.016815433574931715}),
+     {"cooling_rate": 4646.065523786491, "buoyancy": 0.31212826526353826, "vorticity": 0.02161829532198835}),
     ({"volume": 0.37, "height": 0.81, "spread": 0.12, "turbulence": 0.93},
-     {"cooling_rate": 5496.580541156898, "buoyancy": 0.6015700756956439, "vorticity": 0.01918524066281354}),
+     {"cooling_rate": 6491.053247106305, "buoyancy": 0.7068687891942677, "vorticity": 0.021553517279688975}),
 ]
 LEVELS = cal.knob_levels([0.0, 0.5, 1.0])
 
