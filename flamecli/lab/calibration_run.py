@@ -212,6 +212,10 @@ def run(job: Job, workers, progress: Callable[[int], None] | None = None,
             data["grid"] = cal.grid_table(sweeps.grid_runs(scene, levels, workers, s.lifetimes, progress), levels)
     else:
         data = copy.deepcopy(data)  # the job's copy stays as it was
+        # the start matched every setting it records (prepare refused it otherwise); a setting
+        # added since, or dropped, is recorded as this run measures it
+        current = cal.fingerprint(scene.resolve().params)
+        data["fingerprint"] = {k: data["fingerprint"].get(k, v) for k, v in current.items()}
     with tempfile.TemporaryDirectory(dir=scratch) as tmp:  # the workers read it
         def path_for(calibration_data):
             # one name, rewritten before each stage (the stages run one after another; the

@@ -94,6 +94,10 @@ def test_resumed_run_refines_only_the_planned_node(tmp_path, monkeypatch):
 
     scene = load_preset("default")
     start = start_file(tmp_path, scene)
+    recorded = json.loads(start.read_text())
+    onset = recorded["fingerprint"].pop("surface_cooling_onset")  # a setting added since the file
+    recorded["fingerprint"]["surface_cooling"] = 0.0  # and one no longer fingerprinted
+    start.write_text(json.dumps(recorded))
     calls = []
 
     def plant(args):
@@ -113,6 +117,8 @@ def test_resumed_run_refines_only_the_planned_node(tmp_path, monkeypatch):
     assert data["refine"]["passes"] == before["refine"]["passes"] + 1
     assert len(result["refine_residuals"]) == len(before["refine"]["residuals"]) + 1
     assert data["jacobian"] == before["jacobian"] and data["grid"] == before["grid"]
+    # the settings it measured with are recorded: the one added, not the one dropped
+    assert data["fingerprint"]["surface_cooling_onset"] == onset and "surface_cooling" not in data["fingerprint"]
 
 
 def test_prepare_checks_options_before_any_work():
