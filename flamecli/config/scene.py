@@ -100,10 +100,10 @@ CORE_PARAMS: tuple[Param, ...] = (
           "flame's soot core; the thesis emits at T0 everywhere); 0: off", "", 0.0, 0.99, group=_x),
     Param("core_exponent", 2.0, "p of the luminous core's profile T0 - c (T0 - T_min) (r/R)^p: "
           "2 a dome-shaped top, 1 a cone", "", 0.25, 8.0, group=_x),
-    Param("surface_cooling", 0.0, "heat loss to the air at the flame's surface: dT/dt = -k_s e "
-          "(T - T_amb), e the particle's exposure (its density deficit against the flame's "
-          "90th percentile); the edges and the top burn out first, so the flame narrows to a "
-          "tip and a turbulent flame's loose pockets burn out; the mapper sets it from "
+    Param("surface_cooling", 0.0, "heat loss to the air at the flame's surface: dT/dt = -k_s e' "
+          "(T - T_amb), e' the particle's exposure (its density deficit against the flame's "
+          "90th percentile) above surface_cooling_onset; a turbulent flame's loose pockets burn "
+          "out (at onset 0 the edges and the top too, so the flame narrows); the mapper sets it from "
           "turbulence (surface_cooling_gain); 0: off", "1/s", 0.0, 1e4, group=_x),
     Param("surface_cooling_onset", 0.5, "the exposure below which the surface loses no heat "
           "(the loss follows clip((e - onset) / (1 - onset), 0, 1)): a flat surface is about 0.5 "
