@@ -150,10 +150,13 @@ def prepare(scene, settings: Settings = Settings(), *, plan: str | Path | Mappin
         start = cal.load(start_from)
         settings = replace(settings, grid_levels=len(start["grid"]["levels"]) if "grid" in start else 0)
         # both in the thesis's time, as the mapper compares them (resolved.params are in seconds)
-        stale = cal.mismatches(start["fingerprint"],
-                               {**cal.fingerprint(resolved.params), "time_scale": resolved["time_scale"]})
+        current = cal.fingerprint(resolved.params)
+        stale = cal.mismatches(start["fingerprint"], {**current, "time_scale": resolved["time_scale"]})
         if stale:
             raise BadInput(f"--start-from {start_from}: fitted for other solver settings ({'; '.join(stale)})")
+        # it matched every setting it records; a setting added since, or dropped, is recorded
+        # as this run measures it
+        start["fingerprint"] = {k: start["fingerprint"].get(k, v) for k, v in current.items()}
     if settings.refine_passes and not settings.grid_levels:
         raise BadInput("--refine needs a grid (--grid-levels 2 or more): it corrects the grid's nodes")
     old_levels = cal.knob_levels((start.get("refine") or start["grid"])["levels"]) if start and "grid" in start \
@@ -212,10 +215,6 @@ def run(job: Job, workers, progress: Callable[[int], None] | None = None,
             data["grid"] = cal.grid_table(sweeps.grid_runs(scene, levels, workers, s.lifetimes, progress), levels)
     else:
         data = copy.deepcopy(data)  # the job's copy stays as it was
-        # the start matched every setting it records (prepare refused it otherwise); a setting
-        # added since, or dropped, is recorded as this run measures it
-        current = cal.fingerprint(scene.resolve().params)
-        data["fingerprint"] = {k: data["fingerprint"].get(k, v) for k, v in current.items()}
     with tempfile.TemporaryDirectory(dir=scratch) as tmp:  # the workers read it
         def path_for(calibration_data):
             # one name, rewritten before each stage (the stages run one after another; the
