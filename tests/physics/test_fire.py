@@ -362,11 +362,12 @@ def test_the_mapper_mixes_at_the_surface_above_the_knobs_middle():
     # decision 21 of docs/look.md: no surface cooling up to turbulence 0.5, full at 1, in
     # seconds at the scene's time scale (the gain is a rate, converted like cooling_rate)
     from flamecli.config.presets import load_preset
+    from flamecli.config.scene import core_space
 
     scene = load_preset("default")
     params = scene.resolve()
     gain = params["surface_cooling_gain"]
-    assert gain == pytest.approx(300.0 / params["time_scale"])
+    assert gain == pytest.approx(core_space()["surface_cooling_gain"].default / params["time_scale"])
     for t, share in ((0.0, 0.0), (0.5, 0.0), (0.75, 0.5), (1.0, 1.0)):
         params = scene.with_changes(knobs={"turbulence": t}).resolve()
         assert params["surface_cooling"] == pytest.approx(share * gain), t
