@@ -58,19 +58,20 @@ def _step_metrics(metrics: Mapping[str, float]) -> np.ndarray:
 
 
 def measure_jacobian(cal: Mapping[str, Any], scene, seeds: int, workers: int, path_for,
-                     progress=None) -> dict[str, Any]:
+                     progress=None, points=JACOBIAN_POINTS) -> dict[str, Any]:
     """The open-loop flame's Jacobian ``d(log ly, spread, swirl) / d(log c, log beta, eps)``
-    at :data:`JACOBIAN_POINTS`, by central differences around ``cal``'s parameters with the
-    same seeds on both sides (common random numbers: the flicker mostly cancels).  The
-    curves' secants are total derivatives along controlled sweeps, where the other
-    parameters moved too; measured this way, cooling moves the spread as much as buoyancy
-    does, and vorticity widens it (README, "Measuring, calibrating, controlling")."""
+    at ``points`` (default :data:`JACOBIAN_POINTS`), by central differences around ``cal``'s
+    parameters with the same seeds on both sides (common random numbers: the flicker mostly
+    cancels).  The curves' secants are total derivatives along controlled sweeps, where the
+    other parameters moved too; measured this way, cooling moves the spread as much as
+    buoyancy does, and vorticity widens it (README, "Measuring, calibrating, controlling")."""
     from . import measure as m
 
+    points = [dict(p) for p in points]
     path = path_for(cal)
     base = scene.with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": str(path)})
     jobs = []
-    for knobs in JACOBIAN_POINTS:
+    for knobs in points:
         at = base.with_changes(knobs=knobs)
         params = at.resolve().params
         for p in STEP_PARAMS:
@@ -80,25 +81,54 @@ def measure_jacobian(cal: Mapping[str, Any], scene, seeds: int, workers: int, pa
                 jobs.append((at.with_changes(overrides={p: value}), "auto", seeds, 1))
     results = [_step_metrics(_metrics(r)) for r in parallel_map(m._measure_point, jobs, workers, progress)]
     matrices = []
-    for i in range(len(JACOBIAN_POINTS)):
+    for i in range(len(points)):
         rows = results[6 * i:6 * i + 6]
         columns = [(rows[2 * j + 1] - rows[2 * j]) / (2 * JACOBIAN_DELTA[p]) for j, p in enumerate(STEP_PARAMS)]
         matrices.append(np.array(columns).T.tolist())
-    return {"points": list(JACOBIAN_POINTS), "delta": JACOBIAN_DELTA, "seeds": seeds, "matrices": matrices}
+    return {"points": points, "delta": JACOBIAN_DELTA, "seeds": seeds, "matrices": matrices}
+
+
+def face_points(turbulence: float) -> list[dict[str, float]]:
+    """:data:`JACOBIAN_POINTS` with the turbulence at ``turbulence``: where
+    :func:`measure_jacobian` measures a face of the knob cube (``flame calibrate --plan``'s
+    ``jacobian_turbulence``)."""
+    return [{**p, "turbulence": float(turbulence)} for p in JACOBIAN_POINTS]
+
+
+def _along_mean(measured: Mapping[str, Any], t: float, knobs_of=lambda p: p) -> np.ndarray:
+    """``measured``'s matrices interpolated linearly in the mean of ``knobs_of(point)``'s
+    values at ``t``, held beyond the first and last points."""
+    at = [float(np.mean(list(knobs_of(p).values()))) for p in measured["points"]]
+    mats = np.array(measured["matrices"], float)
+    return np.array([[np.interp(t, at, mats[:, i, j]) for j in range(3)] for i in range(3)])
 
 
 def jacobian(cal: Mapping[str, Any], knobs: Mapping[str, float]) -> np.ndarray:
     """The Newton step's Jacobian at ``knobs`` (rows :data:`STEP_METRICS`, columns
     :data:`STEP_PARAMS`).  Measured (``cal["jacobian"]``, :func:`measure_jacobian`):
-    interpolated linearly in the knobs' mean between the points, held beyond them.  Without
-    one, from the curves' secants (:func:`sensitivities`) on the diagonal and buoyancy
-    lifting the flame (``ly ~ beta^0.7``, as in the controller)."""
+    interpolated linearly in the knobs' mean between the points, held beyond them.  Where a
+    face at turbulence ``T`` was measured too (``cal["jacobian"]["face"]``, at
+    :func:`face_points`), it takes over linearly from the diagonal's highest turbulence
+    (0.8) to ``T``, interpolated in the mean of the other three knobs (decision, eighth
+    session: at turbulence 1 the pockets burn out, docs/look.md decision 21, and the flame
+    answers cooling, buoyancy and vorticity differently from the diagonal's 0.8: the steps
+    on the diagonal's matrix diverged there, docs/calibration.md).  Without one, from the
+    curves' secants (:func:`sensitivities`) on the diagonal and buoyancy lifting the flame
+    (``ly ~ beta^0.7``, as in the controller)."""
     measured = cal.get("jacobian")
     if measured is not None:
-        at = [float(np.mean(list(p.values()))) for p in measured["points"]]
-        t = float(np.mean([knobs[k] for k in measured["points"][0]]))
-        mats = np.array(measured["matrices"], float)
-        return np.array([[np.interp(t, at, mats[:, i, j]) for j in range(3)] for i in range(3)])
+        diagonal = _along_mean(measured, float(np.mean([knobs[k] for k in measured["points"][0]])))
+        face = measured.get("face")
+        if face is None:
+            return diagonal
+        top = max(float(p["turbulence"]) for p in measured["points"])
+        level = float(face["points"][0]["turbulence"])
+        w = float(np.clip((knobs["turbulence"] - top) / (level - top), 0.0, 1.0)) if level > top else 0.0
+        if w == 0.0:
+            return diagonal
+        others = lambda p: {k: v for k, v in p.items() if k != "turbulence"}  # noqa: E731
+        on_face = _along_mean(face, float(np.mean(list(others(knobs).values()))), others)
+        return (1.0 - w) * diagonal + w * on_face
     from .control import LY_PER_BETA
 
     s = sensitivities(cal, knobs)
@@ -151,8 +181,8 @@ def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progr
     ``cal`` where the measuring processes can load it and returns the path.  The ``n``-th
     measurement of a node applies ``1/n`` of its step (stochastic approximation): the first
     removes the grid's error, later ones average the measurement noise down instead of
-    replacing one noise by another.  ``fresh`` counts every node as never measured (full
-    steps), for when the steps so far were biased (a better Jacobian).  ``only``
+    replacing one noise by another.  ``fresh`` counts every node this pass measures as never
+    measured (full steps), for when the steps so far were biased (a better Jacobian).  ``only``
     (``{knob: levels}``) measures only the nodes with those knobs at those levels.  Returns the
     measured residuals at the nodes measured, before this pass's correction."""
     import itertools
@@ -172,10 +202,13 @@ def refine(cal: dict[str, Any], scene, seeds: int, workers: int, path_for, progr
         for c, k in zip(combos, nodes):
             for p in OWNER:
                 tables[p][c] = table_value(previous["levels"], previous["corrections"][p], k)
-            if not fresh and all(k[name] in old[name] for name in KNOBS):
+            if all(k[name] in old[name] for name in KNOBS):
                 counts[c] = old_counts[tuple(old[name].index(k[name]) for name in KNOBS)]
     todo = [i for i, c in enumerate(combos) if not (only_new and counts[c] > 0)
             and all(nodes[i][k] in v for k, v in (only or {}).items())]
+    if fresh:  # the nodes this pass measures take full steps; the others keep their counts
+        for i in todo:
+            counts[combos[i]] = 0
     path = path_for(cal)
     base = scene.with_changes(plugins={"mapper": "calibrated"}, overrides={"calibrated.file": str(path)})
     jobs = [(base.with_changes(knobs=nodes[i]), "auto", seeds, 1) for i in todo]

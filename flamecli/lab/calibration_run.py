@@ -11,6 +11,7 @@ A refinement plan is a small TOML file (``flame calibrate --plan FILE``)::
     levels = [0, 0.5, 0.75, 1]      # every knob's node levels (default: the file's, or the grid's)
     only_new = true                 # measure only nodes never measured before
     fresh = false                   # first pass: full Newton steps (after the Jacobian changed)
+    jacobian_turbulence = 1.0       # measure the Jacobian's face at this turbulence first
     [knob_levels]                   # one knob's own levels (the others keep `levels`)
     spread = [0, 0.25, 0.5, 0.75, 1]
     [only]                          # measure only the nodes with these knobs at these levels
@@ -32,7 +33,8 @@ from . import calibration_sweeps as sweeps
 from ..config.params import BadInput
 from ..config.scene import KNOBS
 
-PLAN_KEYS = {"levels": "list", "knob_levels": "table", "only": "table", "only_new": "bool", "fresh": "bool"}
+PLAN_KEYS = {"levels": "list", "knob_levels": "table", "only": "table", "only_new": "bool", "fresh": "bool",
+             "jacobian_turbulence": "number"}
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,7 @@ class RefinePlan:
     only: dict[str, set[float]] = field(default_factory=dict)
     only_new: bool = False
     fresh: bool = False
+    jacobian_turbulence: float | None = None  # measure the Jacobian's face there first
 
 
 def _levels(where: str, values: Any) -> list[float]:
@@ -100,8 +103,15 @@ def plan_from_mapping(data: Mapping[str, Any], default_levels: Mapping[str, list
     fresh, only_new = bool(data.get("fresh", False)), bool(data.get("only_new", False))
     if fresh and only_new:
         raise BadInput(f"{source}: fresh measures every node; it cannot go with only_new")
+    face = data.get("jacobian_turbulence")
+    top = max(p["turbulence"] for p in refinement.JACOBIAN_POINTS)
+    if face is not None and (isinstance(face, bool) or not isinstance(face, (int, float))
+                             or not top < float(face) <= 1.0):
+        raise BadInput(f"{source}: jacobian_turbulence = {face!r}: expected a number in ({top}, 1], "
+                       f"above the diagonal's highest turbulence")
     changed = "levels" in data or "knob_levels" in data
-    return RefinePlan(chosen if changed else None, only, only_new, fresh)
+    return RefinePlan(chosen if changed else None, only, only_new, fresh,
+                      None if face is None else float(face))
 
 
 def load_plan(path: str | Path, default_levels: Mapping[str, list[float]]) -> RefinePlan:
@@ -130,6 +140,10 @@ class Job:
     def measures_jacobian(self) -> bool:
         s = self.settings
         return bool(s.refine_passes and s.jacobian_seeds and not (self.start and "jacobian" in self.start))
+
+    @property
+    def measures_face(self) -> bool:
+        return bool(self.settings.refine_passes and self.plan.jacobian_turbulence is not None)
 
 
 def prepare(scene, settings: Settings = Settings(), *, plan: str | Path | Mapping[str, Any] | None = None,
@@ -168,6 +182,9 @@ def prepare(scene, settings: Settings = Settings(), *, plan: str | Path | Mappin
         chosen = plan_from_mapping(plan, defaults)
     else:
         chosen = load_plan(plan, defaults)
+    if chosen.jacobian_turbulence is not None and not (settings.jacobian_seeds and settings.refine_passes):
+        # measured with the diagonal's seeds, for the passes that use it
+        raise BadInput("--plan: jacobian_turbulence needs --jacobian-seeds 1 or more and --refine 1 or more")
     largest = scene.with_changes(knobs={k: 1.0 for k in KNOBS}).resolve()
     tau = lifetime(largest.params)
     job = Job(scene, settings, chosen, start, 0, largest.params,
@@ -184,7 +201,8 @@ def _total(job: Job, defaults, old_levels) -> int:
         nodes -= int(np.prod([len(set(counted[k]) & set(old_levels[k])) for k in KNOBS]))
     runs = 0 if job.start else 4 * s.points + s.grid_levels ** 4
     return (runs + s.refine_passes * nodes + (2 * 4 * s.check_points if s.check_points else 0)
-            + (6 * len(refinement.JACOBIAN_POINTS) if job.measures_jacobian else 0))
+            + (6 * len(refinement.JACOBIAN_POINTS) if job.measures_jacobian else 0)
+            + (6 * len(refinement.JACOBIAN_POINTS) if job.measures_face else 0))
 
 
 def run(job: Job, workers, progress: Callable[[int], None] | None = None,
@@ -227,6 +245,10 @@ def run(job: Job, workers, progress: Callable[[int], None] | None = None,
         if job.measures_jacobian:
             data["jacobian"] = refinement.measure_jacobian(data, scene, s.jacobian_seeds, workers, path_for, progress)
         plan = job.plan
+        if job.measures_face:
+            data["jacobian"] = {**data["jacobian"], "face": refinement.measure_jacobian(
+                data, scene, s.jacobian_seeds, workers, path_for, progress,
+                points=refinement.face_points(plan.jacobian_turbulence))}
         for i in range(s.refine_passes):
             refinement.refine(data, scene, s.refine_seeds, workers, path_for, progress, levels=plan.levels,
                        only_new=plan.only_new, fresh=plan.fresh and i == 0, only=plan.only)

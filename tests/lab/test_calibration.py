@@ -384,6 +384,59 @@ def test_measured_jacobian_is_recovered_and_one_pass_with_it_lands_on_every_node
     assert with_jacobian["refine"]["jacobian"] == "measured" and secants["refine"]["jacobian"] == "curve secants"
 
 
+def test_a_measured_face_at_turbulence_1_takes_over_from_the_diagonal(refine_on, tmp_path, monkeypatch):
+    """A plant whose Jacobian at turbulence 1 differs from the diagonal's (vorticity shortens
+    the flame there, as the burning pockets do): the face's central differences recover it,
+    the lookup is the diagonal's bit for bit up to turbulence 0.8 and the face's at 1, linear
+    between, and one fresh pass of the turbulence-1 nodes with it lands them on their
+    targets, where the diagonal's matrix leaves them off; the other nodes keep their counts."""
+    import flamecli.lab.measure as m
+
+    data = synthetic_grid_calibration()
+    start = json.loads(json.dumps(data))
+    diag = np.array([[-1.8, 0.85, 0.2], [-0.03, -0.015, 1.0], [-0.3, 0.25, 60.0]])
+    face = np.array([[-1.2, 0.5, -8.0], [-0.01, -0.004, 0.3], [-0.2, 0.1, 30.0]])
+
+    def jacobian_at(k):
+        w = np.clip((k["turbulence"] - 0.8) / 0.2, 0.0, 1.0)
+        return (1 - w) * diag + w * face
+
+    plant = coupled_plant(start, jacobian_at)
+    monkeypatch.setattr(m, "_measure_point", plant)
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(data))
+    measured = refinement.measure_jacobian(data, load_preset("default"), 1, 1, lambda d: path)
+    on_face = refinement.measure_jacobian(data, load_preset("default"), 1, 1, lambda d: path,
+                                          points=refinement.face_points(1.0))
+    assert all(p["turbulence"] == 1.0 for p in on_face["points"])
+    for matrix in on_face["matrices"]:
+        np.testing.assert_allclose(matrix, face, rtol=1e-6, atol=1e-9)
+    with_face = {**data, "jacobian": {**measured, "face": on_face}}
+    diagonal_only = {**data, "jacobian": measured}
+    knobs = {"volume": 0.3, "height": 0.7, "spread": 0.1}
+    for t in (0.0, 0.5, 0.8):
+        assert np.array_equal(refinement.jacobian(with_face, {**knobs, "turbulence": t}),
+                              refinement.jacobian(diagonal_only, {**knobs, "turbulence": t}))
+    np.testing.assert_allclose(refinement.jacobian(with_face, {**knobs, "turbulence": 1.0}), face, rtol=1e-6)
+    np.testing.assert_allclose(refinement.jacobian(with_face, {**knobs, "turbulence": 0.9}),
+                               (refinement.jacobian(with_face, {**knobs, "turbulence": 1.0})
+                                + refinement.jacobian(with_face, {**knobs, "turbulence": 0.8})) / 2, rtol=1e-9)
+
+    refine_on(with_face, plant)
+    refine_on(diagonal_only, plant)  # every node measured once on each
+    only = {"turbulence": [1.0]}
+    off = refine_on(diagonal_only, plant, only=only, fresh=True)  # residuals after a pass on the diagonal
+    counts = np.array(with_face["refine"]["counts"])
+    refine_on(with_face, plant, only=only, fresh=True)
+    on = refine_on(with_face, plant, only=only, fresh=True)
+    for metric in refinement.STEP_METRICS:
+        assert off[metric]["rms"] > 0.005, metric  # the diagonal's matrix misses the face
+        assert on[metric]["max"] < 1e-3 * off[metric]["rms"], (metric, on, off)
+    after = np.array(with_face["refine"]["counts"])
+    np.testing.assert_array_equal(after[..., :2], counts[..., :2])  # fresh left the others' counts
+    assert np.all(after[..., 2] == 1)
+
+
 def test_refinement_of_a_subset_of_nodes_leaves_the_others(refine_on):
     data = synthetic_grid_calibration()
     calls = []

@@ -121,6 +121,19 @@ def test_resumed_run_refines_only_the_planned_node(tmp_path, monkeypatch):
     assert data["fingerprint"]["surface_cooling_onset"] == onset and "surface_cooling" not in data["fingerprint"]
 
 
+def test_plan_jacobian_turbulence_is_checked_and_counted():
+    scene = load_preset("default")
+    for bad in (0.5, 0.8, 1.5, True, "1"):
+        with pytest.raises(BadInput, match="jacobian_turbulence"):
+            run.prepare(scene, run.Settings(check_points=0), plan={"jacobian_turbulence": bad})
+    with pytest.raises(BadInput, match="jacobian_turbulence needs --jacobian-seeds"):
+        run.prepare(scene, run.Settings(check_points=0, jacobian_seeds=0), plan={"jacobian_turbulence": 1.0})
+    plain = run.prepare(scene, run.Settings(check_points=0))
+    job = run.prepare(scene, run.Settings(check_points=0), plan={"jacobian_turbulence": 1.0})
+    assert job.measures_face and not plain.measures_face
+    assert job.plan.jacobian_turbulence == 1.0 and job.total == plain.total + 6 * 3
+
+
 def test_prepare_checks_options_before_any_work():
     scene = load_preset("default")
     with pytest.raises(BadInput, match="--grid-levels 1: 0, or at least 2"):
