@@ -76,8 +76,11 @@ def measure_jacobian(cal: Mapping[str, Any], scene, seeds: int, workers: int, pa
         params = at.resolve().params
         for p in STEP_PARAMS:
             d = JACOBIAN_DELTA[p]
+            # an additive parameter's stencil is shifted up to stay in its range (>= 0; the
+            # weak vorticity of a small turbulent flame is under one half step)
+            centre = max(params[p], d) if p in ADDITIVE else params[p]
             for sign in (-1, 1):
-                value = params[p] + sign * d if p in ADDITIVE else params[p] * math.exp(sign * d)
+                value = centre + sign * d if p in ADDITIVE else centre * math.exp(sign * d)
                 jobs.append((at.with_changes(overrides={p: value}), "auto", seeds, 1))
     results = [_step_metrics(_metrics(r)) for r in parallel_map(m._measure_point, jobs, workers, progress)]
     matrices = []

@@ -437,6 +437,36 @@ def test_a_measured_face_at_turbulence_1_takes_over_from_the_diagonal(refine_on,
     assert np.all(after[..., 2] == 1)
 
 
+def test_jacobian_stencil_stays_in_the_vorticity_range(tmp_path, monkeypatch):
+    """Where the mapped vorticity is under half the stencil's step, the central difference is
+    shifted up instead of asking for a negative vorticity (out of range: the run failed),
+    and still recovers the derivative of a linear plant."""
+    import flamecli.lab.measure as m
+
+    data = synthetic_grid_calibration()
+    start = json.loads(json.dumps(data))
+    curve = data["curves"]["vorticity"]
+    curve["y"] = [1e-4 * v / max(curve["y"]) for v in curve["y"]]  # all far under the step
+    for table in data["compensation"]["vorticity"].values():
+        table[:2] = [0.0, 0.0]
+    J = np.array([[-1.8, 0.85, 0.2], [-0.03, -0.015, 1.0], [-0.3, 0.25, 60.0]])
+    plant = coupled_plant(start, lambda k: J)
+    asked = []
+
+    def recording(args):
+        asked.append(args[0].overrides.get("vorticity"))
+        return plant(args)
+
+    monkeypatch.setattr(m, "_measure_point", recording)
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(data))
+    measured = refinement.measure_jacobian(data, load_preset("default"), 1, 1, lambda d: path)
+    values = [v for v in asked if v is not None]
+    assert values and min(values) >= 0.0
+    for matrix in measured["matrices"]:
+        np.testing.assert_allclose(matrix, J, rtol=1e-6, atol=1e-9)
+
+
 def test_refinement_of_a_subset_of_nodes_leaves_the_others(refine_on):
     data = synthetic_grid_calibration()
     calls = []
