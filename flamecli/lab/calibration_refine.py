@@ -10,7 +10,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..config import targets as tg
-from ..config.scene import KNOBS
+from ..config.scene import KNOBS, to_scene_units
 from ..runs.parallel import parallel_map
 from .calibration import ADDITIVE, OWNER, knob_levels, table_value
 
@@ -74,13 +74,17 @@ def measure_jacobian(cal: Mapping[str, Any], scene, seeds: int, workers: int, pa
     for knobs in points:
         at = base.with_changes(knobs=knobs)
         params = at.resolve().params
+        # the overrides are in the scene's units (seconds, its resolution) and the step in
+        # the mapper's (the thesis's time at resolution 1): an additive step converts, a
+        # factor is the same in both
+        unit = to_scene_units({p: 1.0 for p in ADDITIVE}, params)
         for p in STEP_PARAMS:
-            d = JACOBIAN_DELTA[p]
+            d = JACOBIAN_DELTA[p] * unit.get(p, 1.0)
             # an additive parameter's stencil is shifted up to stay in its range (>= 0; the
             # weak vorticity of a small turbulent flame is under one half step)
             centre = max(params[p], d) if p in ADDITIVE else params[p]
             for sign in (-1, 1):
-                value = centre + sign * d if p in ADDITIVE else centre * math.exp(sign * d)
+                value = centre + sign * d if p in ADDITIVE else params[p] * math.exp(sign * JACOBIAN_DELTA[p])
                 jobs.append((at.with_changes(overrides={p: value}), "auto", seeds, 1))
     results = [_step_metrics(_metrics(r)) for r in parallel_map(m._measure_point, jobs, workers, progress)]
     matrices = []

@@ -9,7 +9,7 @@ from flamecli.lab import calibration as cal
 from flamecli.lab import calibration_refine as refinement
 from flamecli.config.params import BadInput
 from flamecli.config.presets import load_preset
-from flamecli.config.scene import KNOBS, Scene
+from flamecli.config.scene import KNOBS, Scene, to_scene_units
 
 
 def test_isotonic_is_monotone_and_identity_on_monotone_input():
@@ -333,7 +333,9 @@ def coupled_plant(start, jacobian_at):
         scene = args[0]
         k = dict(scene.knobs)
         used = cal.evaluate(json.loads(open(scene.overrides["calibrated.file"]).read()), k)
-        used.update({p: v for p, v in scene.overrides.items() if p in refinement.STEP_PARAMS})
+        # overrides are in the scene's units (seconds, its resolution), the mapper's in the thesis's time
+        given = {p: v for p, v in scene.overrides.items() if p in refinement.STEP_PARAMS}
+        used.update(to_scene_units(given, scene.resolve().params, inverse=True))
         need = cal.evaluate(start, k)
         need["cooling_rate"] *= math.exp(0.05 * (k["height"] - 0.5))
         need["buoyancy"] *= math.exp(0.1 * (k["spread"] - 0.3))
