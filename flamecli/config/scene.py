@@ -120,8 +120,15 @@ CORE_PARAMS: tuple[Param, ...] = (
           "0: off", "", 0.0, 2.0, group=_x),
     Param("entrainment_axial", 0.5, "share of the entrained inflow directed at the flame's axis "
           "(MTT's radial inflow: a calm flame), the rest towards the nearest gas (a thinner, "
-          "pointed tip, but its sparse gas clumps and flickers); docs/look.md, decision 16",
-          "", 0.0, 1.0, group=_x),
+          "pointed tip, but its sparse gas clumps and flickers); docs/look.md, decision 16; "
+          "the calibrated mapper keeps it up to turbulence 0.5 and moves it to "
+          "entrainment_axial_turbulent at 1", "", 0.0, 1.0, group=_x),
+    Param("entrainment_axial_turbulent", 1.0, "the entrained inflow's share towards the axis at "
+          "turbulence 1: a turbulent plume engulfs the air in large eddies that flow in "
+          "radially, and the pull towards the nearest gas gathers its loose pockets into round "
+          "clumps (the calibrated mapper sets entrainment_axial from its own value at turbulence "
+          "0.5 to this at 1, linearly, as surface_cooling; an explicit entrainment_axial wins; "
+          "docs/look.md, decision 23)", "", 0.0, 1.0, group=_x),
     Param("puffing", 0.0, "circulation of the vortex rings shed at f = 0.48 sqrt(g / D) "
           "(Cetegen & Ahmed 1993), in units of sqrt(g D) D; the mapper sets it from turbulence "
           "(puffing_gain); 0: off", "", 0.0, 10.0, group=_x),

@@ -66,5 +66,9 @@ class CalibratedMapper:
         out["curl_noise"] = knobs["turbulence"] * fixed["curl_noise_gain"]
         # and turbulent mixing at the surface from the knob's middle (docs/look.md, 21): the
         # loose pockets a turbulent flame sheds burn out, a calm one keeps its length
-        out["surface_cooling"] = min(max(2.0 * knobs["turbulence"] - 1.0, 0.0), 1.0) * fixed["surface_cooling_gain"]
+        turbulent = min(max(2.0 * knobs["turbulence"] - 1.0, 0.0), 1.0)
+        out["surface_cooling"] = turbulent * fixed["surface_cooling_gain"]
+        # the turbulent plume's inflow engulfs the air radially, towards the axis (decision 23)
+        calm = fixed["entrainment_axial"]
+        out["entrainment_axial"] = calm + turbulent * (fixed["entrainment_axial_turbulent"] - calm)
         return out

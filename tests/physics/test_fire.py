@@ -375,6 +375,25 @@ def test_the_mapper_mixes_at_the_surface_above_the_knobs_middle():
         "surface_cooling"] == pytest.approx(4.0)  # typed in seconds
 
 
+def test_the_mapper_turns_the_turbulent_inflow_towards_the_axis_above_the_knobs_middle():
+    # decision 23 of docs/look.md: entrainment_axial as declared up to turbulence 0.5,
+    # entrainment_axial_turbulent at 1, linear between; an explicit share wins at any knob
+    from flamecli.config.presets import load_preset
+    from flamecli.config.scene import core_space
+
+    scene = load_preset("default")
+    calm = core_space()["entrainment_axial"].default
+    full = core_space()["entrainment_axial_turbulent"].default
+    assert calm < full
+    for t, share in ((0.0, 0.0), (0.5, 0.0), (0.75, 0.5), (1.0, 1.0)):
+        params = scene.with_changes(knobs={"turbulence": t}).resolve()
+        assert params["entrainment_axial"] == pytest.approx(calm + share * (full - calm)), t
+    at_one = scene.with_changes(knobs={"turbulence": 1.0}, overrides={"entrainment_axial_turbulent": 0.2}).resolve()
+    assert at_one["entrainment_axial"] == pytest.approx(0.2)
+    typed = scene.with_changes(knobs={"turbulence": 1.0}, overrides={"entrainment_axial": 0.3}).resolve()
+    assert typed["entrainment_axial"] == pytest.approx(0.3)
+
+
 def test_the_ambient_flows_never_carry_gas_through_the_floor():
     # every knob at 1: the strongest rings, tilted, shed at the emitter (the stress harness
     # found 21-55 particles below the floor before the flows stopped at it)
