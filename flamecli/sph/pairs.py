@@ -49,61 +49,85 @@ class PairBuffers:
         return int(self._store.nbytes)
 
 
+#: Rows a ``prange`` iteration of the row-buffered kernels takes: their row buffers are
+#: allocated once a block, not once a row.  Speed only: every row is computed alike.
+ROW_BLOCK = 64
+
+
 @kernel
 def constraint_lambda_pairs(pts, n, offsets, indices, mass, psi, h, rho0, eps, rho_out, lam_out,
                             c_out, keep_w, w_out, gs_out):
-    """:func:`constraint_lambda` (eqs. 2.33-2.35), also keeping each pair's spiky scale and
-    Poly6 weight for :func:`constraint_delta_pairs` at the same positions (``w_out``, one entry
-    a pair, is written whatever ``keep_w`` says: the pass's own scratch where s_corr is off)."""
+    """:func:`constraint_lambda` (eqs. 2.33-2.35), also keeping each pair's spiky scale (and,
+    with ``keep_w``, its Poly6 weight) for :func:`constraint_delta_pairs` at the same
+    positions (``w_out`` is not written without ``keep_w``)."""
     h2 = h * h
     wc = poly6_coef(h)
     sc = spiky_coef(h)
     inv_rho0 = 1.0 / rho0
     w0 = poly6_c(0.0, h2, wc)
-    for i in nb.prange(n):
-        xi = pts[i, 0]
-        yi = pts[i, 1]
-        zi = pts[i, 2]
-        first = np.uint64(offsets[i])
-        stop = np.uint64(offsets[i + 1])
-        # Three passes over the row: r^2 of each pair (the gathers), then both kernel weights
-        # over the row in one loop that LLVM vectorises (the square root and the division,
-        # the pass's dearest operations, four pairs at a time), then the sums in the row's
-        # order.  Each value is the same expression as in one pass, so the same bits.
-        for e in range(first, stop):
-            ju = np.uint64(indices[e])
-            dx = xi - pts[ju, 0]
-            dy = yi - pts[ju, 1]
-            dz = zi - pts[ju, 2]
-            gs_out[e] = dx * dx + dy * dy + dz * dz  # r^2, for the next loop
-        for e in range(first, stop):
-            r2 = gs_out[e]
-            w_out[e] = poly6_c(r2, h2, wc)
-            gs_out[e] = spiky_grad_scale_v(math.sqrt(r2), h, sc)
-        s = mass * w0
-        gx = 0.0
-        gy = 0.0
-        gz = 0.0
-        sum_sq = 0.0
-        for e in range(first, stop):
-            j = indices[e]
-            ju = np.uint64(j)
-            dx = xi - pts[ju, 0]
-            dy = yi - pts[ju, 1]
-            dz = zi - pts[ju, 2]
-            r2 = dx * dx + dy * dy + dz * dz
-            mj = mass if j < n else psi[np.uint64(j - n)]
-            s += mj * w_out[e]  # eq. 2.2
-            g = gs_out[e] * mj * inv_rho0  # eq. 2.34
-            gx += g * dx
-            gy += g * dy
-            gz += g * dz
-            if j < n:
-                sum_sq += g * g * r2
-        rho_out[i] = s
-        c = s / rho0 - 1.0  # eq. 2.33
-        c_out[i] = c
-        lam_out[i] = -c / (sum_sq + gx * gx + gy * gy + gz * gz + eps)  # eq. 2.35
+    blocks = (n + ROW_BLOCK - 1) // ROW_BLOCK
+    for b in nb.prange(blocks):
+        lo = b * ROW_BLOCK
+        hi = min(n, lo + ROW_BLOCK)
+        cap = 0
+        for i in range(lo, hi):
+            cap = max(cap, offsets[i + 1] - offsets[i])
+        # a row's offsets x_i - x_j, r^2, Poly6 weights and spiky scales, kept in L1 for
+        # its sums (the sums gathered x_j a second time: docs/speed.md, eighth round)
+        bx = np.empty(cap)
+        by = np.empty(cap)
+        bz = np.empty(cap)
+        br = np.empty(cap)
+        bw = np.empty(cap)
+        bs = np.empty(cap)
+        for i in range(lo, hi):
+            xi = pts[i, 0]
+            yi = pts[i, 1]
+            zi = pts[i, 2]
+            first = np.uint64(offsets[i])
+            count = np.uint64(offsets[i + 1]) - first
+            # Three passes over the row: the offsets and r^2 of each pair (the gathers), then
+            # both kernel weights over the row in one loop that LLVM vectorises (the square
+            # root and the division, the pass's dearest operations, several pairs at a time),
+            # then the sums in the row's order.  Each value is the same expression as in one
+            # pass, so the same bits.
+            for t in range(count):
+                ju = np.uint64(indices[first + t])
+                dx = xi - pts[ju, 0]
+                dy = yi - pts[ju, 1]
+                dz = zi - pts[ju, 2]
+                bx[t] = dx
+                by[t] = dy
+                bz[t] = dz
+                br[t] = dx * dx + dy * dy + dz * dz
+            for t in range(count):
+                r2 = br[t]
+                bw[t] = poly6_c(r2, h2, wc)
+                bs[t] = spiky_grad_scale_v(math.sqrt(r2), h, sc)
+            for t in range(count):
+                gs_out[first + t] = bs[t]
+            if keep_w:
+                for t in range(count):
+                    w_out[first + t] = bw[t]
+            s = mass * w0
+            gx = 0.0
+            gy = 0.0
+            gz = 0.0
+            sum_sq = 0.0
+            for t in range(count):
+                j = indices[first + t]
+                mj = mass if j < n else psi[np.uint64(j - n)]
+                s += mj * bw[t]  # eq. 2.2
+                g = bs[t] * mj * inv_rho0  # eq. 2.34
+                gx += g * bx[t]
+                gy += g * by[t]
+                gz += g * bz[t]
+                if j < n:
+                    sum_sq += g * g * br[t]
+            rho_out[i] = s
+            c = s / rho0 - 1.0  # eq. 2.33
+            c_out[i] = c
+            lam_out[i] = -c / (sum_sq + gx * gx + gy * gy + gz * gz + eps)  # eq. 2.35
 
 
 @kernel

@@ -79,6 +79,29 @@ def test_constraint_with_kept_weights_is_bit_identical(case, scorr_k):
         pbf.apply_delta(pts, n, dp)
 
 
+
+@pytest.mark.parametrize("extra", [0, 1, pairs.ROW_BLOCK + 3])
+def test_constraint_lambda_in_row_blocks_with_empty_rows(extra):
+    """eighth round: the lambda pass takes rows ROW_BLOCK at a time with row buffers sized by
+    the block's longest row; particles far from the rest (rows of no neighbour, whole blocks
+    of them) and a fluid count that is no multiple of the block give the direct kernel's bits."""
+    pts, n, psi, _ = cloud(2)
+    fluid, floor = pts[:n], pts[n:]
+    far = 10.0 * H * (1.0 + np.arange(extra))[:, None] * np.array([[1.0, 1.0, 0.0]])
+    pts = np.ascontiguousarray(np.vstack([fluid, far, floor]))
+    n += extra
+    nb = GridNeighbours().find(pts, H, n)
+    assert extra == 0 or (np.diff(nb.offsets)[-extra:] == 0).all()
+    for dispatch in (jit.PARALLEL, jit.SERIAL):
+        rho, lam, c = np.empty(n), np.empty(n), np.empty(n)
+        before.constraint_lambda(pts, n, nb.offsets, nb.indices, M, psi, H, RHO0, 1e-6, rho, lam, c)
+        rho2, lam2, c2 = np.empty(n), np.empty(n), np.empty(n)
+        w, gs = pairs.PairBuffers().take(len(nb.indices))
+        pairs.constraint_lambda_pairs(pts, n, nb.offsets, nb.indices, M, psi, H, RHO0, 1e-6, rho2, lam2, c2,
+                                      True, w, gs, dispatch=dispatch)
+        for a, b in ((rho, rho2), (lam, lam2), (c, c2)):
+            np.testing.assert_array_equal(a.view(np.int64), b.view(np.int64))
+
 def test_velocity_stages_with_kept_weights_are_bit_identical(case):
     pts, n, psi, v0, nb = case
     x = pts[:n]
