@@ -105,6 +105,52 @@ def assemble(
     return HeatProblem(L=L, weights=np.full(n, float(mass)), T_old=T, dt=float(dt))
 
 
+@nb.njit(cache=True)
+def _merged_row(nbr_indices, first, stop, n, p, indices, start, end):
+    """Row p of the heat operator's columns from a neighbour row that does not ascend (no
+    search gives one; the assembly accepts it): p merged in at its place where the fluid
+    neighbours ascend, else every column sorted by insertion.  Returns the diagonal's
+    position.  (The assembly's form before the eighth round, for these rows.)"""
+    m = start
+    diag_at = start
+    placed = False
+    ascending = True
+    last = -1
+    for jj in range(first, stop):
+        q = nbr_indices[jj]
+        if q < n:  # boundary neighbours skipped: adiabatic floor
+            ascending &= q > last
+            last = q
+            if q > p and not placed:
+                diag_at = m
+                indices[m] = p
+                m += _U1
+                placed = True
+            indices[m] = q
+            m += _U1
+    if not placed:
+        diag_at = m
+        indices[m] = p
+    if not ascending:
+        m = start
+        indices[m] = p
+        m += _U1
+        for jj in range(first, stop):
+            q = nbr_indices[jj]
+            if q < n:
+                # insertion sort: neighbour rows are short (~30-40)
+                pos = m
+                while pos > start and indices[pos - _U1] > q:
+                    indices[pos] = indices[pos - _U1]
+                    pos -= _U1
+                indices[pos] = q
+                m += _U1
+        for jj in range(start, end):
+            if indices[jj] == p:
+                diag_at = jj
+    return diag_at
+
+
 @kernel
 def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, uniform_k=False):
     """CSR arrays ``(data, indices, indptr)`` of ``L`` (see :func:`assemble`), rows in parallel.
@@ -124,14 +170,28 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, unifo
     """
     n = n_fluid
     inv_rho = np.empty(n)
-    # pass 1: row lengths (fluid neighbours + the diagonal)
+    # pass 1: row lengths (fluid neighbours + the diagonal); also, for a row that ascends in
+    # j (the search's contract), how many of its neighbours precede p: its fluid neighbours
+    # are then its first entries (a floor point's j exceeds every fluid one) and pass 2
+    # copies them in two runs around the diagonal.  Reductions that LLVM vectorises, where
+    # pass 2 merged entry by entry (docs/speed.md, eighth round).
     length = np.empty(n, dtype=np.int32)
+    below = np.empty(n, dtype=np.int64)  # -1: the row does not ascend (pass 2 merges it)
     for p in nb.prange(n):
         inv_rho[p] = 1.0 / rho[p]
+        first = np.uint64(offsets[p])
+        stop = np.uint64(offsets[p + 1])
         count = 1
-        for jj in range(np.uint64(offsets[p]), np.uint64(offsets[p + 1])):  # unsigned: see below
-            count += nbr_indices[jj] < n
+        before = 0
+        rises = 0
+        for jj in range(first, stop):  # unsigned: see below
+            q = nbr_indices[jj]
+            count += q < n
+            before += q < p
+        for jj in range(first + _U1, stop):
+            rises += nbr_indices[jj] > nbr_indices[jj - _U1]
         length[p] = count
+        below[p] = before if rises + 1 >= np.int64(stop - first) else -1
     indptr = np.empty(n + 1, dtype=np.int32)
     indptr[0] = 0
     for p in range(n):
@@ -155,45 +215,18 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, unifo
     for p in nb.prange(n):
         start = np.uint64(indptr[p])
         stop = np.uint64(indptr[p + 1])
-        # The search's rows ascend in j (its contract): p is merged in at its place.  A row
-        # that does not ascend is sorted by insertion instead (the same columns).
-        m = start
-        diag_at = start
-        placed = False
-        ascending = True
-        last = -1
-        for jj in range(np.uint64(offsets[p]), np.uint64(offsets[p + 1])):
-            q = nbr_indices[jj]
-            if q < n:  # boundary neighbours skipped: adiabatic floor
-                ascending &= q > last
-                last = q
-                if q > p and not placed:
-                    diag_at = m
-                    indices[m] = p
-                    m += _U1
-                    placed = True
-                indices[m] = q
-                m += _U1
-        if not placed:
-            diag_at = m
-            indices[m] = p
-        if not ascending:
-            m = start
-            indices[m] = p
-            m += _U1
-            for jj in range(np.uint64(offsets[p]), np.uint64(offsets[p + 1])):
-                q = nbr_indices[jj]
-                if q < n:
-                    # insertion sort: neighbour rows are short (~30-40)
-                    pos = m
-                    while pos > start and indices[pos - _U1] > q:
-                        indices[pos] = indices[pos - _U1]
-                        pos -= _U1
-                    indices[pos] = q
-                    m += _U1
-            for jj in range(start, stop):
-                if indices[jj] == p:
-                    diag_at = jj
+        if below[p] >= 0:  # an ascending row: its fluid entries, then p at its place
+            src = np.uint64(offsets[p])
+            n_below = np.uint64(below[p])
+            diag_at = start + n_below
+            for t in range(n_below):
+                indices[start + t] = nbr_indices[src + t]
+            indices[diag_at] = p
+            for t in range(n_below, stop - start - _U1):
+                indices[start + t + _U1] = nbr_indices[src + t]
+        else:
+            diag_at = _merged_row(nbr_indices, np.uint64(offsets[p]), np.uint64(offsets[p + 1]), n, p,
+                                  indices, start, stop)
         kp = k[p]
         xp, yp, zp = x[p, 0], x[p, 1], x[p, 2]
         inv_rho_p = inv_rho[p]
@@ -211,21 +244,22 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, unifo
             r = math.sqrt(data[jj])
             data[jj] = 0.0 if r >= h else lap_c * (h - r)  # viscosity_laplacian_c, branch-free
         diag = 0.0
-        for jj in range(start, stop):
-            if jj == diag_at:
-                continue
-            q = np.uint64(indices[jj])
-            a = 0.0
-            if uniform_k:
-                if conducting:
-                    a = coef_hk * data[jj] * (inv_rho_p * inv_rho[q])  # eq. 2.44
-            else:
-                kq = k[q]
-                ksum = kp + kq
-                if ksum != 0.0:
-                    hk = 4.0 * (kp * kq) / ksum  # harmonic-mean conductivity of eq. 2.39
-                    a = coef * hk * data[jj] * (inv_rho_p * inv_rho[q])  # eq. 2.44
-            data[jj] = -a
-            diag += a
+        for half in range(2):  # the entries before the diagonal, then those after it
+            lo = start if half == 0 else diag_at + _U1
+            hi = diag_at if half == 0 else stop
+            for jj in range(lo, hi):
+                q = np.uint64(indices[jj])
+                a = 0.0
+                if uniform_k:
+                    if conducting:
+                        a = coef_hk * data[jj] * (inv_rho_p * inv_rho[q])  # eq. 2.44
+                else:
+                    kq = k[q]
+                    ksum = kp + kq
+                    if ksum != 0.0:
+                        hk = 4.0 * (kp * kq) / ksum  # harmonic-mean conductivity of eq. 2.39
+                        a = coef * hk * data[jj] * (inv_rho_p * inv_rho[q])  # eq. 2.44
+                data[jj] = -a
+                diag += a
         data[diag_at] = diag
     return data, indices, indptr

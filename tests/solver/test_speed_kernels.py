@@ -257,12 +257,24 @@ def _shuffled_rows(nbrs, seed):
     return nbrs.offsets, indices
 
 
-@pytest.mark.parametrize("rows", ["ascending", "shuffled"])
+def _floor_first_rows(nbrs, n):
+    """The same rows with their floor points (j >= n) moved to the front: the fluid entries
+    still ascend, the row does not (the eighth round's two-run copy must not take it)."""
+    indices = nbrs.indices.copy()
+    for i in range(len(nbrs.offsets) - 1):
+        row = indices[nbrs.offsets[i] : nbrs.offsets[i + 1]]
+        row[:] = np.concatenate([row[row >= n], row[row < n]])
+    return nbrs.offsets, indices
+
+
+@pytest.mark.parametrize("rows", ["ascending", "shuffled", "floor_first"])
 @pytest.mark.parametrize("dispatch", DISPATCHES)
 def test_heat_assembly_equals_the_previous_kernel(rows, dispatch):
     """Since the unsigned-index round (8791a59) and the three passes a row after it.  "moved":
     coincident points and listed pairs pushed beyond h (a Laplacian of 0) after the search, as
-    the heat stage's end-of-step positions are against the step's neighbour lists."""
+    the heat stage's end-of-step positions are against the step's neighbour lists.  Since the
+    eighth round an ascending row is copied in two runs around the diagonal; the others
+    ("shuffled", "floor_first") take the merge."""
     pts, n = cloud(11)
     for order in ("lattice", "cell", "moved"):
         p = _in_cell_order(pts, n) if order != "lattice" else pts.copy()
@@ -271,7 +283,11 @@ def test_heat_assembly_equals_the_previous_kernel(rows, dispatch):
         nbrs = GridNeighbours().find(p, H, n)
         if order == "moved":
             p[n // 2 : n // 2 + 40] += 0.6 * H
-        offsets, indices = (nbrs.offsets, nbrs.indices) if rows == "ascending" else _shuffled_rows(nbrs, 12)
+        offsets, indices = {"ascending": lambda: (nbrs.offsets, nbrs.indices),
+                            "shuffled": lambda: _shuffled_rows(nbrs, 12),
+                            "floor_first": lambda: _floor_first_rows(nbrs, n)}[rows]()
+        if rows == "floor_first":
+            assert not np.array_equal(indices, nbrs.indices)
         rng = np.random.default_rng(13)
         rho = RHO0 * rng.uniform(0.8, 1.2, n)
         k_mixed = rng.uniform(0.0, 0.5, n)
