@@ -249,8 +249,11 @@ class Simulation(FireStages):
             return
         pts = self._cur_pts
         order = cells.cell_order(pts, self.h, n)  # the same for every neighbour plugin
-        s.permute(order, dispatch=self.dispatch)
-        pts[:n] = pts[order]
+        s.permute(order, dispatch=self.dispatch, fields=("x", "v", "T", "rho", "k"))
+        # x_prev and the predicted positions are functions of x and v alone (_predict, just
+        # before): predicting again from the permuted x and v gives them permuted, bit for bit,
+        # for less than gathering them (docs/speed.md, eighth round)
+        pbf.predict(s.x, s.v, self.dt, s.x_prev, pts, dispatch=self.dispatch)
 
     def _neighbours(self) -> None:
         self._nbrs = self.neighbours.find(self._cur_pts, self.h, self.state.n)

@@ -117,6 +117,48 @@ def test_permute_equals_numpy_fancy_indexing(n, dispatch):
         s.permute(order[:-1])
 
 
+def test_permute_fields_leaves_the_others():
+    s = _state(50, 50)
+    order = np.random.default_rng(2).permutation(50)
+    before = {name: arr.copy() for name, arr in s._arrays.items()}
+    s.permute(order, fields=("v", "T"))
+    for name, arr in s._arrays.items():
+        want = before[name].copy()
+        if name in ("v", "T"):
+            want[:50] = want[order]
+        np.testing.assert_array_equal(bits(arr), bits(want), err_msg=name)
+    with pytest.raises(ValueError, match="unknown fields"):
+        s.permute(order, fields=("velocity",))
+
+
+def test_reorder_stage_equals_gathering_every_array():
+    """eighth round: the reorder stage permutes x, v, T, rho and k and predicts x_prev and the
+    predicted positions again from them; before, it gathered all seven arrays (x_prev and the
+    predicted positions included).  The same bits, at a step where particles were emitted and
+    deleted (so the order is not already the cell order)."""
+    from flamecli.config.presets import load_preset
+    from flamecli.solver import Simulation
+    from flamecli.sph import cells
+
+    sim = Simulation(load_preset("thesis").with_changes(seed=4), threads=1, dispatch=jit.SERIAL)
+    sim.run(30)
+    for name, stage in sim._pipeline:
+        if name == "reorder":
+            break
+        stage()
+    s, n = sim.state, sim.state.n
+    pts = sim._cur_pts
+    order = cells.cell_order(pts, sim.h, n)
+    assert not np.array_equal(order, np.arange(n))
+    want = {name: getattr(s, name)[order].copy() for name in ("x", "v", "x_prev", "T", "rho", "k")}
+    want_pts = pts.copy()
+    want_pts[:n] = pts[order]
+    sim._reorder()
+    for name, arr in want.items():
+        np.testing.assert_array_equal(bits(getattr(s, name)), bits(arr), err_msg=name)
+    np.testing.assert_array_equal(bits(sim._cur_pts), bits(want_pts))
+
+
 @pytest.mark.parametrize("pattern", ["none", "first", "last", "every third", "all", "random"])
 def test_compact_equals_numpy_fancy_indexing(pattern):
     n = 1000
