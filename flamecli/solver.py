@@ -248,7 +248,7 @@ class Simulation(FireStages):
         if self.step_index % self.params["reorder_every"] or n < 2:
             return
         pts = self._cur_pts
-        order = cells.cell_order(pts, self.h, n)  # the same for every neighbour plugin
+        order = cells.cell_order(pts, self.h, n, self.dispatch)  # the same for every neighbour plugin
         s.permute(order, dispatch=self.dispatch, fields=("x", "v", "T", "rho", "k"))
         # x_prev and the predicted positions are functions of x and v alone (_predict, just
         # before): predicting again from the permuted x and v gives them permuted, bit for bit,

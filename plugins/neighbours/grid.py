@@ -49,7 +49,7 @@ _U1 = np.uint64(1)
 # measured 10-40x slower here than the same code written in place.
 
 # --------------------------------------------------------------------------- sorting by cell
-@nb.njit(**_JIT)
+@kernel(size_arg=2)
 def _sorted_points(points, ids, order):
     """Coordinates (one array per axis) and cell ids in sorted order."""
     n = order.shape[0]
@@ -57,7 +57,7 @@ def _sorted_points(points, ids, order):
     sy = np.empty(n)
     sz = np.empty(n)
     sid = np.empty(n, dtype=np.int64)
-    for k in range(n):
+    for k in nb.prange(n):
         src = order[k]
         sx[k] = points[src, 0]
         sy[k] = points[src, 1]
@@ -88,7 +88,7 @@ def _occupied(sid, order, n_query):
 
 
 # --------------------------------------------------------------------------- stencils
-@nb.njit(**_JIT)
+@kernel
 def _stencils(occ_key, occ_start, dims, dense, cell_start):
     """The 9 sorted runs [start, stop) of each occupied cell's 27-cell stencil.
 
@@ -102,7 +102,7 @@ def _stencils(occ_key, occ_start, dims, dense, cell_start):
     run_stop = np.zeros((n_occ, 9), dtype=np.int64)
     size = np.zeros(n_occ, dtype=np.int64)
     own = np.zeros(n_occ, dtype=np.int64)
-    for c in range(n_occ):
+    for c in nb.prange(n_occ):  # each cell writes its own rows
         key = occ_key[c]
         cx = key % dims[0]
         cy = (key // dims[0]) % dims[1]
@@ -311,24 +311,25 @@ class GridNeighbours:
     def cell_order(self, points: np.ndarray, radius: float, n_query: int) -> np.ndarray:
         """:func:`flamecli.sph.cells.cell_order`: the order the solver stores its particles in."""
         points, radius, n_query = check_query(points, radius, n_query)
-        return cells.cell_order(points, radius, n_query)
+        return cells.cell_order(points, radius, n_query, self.dispatch)
 
     def find(self, points: np.ndarray, radius: float, n_query: int) -> NeighbourList:
         points, radius, n_query = check_query(points, radius, n_query)
         n = points.shape[0]
         if n_query == 0 or n == 0:
             return empty_list(n_query)
-        lo, cell, dims, n_cells = _geometry(points, radius)
-        ids = _cell_ids(points, lo, cell, dims)
+        d = self.dispatch
+        lo, cell, dims, n_cells = _geometry(points, radius, d)
+        ids = _cell_ids(points, lo, cell, dims, dispatch=d)
         dense = n_cells <= _dense_table_limit(n)
         if dense:
             order, cell_start = _counting_sort(ids, n_cells)
         else:
             order = np.argsort(ids, kind="stable").astype(np.int32)
             cell_start = np.zeros(0, dtype=np.int64)
-        sx, sy, sz, sid = _sorted_points(points, ids, order)
+        sx, sy, sz, sid = _sorted_points(points, ids, order, dispatch=d)
         occ_key, occ_start, occ_queries = _occupied(sid, order, n_query)
-        run_start, run_stop, size, own = _stencils(occ_key, occ_start, dims, dense, cell_start)
+        run_start, run_stop, size, own = _stencils(occ_key, occ_start, dims, dense, cell_start, dispatch=d)
         cap = int(size.max())
 
         # pass 1: count every row (and keep it, sorted, where the scratch has room)

@@ -117,6 +117,48 @@ def test_permute_equals_numpy_fancy_indexing(n, dispatch):
         s.permute(order[:-1])
 
 
+def _bounds_serial(points):
+    """cells.bounds before the eighth round: one serial scan."""
+    lo = points[0].copy()
+    hi = points[0].copy()
+    finite = True
+    for k in range(points.shape[0]):
+        for a in range(3):
+            v = points[k, a]
+            finite = finite and bool(np.isfinite(v))
+            lo[a] = min(lo[a], v)
+            hi[a] = max(hi[a], v)
+    return lo, hi, finite
+
+
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_bounds_in_chunks_equal_the_serial_scan(dispatch):
+    """eighth round: cells.bounds (the grid's and the reorder's corner) in chunks of
+    BOUNDS_CHUNK points, each chunk's first extreme kept and the chunks combined in order:
+    the serial scan's bits, signed zeros (0.0 and -0.0 tie) and non-finite points included."""
+    from flamecli.sph import cells
+
+    rng = np.random.default_rng(21)
+    m = 3 * cells.BOUNDS_CHUNK + 17
+    pts = rng.normal(size=(m, 3))
+    cases = [pts, pts[:1], pts[: cells.BOUNDS_CHUNK]]
+    zeros = np.zeros((m, 3))
+    zeros[::3] = -0.0  # ties between 0.0 and -0.0, in every chunk
+    zeros[cells.BOUNDS_CHUNK + 5] = -0.0
+    cases += [zeros, -zeros[::-1].copy()]
+    for bad in (np.nan, np.inf):
+        p = pts.copy()
+        p[2 * cells.BOUNDS_CHUNK + 3, 1] = bad
+        cases.append(p)
+    for p in cases:
+        lo, hi, finite = cells.bounds(p, dispatch=dispatch)
+        want = _bounds_serial(p)
+        assert finite == want[2]
+        if finite:
+            np.testing.assert_array_equal(bits(lo), bits(want[0]))
+            np.testing.assert_array_equal(bits(hi), bits(want[1]))
+
+
 def test_permute_fields_leaves_the_others():
     s = _state(50, 50)
     order = np.random.default_rng(2).permutation(50)
