@@ -92,6 +92,7 @@ class Simulation(FireStages):
         self._pts = np.zeros((0, 3))
         self._nbrs = None
         self._pairs = pairs.PairBuffers()  # per-pair kernel weights, reused within a step
+        self._distances_step = -1  # the step whose positions the kept pair distances are of
         self._exposure_step, self._exposure_cache = -1, None
         self._rings = None
         self._noise = None
@@ -288,7 +289,12 @@ class Simulation(FireStages):
         nb = self._nbrs
         args = (self._cur_pts, self.state.n, nb.offsets, nb.indices, self.params["particle_mass"],
                 self.psi, self.h, self.state.rho)
-        if self.enabled["xsph"] or self.enabled["vorticity"]:
+        self._distances_step = -1
+        if self.enabled["heat"]:  # the pairs' distances too, for the heat assembly at these positions
+            r = self._pairs.take_distances(len(nb.indices))
+            pairs.density_pairs(*args, *self._pairs.take(len(nb.indices)), r, dispatch=self.dispatch)
+            self._distances_step = self.step_index
+        elif self.enabled["xsph"] or self.enabled["vorticity"]:
             pairs.density_pairs(*args, *self._pairs.take(len(nb.indices)), dispatch=self.dispatch)
         else:
             pbf.density(*args, dispatch=self.dispatch)
@@ -328,8 +334,12 @@ class Simulation(FireStages):
         s = self.state
         if s.n == 0:
             return
+        # the density stage's distances: of these positions (only velocities change in between)
+        r = (self._pairs.take_distances(len(self._nbrs.indices))
+             if self._distances_step == self.step_index else None)
         problem: HeatProblem = assemble(s.x, s.rho, s.k, p["particle_mass"], p["heat_capacity"], self.h,
-                                        self.dt, self._nbrs, s.n, T_old=s.T, dispatch=self.dispatch)
+                                        self.dt, self._nbrs, s.n, T_old=s.T, dispatch=self.dispatch,
+                                        r_pairs=r)
         result = self.thermal.solve(problem)
         T = result.T
         self.stats.heat_iterations += result.iterations

@@ -6,7 +6,8 @@ particle's lifetime (cooling from T0 to T_min), never more than the rate times t
 simulated seconds.  Memory per particle: its own arrays (state, predicted positions, PBF and
 vorticity work arrays: about 600 bytes) plus, per neighbour, the neighbour list, the heat
 matrix's entries and the kernel weights the PBF and velocity stages keep per pair
-(:class:`flamecli.sph.pbf.PairBuffers`, 16 bytes and a quarter for growth): about 44 bytes.  Neighbours: ``n_max`` at rest density, times the square
+(:class:`flamecli.sph.pbf.PairBuffers`, 16 bytes, and 8 more for the distances the heat
+assembly reads, and a quarter for growth): about 54 bytes.  Neighbours: ``n_max`` at rest density, times the square
 root of how much denser than rest the emitter packs particles (rate / (pi R^2 * mean emission
 speed)); measured: 135 most (32 mean) at the default 30,000/s and 850 most (48 mean) at
 10^6/s, where this gives 121 and 698; 3 steps at 10^8/s took 20 GB (the estimate: 67 GB).
@@ -22,7 +23,7 @@ from ..config.params import BadInput
 
 BASE_BYTES = 400 * 2 ** 20  # the interpreter, numba, numpy, scipy and compiled kernels
 PARTICLE_BYTES = 600
-NEIGHBOUR_BYTES = 44
+NEIGHBOUR_BYTES = 54
 BOUNDARY_BYTES = 100  # a floor particle: its position twice (the lattice, the predicted points), psi, the grid
 
 

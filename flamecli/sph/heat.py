@@ -48,6 +48,7 @@ def assemble(
     n_fluid: int,
     T_old: np.ndarray | None = None,
     dispatch: Dispatch = DEFAULT,
+    r_pairs: np.ndarray | None = None,
 ) -> HeatProblem:
     """The backward-Euler heat problem of the ``n_fluid`` fluid particles (eqs. 2.42-2.46).
 
@@ -67,6 +68,12 @@ def assemble(
     is omitted it is an empty array and must be set before solving
     (``problem.T_old = T[:n_fluid]``); the solvers check its length.  ``dispatch`` picks the
     kernel's serial or parallel compilation (:class:`~flamecli.sph.jit.Dispatch`).
+
+    ``r_pairs`` (optional, one entry per entry of ``nbrs.indices``): each listed pair's
+    distance ``sqrt(dx*dx + dy*dy + dz*dz)`` with ``dx = x[i, 0] - x[j, 0]`` at exactly these
+    positions, as :func:`flamecli.sph.pairs.density_pairs` keeps it; the assembly then reads
+    it instead of gathering ``x_q`` and taking the square root (the same values, so the same
+    matrix, bit for bit).  The caller vouches that the distances are of these positions.
     """
     n = int(n_fluid)
     if nbrs.n_query < n:
@@ -80,6 +87,8 @@ def assemble(
         raise ValueError(f"k ({len(k_arr)}) must cover the {n} fluid particles")
     if int(nbrs.offsets[n]) + n > np.iinfo(np.int32).max:
         raise ValueError("heat operator too large for int32 CSR indices")
+    if r_pairs is not None and len(r_pairs) < int(nbrs.offsets[n]):
+        raise ValueError(f"r_pairs ({len(r_pairs)}) must cover the {int(nbrs.offsets[n])} listed pairs")
     # Every particle of the flames has the one conductivity the emitter gives it: then the
     # harmonic mean of eq. 2.39 is the same for every pair and is evaluated once, not per
     # pair (the same expression, so the same bits; the general path reads k_p, k_q).
@@ -97,6 +106,7 @@ def assemble(
         nbrs.indices,
         n,
         uniform,
+        r_pairs,
         dispatch=dispatch,
     )
     L = sp.csr_matrix((data, indices, indptr), shape=(n, n))
@@ -152,7 +162,7 @@ def _merged_row(nbr_indices, first, stop, n, p, indices, start, end):
 
 
 @kernel
-def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, uniform_k=False):
+def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, uniform_k=False, r_pairs=None):
     """CSR arrays ``(data, indices, indptr)`` of ``L`` (see :func:`assemble`), rows in parallel.
 
     eq. 2.44 with the thesis's typos read as intended (``Delta`` is dt, ``C`` is c)::
@@ -167,6 +177,9 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, unifo
     particles; ``(dt m / c) * hk`` is then evaluated once with ``k_p = k_q = k[0]``, the same
     operations in the same order as per pair, so the same bits, without the per-pair division
     and the gather of ``k_q`` (docs/speed.md).
+
+    ``r_pairs``: the listed pairs' distances at these positions (see :func:`assemble`), read
+    by the rows that ascend in place of gathering ``x_q``.
     """
     n = n_fluid
     inv_rho = np.empty(n)
@@ -234,15 +247,28 @@ def assemble_csr(x, rho, k, mass, c, h, dt, offsets, nbr_indices, n_fluid, unifo
         # (the gathers), then eq. 2.16's Laplacian over the row in a loop LLVM vectorises
         # (the square root, four entries at a time), then the entries and the diagonal's sum
         # in column order.  The same expressions, so the same bits.
-        for jj in range(start, stop):
-            q = np.uint64(indices[jj])
-            dx = xp - x[q, 0]
-            dy = yp - x[q, 1]
-            dz = zp - x[q, 2]
-            data[jj] = dx * dx + dy * dy + dz * dz
-        for jj in range(start, stop):
-            r = math.sqrt(data[jj])
-            data[jj] = 0.0 if r >= h else lap_c * (h - r)  # viscosity_laplacian_c, branch-free
+        if r_pairs is not None and below[p] >= 0:
+            # the distances the density stage kept at these positions (the same bits): an
+            # ascending row's entries are its neighbour row's around the diagonal, whose own
+            # value the loop below never reads
+            src = np.uint64(offsets[p])
+            n_below = np.uint64(below[p])
+            for t in range(n_below):
+                r = r_pairs[src + t]
+                data[start + t] = 0.0 if r >= h else lap_c * (h - r)
+            for t in range(n_below, stop - start - _U1):
+                r = r_pairs[src + t]
+                data[start + t + _U1] = 0.0 if r >= h else lap_c * (h - r)
+        else:
+            for jj in range(start, stop):
+                q = np.uint64(indices[jj])
+                dx = xp - x[q, 0]
+                dy = yp - x[q, 1]
+                dz = zp - x[q, 2]
+                data[jj] = dx * dx + dy * dy + dz * dz
+            for jj in range(start, stop):
+                r = math.sqrt(data[jj])
+                data[jj] = 0.0 if r >= h else lap_c * (h - r)  # viscosity_laplacian_c, branch-free
         diag = 0.0
         for half in range(2):  # the entries before the diagonal, then those after it
             lo = start if half == 0 else diag_at + _U1

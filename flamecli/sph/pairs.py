@@ -37,6 +37,7 @@ class PairBuffers:
 
     def __init__(self) -> None:
         self._store = np.zeros((len(self.FIELDS), 0))
+        self._r = np.zeros(0)
 
     def take(self, pairs: int) -> tuple[np.ndarray, np.ndarray]:
         """Views ``(w, gs)`` of ``pairs`` entries (contents undefined until written)."""
@@ -44,9 +45,16 @@ class PairBuffers:
             self._store = np.empty((len(self.FIELDS), max(pairs, int(1.25 * self._store.shape[1]))))
         return self._store[0, :pairs], self._store[1, :pairs]
 
+    def take_distances(self, pairs: int) -> np.ndarray:
+        """A view of ``pairs`` entries for each pair's distance |x_i - x_j| (the density stage
+        keeps them for the heat assembly where heat runs; allocated on first use)."""
+        if self._r.shape[0] < pairs:
+            self._r = np.empty(max(pairs, int(1.25 * self._r.shape[0])))
+        return self._r[:pairs]
+
     @property
     def nbytes(self) -> int:
-        return int(self._store.nbytes)
+        return int(self._store.nbytes + self._r.nbytes)
 
 
 #: Rows a ``prange`` iteration of the row-buffered kernels takes: their row buffers are
@@ -169,10 +177,11 @@ def constraint_delta_pairs(pts, n, offsets, indices, mass, psi, rho0, lam, relax
 
 
 @kernel
-def density_pairs(pts, n, offsets, indices, mass, psi, h, rho_out, w_out, gs_out):
+def density_pairs(pts, n, offsets, indices, mass, psi, h, rho_out, w_out, gs_out, r_out=None):
     """:func:`density` (eq. 2.2), also keeping each pair's Poly6 weight and spiky scale for
     the velocity stages at the same positions (:func:`xsph_pairs`, :func:`vorticity_pairs`,
-    :func:`confinement_pairs`)."""
+    :func:`confinement_pairs`), and, given ``r_out``, each pair's distance |x_i - x_j| for the
+    heat assembly at these positions (:func:`flamecli.sph.heat.assemble`'s ``r_pairs``)."""
     h2 = h * h
     wc = poly6_coef(h)
     sc = spiky_coef(h)
@@ -192,8 +201,11 @@ def density_pairs(pts, n, offsets, indices, mass, psi, h, rho_out, w_out, gs_out
             gs_out[e] = dx * dx + dy * dy + dz * dz  # r^2, for the next loop
         for e in range(first, stop):
             r2 = gs_out[e]
+            r = math.sqrt(r2)
             w_out[e] = poly6_c(r2, h2, wc)
-            gs_out[e] = spiky_grad_scale_v(math.sqrt(r2), h, sc)
+            gs_out[e] = spiky_grad_scale_v(r, h, sc)
+            if r_out is not None:
+                r_out[e] = r
         s = mass * w0
         for e in range(first, stop):
             j = indices[e]

@@ -376,13 +376,74 @@ def test_heat_assembly_equals_the_previous_kernel(rows, dispatch):
         rho = RHO0 * rng.uniform(0.8, 1.2, n)
         k_mixed = rng.uniform(0.0, 0.5, n)
         k_mixed[::7] = 0.0  # pairs whose conductivities sum to zero
+        # the distances the density stage keeps at these positions (eighth round: read in
+        # place of gathering x_q where the row ascends)
+        r_pairs = np.empty(len(indices))
+        w, gs = np.empty(len(indices)), np.empty(len(indices))
+        pairs.density_pairs(p, n, offsets, indices, M, np.ones(len(p) - n), H, np.empty(n), w, gs, r_pairs,
+                            dispatch=dispatch)
         for k, uniform in ((np.full(n, 0.1), True), (np.full(n, 0.0), True), (k_mixed, False)):
             args = (p[:n].copy(), rho, k, M, 1000.0, H, 0.01, offsets, indices, n, uniform)
             want = heat_before.assemble_csr(*args, dispatch=dispatch)
             got = heat.assemble_csr(*args, dispatch=dispatch)
-            for a, b in zip(got, want):
+            kept = heat.assemble_csr(*args, r_pairs, dispatch=dispatch)
+            for a, b, c in zip(got, want, kept):
                 np.testing.assert_array_equal(bits(a), bits(b), err_msg=f"{order}, k uniform {uniform}")
+                np.testing.assert_array_equal(bits(c), bits(b), err_msg=f"{order}, k uniform {uniform}, r kept")
     assert np.count_nonzero(want[0]) > n  # real off-diagonal entries
+
+
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_density_keeping_distances_changes_nothing_else(dispatch):
+    """eighth round: density_pairs given r_out writes each pair's sqrt(r^2) (the heat
+    assembly's distance) and the same rho, w and gs as without it."""
+    pts, n = cloud(15)
+    pts = _in_cell_order(pts, n)
+    psi = RHO0 * pbf.boundary_volumes(pts[n:], H)
+    nbrs = GridNeighbours().find(pts, H, n)
+    m = len(nbrs.indices)
+    plain = [np.empty(n), np.empty(m), np.empty(m)]
+    kept = [np.empty(n), np.empty(m), np.empty(m)]
+    r = np.empty(m)
+    pairs.density_pairs(pts, n, nbrs.offsets, nbrs.indices, M, psi, H, *plain, dispatch=dispatch)
+    pairs.density_pairs(pts, n, nbrs.offsets, nbrs.indices, M, psi, H, *kept, r, dispatch=dispatch)
+    for a, b in zip(plain, kept):
+        np.testing.assert_array_equal(bits(a), bits(b))
+    i = np.repeat(np.arange(n), np.diff(nbrs.offsets))
+    d = pts[i] - pts[nbrs.indices]
+    np.testing.assert_array_equal(bits(r), bits(np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])))
+
+
+def test_heat_stage_reads_the_density_stages_distances():
+    """The solver's heat stage passes the distances its density stage kept this step; the
+    operator equals the one assembled from the positions, bit for bit, after the step's
+    XSPH and vorticity (which move no particle)."""
+    from flamecli.config.presets import load_preset
+    from flamecli.solver import Simulation
+
+    sim = Simulation(load_preset("thesis").with_changes(seed=2), threads=1, dispatch=jit.SERIAL)
+    sim.run(20)
+    assert sim.enabled["heat"] and sim.enabled["vorticity"]
+    captured = {}
+    real = heat.assemble
+
+    def spy(*args, **kw):
+        captured["r"] = kw.get("r_pairs")
+        problem = real(*args, **kw)
+        kw = dict(kw, r_pairs=None)
+        captured["plain"] = real(*args, **kw)
+        captured["kept"] = problem
+        return problem
+
+    heat.assemble = spy
+    try:
+        sim.step()
+    finally:
+        heat.assemble = real
+    assert captured["r"] is not None
+    a, b = captured["kept"].L, captured["plain"].L
+    for x, y in ((a.data, b.data), (a.indices, b.indices), (a.indptr, b.indptr)):
+        np.testing.assert_array_equal(bits(x), bits(y))
 
 
 def test_the_branch_free_spiky_scale_equals_the_kernel():
