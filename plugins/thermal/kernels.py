@@ -82,11 +82,16 @@ def pcg_heat(indptr, indices, data, w, T_old, rtol, maxiter):
         bb = 0.0
         lo, hi = _chunk_rows(c, n)
         for p in range(lo, hi):
-            s = _row_dot(indptr, indices, data, T, p)
+            # (L T)_p and L_pp in one pass over the row (the diagonal was found by a second
+            # loop over it; docs/speed.md, eighth round): the same sums, so the same bits
+            s = 0.0
             d = 0.0
-            for jj in range(indptr[p], indptr[p + 1]):
-                if indices[jj] == p:
-                    d += data[jj]
+            for jj in range(np.uint64(indptr[p]), np.uint64(indptr[p + 1])):
+                col = indices[jj]
+                a = data[jj]
+                s += a * T[np.uint64(col)]
+                if col == p:
+                    d += a
             rp = -w[p] * s
             mi = 1.0 / (w[p] * (1.0 + d))
             minv[p] = mi

@@ -239,6 +239,7 @@ def _before(name):
 grid_before = _before("grid_before")
 pairs_before = _before("pairs_before")
 heat_before = _before("heat_before")
+cg_before = _before("cg_before")
 
 
 def _in_cell_order(pts, n):
@@ -444,6 +445,33 @@ def test_heat_stage_reads_the_density_stages_distances():
     a, b = captured["kept"].L, captured["plain"].L
     for x, y in ((a.data, b.data), (a.indices, b.indices), (a.indptr, b.indptr)):
         np.testing.assert_array_equal(bits(x), bits(y))
+
+
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_cg_equals_the_previous_kernel(dispatch):
+    """eighth round: pcg_heat's set-up takes (L T)_p and L_pp in one pass over each row (the
+    diagonal was found by a second loop); the same solve, bit for bit, with and without
+    conductivity mixed in, at a tolerance that takes several iterations and one that stops
+    at once."""
+    from flamecli_plugins.thermal import kernels as tk
+
+    pts, n = cloud(17)
+    nbrs = GridNeighbours().find(pts, H, n)
+    rng = np.random.default_rng(18)
+    rho = RHO0 * rng.uniform(0.8, 1.2, n)
+    T_old = rng.uniform(300.0, 1500.0, n)
+    w = np.full(n, M)
+    iterations = set()
+    for k, uniform in ((np.full(n, 0.1), True), (rng.uniform(0.0, 0.5, n), False)):
+        data, indices, indptr = heat.assemble_csr(pts[:n].copy(), rho, k, M, 1000.0, H, 5.0, nbrs.offsets,
+                                                  nbrs.indices, n, uniform, dispatch=dispatch)
+        for rtol, maxiter in ((1e-10, 500), (1e-8, 3), (0.5, 500)):
+            want = cg_before.pcg_heat(indptr, indices, data, w, T_old, rtol, maxiter, dispatch=dispatch)
+            got = tk.pcg_heat(indptr, indices, data, w, T_old, rtol, maxiter, dispatch=dispatch)
+            np.testing.assert_array_equal(bits(got[0]), bits(want[0]))
+            assert got[1:] == want[1:]
+            iterations.add(int(got[1]))
+    assert len(iterations) > 1 and max(iterations) > 3  # solves that stop early and late
 
 
 def test_the_branch_free_spiky_scale_equals_the_kernel():
