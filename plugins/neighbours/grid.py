@@ -8,9 +8,10 @@
    cells, or, for a huge sparse box, a stable argsort, with binary searches over the
    occupied cells in place of the table (no allocation proportional to the box's volume).
 3. Rows, cell by cell: the points of a cell's 27-cell stencil (9 runs, since cells x-1..x+1
-   are adjacent in the sorted order) are copied once into a small contiguous buffer; each
-   query of the cell tests the whole buffer in one vectorisable loop, compacts its hits and
-   ranks them by ascending j.
+   are adjacent in the sorted order) are copied once into a small contiguous buffer, less
+   those that no query of the cell can reach (farther than the radius, with a margin, from
+   the box of its queries); each query of the cell tests the whole buffer in one
+   vectorisable loop, compacts its hits and ranks them by ascending j.
 4. Two passes with a prefix sum between them.  Pass 1 counts every row exactly and also
    keeps the sorted row in a scratch area reserved per block of cells (its size is a
    guess); pass 2 copies each row to its final place, and recomputes the rows of any block
@@ -94,7 +95,8 @@ def _stencils(occ_key, occ_start, dims, dense, cell_start):
 
     A run is one (y, z) row of cells x-1..x+1, adjacent in the sorted order; rows outside
     the grid are empty runs.  Also returns each stencil's size and the position of the
-    cell's own first point once the runs are copied one after another.  ``dense`` looks a
+    cell's own first point once the runs are copied one after another (read by the rows
+    before the eighth round, tests/solver/grid_before.py; today's exclude j == i by value).  ``dense`` looks a
     cell up in ``cell_start``; otherwise by binary search over the occupied cells.
     """
     n_occ = occ_key.shape[0]
@@ -156,7 +158,7 @@ def _block_reservations(size, occ_queries, share):
 
 # --------------------------------------------------------------------------- rows
 @kernel
-def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own, cap,
+def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, cap,
           recompute, block_start, scratch, counts, kept_at, offsets, out):
     """Every query's row, block of cells by block, one thread per block.
 
@@ -167,6 +169,7 @@ def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, 
     """
     n_occ = occ_start.shape[0] - 1
     n_blocks = (n_occ + _CELLS_PER_BLOCK - 1) // _CELLS_PER_BLOCK
+    r2_far = r2 * (1.0 + 1e-6)  # the stencil's pruning radius^2 (see below)
     for b in nb.prange(n_blocks):
         first = b * _CELLS_PER_BLOCK
         last = min(n_occ, first + _CELLS_PER_BLOCK)
@@ -192,16 +195,42 @@ def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, 
         for c in range(first, last):
             if not todo[c - first]:
                 continue
-            # the stencil's points, copied once for all the cell's queries
+            # The stencil's points, copied once for all the cell's queries, less those farther
+            # than the radius (by a margin, r2_far) from the box of the cell's queries: no
+            # query of the cell can take them (about 40% of a flame's candidates), and the
+            # order of the rest is kept, so every row is the same (docs/speed.md, eighth
+            # round).  Conservative: for a query q in the box, each |x_q - x_j| >= the box's
+            # gap on that axis, and the test's roundings move its r^2 by ~1e-16 relative, far
+            # inside the margin.
+            qlx = np.inf
+            qly = np.inf
+            qlz = np.inf
+            qhx = -np.inf
+            qhy = -np.inf
+            qhz = -np.inf
+            for k in range(occ_start[c], occ_start[c + 1]):
+                if order[k] < n_query:
+                    qlx = min(qlx, sx[k])
+                    qhx = max(qhx, sx[k])
+                    qly = min(qly, sy[k])
+                    qhy = max(qhy, sy[k])
+                    qlz = min(qlz, sz[k])
+                    qhz = max(qhz, sz[k])
             t = _U0
             for r in range(9):
                 for m in range(np.uint64(run_start[c, r]), np.uint64(run_stop[c, r])):
-                    buf_x[t] = sx[m]
-                    buf_y[t] = sy[m]
-                    buf_z[t] = sz[m]
+                    px = sx[m]
+                    py = sy[m]
+                    pz = sz[m]
+                    buf_x[t] = px
+                    buf_y[t] = py
+                    buf_z[t] = pz
                     buf_j[t] = order[m]
-                    t += _U1
-            n_cand = np.uint64(size[c])
+                    gx = max(max(qlx - px, px - qhx), 0.0)
+                    gy = max(max(qly - py, py - qhy), 0.0)
+                    gz = max(max(qlz - pz, pz - qhz), 0.0)
+                    t += np.uint64(gx * gx + gy * gy + gz * gz < r2_far)  # kept: the next one goes after it
+            n_cand = t
             # Query points stored in the grid's cell order (``cell_order``) copy into a stencil
             # whose query points (j < n_query) are ascending: every compacted row then has its
             # j < n_query ascending already, and only its other points (a floor, after all
@@ -223,12 +252,11 @@ def _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, 
                 xi = sx[k]
                 yi = sy[k]
                 zi = sz[k]
-                for t in range(n_cand):  # the contract's expression, in its order
+                for t in range(n_cand):  # the contract's expression, in its order; j != i
                     dx = xi - buf_x[t]
                     dy = yi - buf_y[t]
                     dz = zi - buf_z[t]
-                    hit[t] = np.uint64(dx * dx + dy * dy + dz * dz < r2)
-                hit[own[c] + k - occ_start[c]] = _U0  # j != i
+                    hit[t] = np.uint64(dx * dx + dy * dy + dz * dz < r2) & np.uint64(buf_j[t] != i)
                 count = _U0
                 for t in range(n_cand):  # branch-free compaction
                     row[count] = buf_j[t]
@@ -341,7 +369,7 @@ class GridNeighbours:
         no_out = np.zeros(0, dtype=np.int32)
         # blocks differ in work: threads take a few at a time, not a fixed half each
         with nb.parallel_chunksize(_BLOCKS_PER_CHUNK):
-            _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own, cap,
+            _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, cap,
                   False, block_start, scratch, counts, kept_at, counts, no_out, dispatch=self.dispatch)
         offsets = np.zeros(n_query + 1, dtype=np.int64)
         np.cumsum(counts, out=offsets[1:])
@@ -350,7 +378,7 @@ class GridNeighbours:
         _copy_rows(scratch, kept_at, offsets, indices, dispatch=self.dispatch)
         if kept_at.min() < 0:
             with nb.parallel_chunksize(_BLOCKS_PER_CHUNK):
-                _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own,
+                _rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size,
                       cap, True, block_start, scratch, counts, kept_at, offsets, indices, dispatch=self.dispatch)
 
         candidates = float(np.dot(size - 1, occ_queries))

@@ -280,6 +280,37 @@ def test_grid_rows_equal_the_previous_kernels(share, dispatch):
     assert seen_long, "a row must be long enough for the quicksort path"
 
 
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_grid_stencil_pruning_keeps_pairs_at_the_radius(dispatch):
+    """eighth round: a cell's stencil drops the points farther than the radius (with a
+    margin) from the box of its queries.  Pairs at the radius's last few ulps, on every axis
+    and diagonally across cells, must come out as the brute-force contract says."""
+    from flamecli_plugins.neighbours.brute import BruteNeighbours
+
+    rng = np.random.default_rng(31)
+    base = rng.uniform(0.0, 6 * H, (300, 3))
+    partners = []
+    for p in base[:100]:
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        for f in (1.0 - 4e-16, 1.0, 1.0 + 4e-16, 1.0 - 1e-9, 1.0 + 1e-9):
+            partners.append(p + f * H * d)
+    for p in base[100:120]:
+        for axis in range(3):
+            for f in (np.nextafter(1.0, 0.0), 1.0):
+                q = p.copy()
+                q[axis] += f * H
+                partners.append(q)
+    pts = np.ascontiguousarray(np.vstack([base, partners]))
+    n = len(pts) - 50  # the last 50 are not queries
+    search = GridNeighbours()
+    search.dispatch = dispatch
+    got = search.find(pts, H, n)
+    want = BruteNeighbours().find(pts, H, n)
+    np.testing.assert_array_equal(got.offsets, want.offsets)
+    np.testing.assert_array_equal(got.indices, want.indices)
+
+
 # --------------------------------------------------------------------------- the pair kernels
 def _pair_runs(mod, pts, n, psi, vel, nbrs, keep_w, scorr_k, dispatch):
     """Every pair kernel of ``mod`` (today's sph/pairs.py or pairs_before.py) as the solver's
