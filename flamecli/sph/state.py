@@ -94,7 +94,12 @@ class ParticleState:
         removed = self.n - len(idx)
         if removed:
             for arr in self._arrays.values():  # in place, by one compiled loop (was arr[idx]: a fresh array a field)
-                compact_rows(idx, arr.reshape(arr.shape[0], -1))
+                if arr.ndim == 1:  # a loop per width, as in permute
+                    compact_column(idx, arr)
+                elif arr.shape[1] == 3:
+                    compact_rows3(idx, arr)
+                else:
+                    compact_rows(idx, arr.reshape(arr.shape[0], -1))
             self.n = len(idx)
         return removed
 
@@ -119,9 +124,17 @@ class ParticleState:
         for name, arr in self._arrays.items():
             if fields is not None and name not in fields:
                 continue
-            rows = arr.reshape(arr.shape[0], -1)  # a scalar field as one column
-            scratch = self._scratch[: n * rows.shape[1]].reshape(n, rows.shape[1])
-            gather_rows(order, rows, scratch, dispatch=dispatch)
+            # a kernel per width (3 and 1: every field today), whose row copy LLVM unrolls;
+            # the generic one's loop over a width known only at run time measured 1.2 against
+            # 0.6 ms for the reorder's five fields at 98k (docs/speed.md, eighth round)
+            if arr.ndim == 1:
+                gather_column(order, arr, self._scratch[:n], dispatch=dispatch)
+            elif arr.shape[1] == 3:
+                gather_rows3(order, arr, self._scratch[: 3 * n].reshape(n, 3), dispatch=dispatch)
+            else:
+                rows = arr.reshape(arr.shape[0], -1)
+                scratch = self._scratch[: n * rows.shape[1]].reshape(n, rows.shape[1])
+                gather_rows(order, rows, scratch, dispatch=dispatch)
 
     def as_dict(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name).copy() for name in self._arrays}
@@ -142,6 +155,31 @@ def gather_rows(order, rows, scratch):
             rows[i, a] = scratch[i, a]
 
 
+@kernel
+def gather_rows3(order, rows, scratch):
+    """:func:`gather_rows` for rows of three (positions, velocities)."""
+    n = order.shape[0]
+    for i in nb.prange(n):
+        src = np.uint64(order[i])  # unsigned: no wrap-around checks
+        scratch[i, 0] = rows[src, 0]
+        scratch[i, 1] = rows[src, 1]
+        scratch[i, 2] = rows[src, 2]
+    for i in nb.prange(n):
+        rows[i, 0] = scratch[i, 0]
+        rows[i, 1] = scratch[i, 1]
+        rows[i, 2] = scratch[i, 2]
+
+
+@kernel
+def gather_column(order, column, scratch):
+    """:func:`gather_rows` for a scalar field."""
+    n = order.shape[0]
+    for i in nb.prange(n):
+        scratch[i] = column[np.uint64(order[i])]
+    for i in nb.prange(n):
+        column[i] = scratch[i]
+
+
 @nb.njit(cache=True)
 def compact_rows(idx, rows):
     """``rows[:m] = rows[idx]`` in place (``m = len(idx)``, ``idx`` ascending, so a row is read
@@ -156,3 +194,28 @@ def compact_rows(idx, rows):
         src = np.uint64(idx[i])  # unsigned: no wrap-around checks
         for a in range(width):
             rows[i, a] = rows[src, a]
+
+
+@nb.njit(cache=True)
+def compact_rows3(idx, rows):
+    """:func:`compact_rows` for rows of three (positions, velocities)."""
+    m = idx.shape[0]
+    first = 0
+    while first < m and idx[first] == first:
+        first += 1
+    for i in range(first, m):
+        src = np.uint64(idx[i])
+        rows[i, 0] = rows[src, 0]
+        rows[i, 1] = rows[src, 1]
+        rows[i, 2] = rows[src, 2]
+
+
+@nb.njit(cache=True)
+def compact_column(idx, column):
+    """:func:`compact_rows` for a scalar field."""
+    m = idx.shape[0]
+    first = 0
+    while first < m and idx[first] == first:
+        first += 1
+    for i in range(first, m):
+        column[i] = column[np.uint64(idx[i])]

@@ -159,6 +159,26 @@ def test_bounds_in_chunks_equal_the_serial_scan(dispatch):
             np.testing.assert_array_equal(bits(hi), bits(want[1]))
 
 
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_generic_width_row_kernels_equal_numpy(dispatch):
+    """eighth round: permute and compact take a kernel per width (3 and 1, every field
+    today); the generic kernels stay for other widths and still equal NumPy's indexing."""
+    from flamecli.sph.state import compact_rows, gather_rows
+
+    rng = np.random.default_rng(22)
+    rows = rng.normal(size=(40, 2))
+    order = rng.permutation(30)
+    want = rows.copy()
+    want[:30] = rows[order]
+    gather_rows(order, rows, np.empty((30, 2)), dispatch=dispatch)
+    np.testing.assert_array_equal(bits(rows), bits(want))
+    idx = np.flatnonzero(rng.random(40) < 0.7)
+    want = rows.copy()
+    want[: len(idx)] = rows[idx]
+    compact_rows(idx, rows)
+    np.testing.assert_array_equal(bits(rows), bits(want))
+
+
 def test_permute_fields_leaves_the_others():
     s = _state(50, 50)
     order = np.random.default_rng(2).permutation(50)
