@@ -149,8 +149,11 @@ def fluid_neighbour_counts(offsets, indices, n):
 
 @nb.njit(**_SER)
 def all_finite(a):
+    """Whether every value is finite: an AND over all of them, with no early exit, which LLVM
+    vectorises (the checks after velocity update, vorticity and heat; 0.07 -> 0.02 ms for
+    a 98k-particle field, docs/speed.md, eighth round)."""
     flat = a.ravel()
+    ok = True
     for i in range(flat.size):
-        if not math.isfinite(flat[i]):
-            return False
-    return True
+        ok &= math.isfinite(flat[i])
+    return ok

@@ -179,6 +179,19 @@ def test_generic_width_row_kernels_equal_numpy(dispatch):
     np.testing.assert_array_equal(bits(rows), bits(want))
 
 
+def test_all_finite():
+    """eighth round: pbf.all_finite without its early exit (vectorised)."""
+    a = np.random.default_rng(23).normal(size=(1001, 3))
+    assert pbf.all_finite(a) and pbf.all_finite(a[:0]) and pbf.all_finite(np.zeros(0))
+    for bad in (np.nan, np.inf, -np.inf):
+        for at in ((0, 0), (500, 1), (1000, 2)):
+            b = a.copy()
+            b[at] = bad
+            assert not pbf.all_finite(b)
+            assert not pbf.all_finite(b[:, at[1]].copy())
+    assert pbf.all_finite(a[::2])  # a strided view
+
+
 def test_permute_fields_leaves_the_others():
     s = _state(50, 50)
     order = np.random.default_rng(2).permutation(50)
