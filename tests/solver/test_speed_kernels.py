@@ -117,6 +117,123 @@ def test_permute_equals_numpy_fancy_indexing(n, dispatch):
         s.permute(order[:-1])
 
 
+def _bounds_serial(points):
+    """cells.bounds before the eighth round: one serial scan."""
+    lo = points[0].copy()
+    hi = points[0].copy()
+    finite = True
+    for k in range(points.shape[0]):
+        for a in range(3):
+            v = points[k, a]
+            finite = finite and bool(np.isfinite(v))
+            lo[a] = min(lo[a], v)
+            hi[a] = max(hi[a], v)
+    return lo, hi, finite
+
+
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_bounds_in_chunks_equal_the_serial_scan(dispatch):
+    """eighth round: cells.bounds (the grid's and the reorder's corner) in chunks of
+    BOUNDS_CHUNK points, each chunk's first extreme kept and the chunks combined in order:
+    the serial scan's bits, signed zeros (0.0 and -0.0 tie) and non-finite points included."""
+    from flamecli.sph import cells
+
+    rng = np.random.default_rng(21)
+    m = 3 * cells.BOUNDS_CHUNK + 17
+    pts = rng.normal(size=(m, 3))
+    cases = [pts, pts[:1], pts[: cells.BOUNDS_CHUNK]]
+    zeros = np.zeros((m, 3))
+    zeros[::3] = -0.0  # ties between 0.0 and -0.0, in every chunk
+    zeros[cells.BOUNDS_CHUNK + 5] = -0.0
+    cases += [zeros, -zeros[::-1].copy()]
+    for bad in (np.nan, np.inf):
+        p = pts.copy()
+        p[2 * cells.BOUNDS_CHUNK + 3, 1] = bad
+        cases.append(p)
+    for p in cases:
+        lo, hi, finite = cells.bounds(p, dispatch=dispatch)
+        want = _bounds_serial(p)
+        assert finite == want[2]
+        if finite:
+            np.testing.assert_array_equal(bits(lo), bits(want[0]))
+            np.testing.assert_array_equal(bits(hi), bits(want[1]))
+
+
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_generic_width_row_kernels_equal_numpy(dispatch):
+    """eighth round: permute and compact take a kernel per width (3 and 1, every field
+    today); the generic kernels stay for other widths and still equal NumPy's indexing."""
+    from flamecli.sph.state import compact_rows, gather_rows
+
+    rng = np.random.default_rng(22)
+    rows = rng.normal(size=(40, 2))
+    order = rng.permutation(30)
+    want = rows.copy()
+    want[:30] = rows[order]
+    gather_rows(order, rows, np.empty((30, 2)), dispatch=dispatch)
+    np.testing.assert_array_equal(bits(rows), bits(want))
+    idx = np.flatnonzero(rng.random(40) < 0.7)
+    want = rows.copy()
+    want[: len(idx)] = rows[idx]
+    compact_rows(idx, rows)
+    np.testing.assert_array_equal(bits(rows), bits(want))
+
+
+def test_all_finite():
+    """eighth round: pbf.all_finite without its early exit (vectorised)."""
+    a = np.random.default_rng(23).normal(size=(1001, 3))
+    assert pbf.all_finite(a) and pbf.all_finite(a[:0]) and pbf.all_finite(np.zeros(0))
+    for bad in (np.nan, np.inf, -np.inf):
+        for at in ((0, 0), (500, 1), (1000, 2)):
+            b = a.copy()
+            b[at] = bad
+            assert not pbf.all_finite(b)
+            assert not pbf.all_finite(b[:, at[1]].copy())
+    assert pbf.all_finite(a[::2])  # a strided view
+
+
+def test_permute_fields_leaves_the_others():
+    s = _state(50, 50)
+    order = np.random.default_rng(2).permutation(50)
+    before = {name: arr.copy() for name, arr in s._arrays.items()}
+    s.permute(order, fields=("v", "T"))
+    for name, arr in s._arrays.items():
+        want = before[name].copy()
+        if name in ("v", "T"):
+            want[:50] = want[order]
+        np.testing.assert_array_equal(bits(arr), bits(want), err_msg=name)
+    with pytest.raises(ValueError, match="unknown fields"):
+        s.permute(order, fields=("velocity",))
+
+
+def test_reorder_stage_equals_gathering_every_array():
+    """eighth round: the reorder stage permutes x, v, T, rho and k and predicts x_prev and the
+    predicted positions again from them; before, it gathered all seven arrays (x_prev and the
+    predicted positions included).  The same bits, at a step where particles were emitted and
+    deleted (so the order is not already the cell order)."""
+    from flamecli.config.presets import load_preset
+    from flamecli.solver import Simulation
+    from flamecli.sph import cells
+
+    sim = Simulation(load_preset("thesis").with_changes(seed=4), threads=1, dispatch=jit.SERIAL)
+    sim.run(30)
+    for name, stage in sim._pipeline:
+        if name == "reorder":
+            break
+        stage()
+    s, n = sim.state, sim.state.n
+    pts = sim._cur_pts
+    order = cells.cell_order(pts, sim.h, n)
+    assert not np.array_equal(order, np.arange(n))
+    want = {name: getattr(s, name)[order].copy() for name in ("x", "v", "x_prev", "T", "rho", "k")}
+    want_pts = pts.copy()
+    want_pts[:n] = pts[order]
+    sim._reorder()
+    for name, arr in want.items():
+        np.testing.assert_array_equal(bits(getattr(s, name)), bits(arr), err_msg=name)
+    np.testing.assert_array_equal(bits(sim._cur_pts), bits(want_pts))
+
+
 @pytest.mark.parametrize("pattern", ["none", "first", "last", "every third", "all", "random"])
 def test_compact_equals_numpy_fancy_indexing(pattern):
     n = 1000
@@ -155,6 +272,7 @@ def _before(name):
 grid_before = _before("grid_before")
 pairs_before = _before("pairs_before")
 heat_before = _before("heat_before")
+cg_before = _before("cg_before")
 
 
 def _in_cell_order(pts, n):
@@ -193,6 +311,37 @@ def test_grid_rows_equal_the_previous_kernels(share, dispatch):
         np.testing.assert_array_equal(got.indices, want[1], err_msg=label)
         seen_long |= int(np.diff(want[0]).max()) > 256
     assert seen_long, "a row must be long enough for the quicksort path"
+
+
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_grid_stencil_pruning_keeps_pairs_at_the_radius(dispatch):
+    """eighth round: a cell's stencil drops the points farther than the radius (with a
+    margin) from the box of its queries.  Pairs at the radius's last few ulps, on every axis
+    and diagonally across cells, must come out as the brute-force contract says."""
+    from flamecli_plugins.neighbours.brute import BruteNeighbours
+
+    rng = np.random.default_rng(31)
+    base = rng.uniform(0.0, 6 * H, (300, 3))
+    partners = []
+    for p in base[:100]:
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        for f in (1.0 - 4e-16, 1.0, 1.0 + 4e-16, 1.0 - 1e-9, 1.0 + 1e-9):
+            partners.append(p + f * H * d)
+    for p in base[100:120]:
+        for axis in range(3):
+            for f in (np.nextafter(1.0, 0.0), 1.0):
+                q = p.copy()
+                q[axis] += f * H
+                partners.append(q)
+    pts = np.ascontiguousarray(np.vstack([base, partners]))
+    n = len(pts) - 50  # the last 50 are not queries
+    search = GridNeighbours()
+    search.dispatch = dispatch
+    got = search.find(pts, H, n)
+    want = BruteNeighbours().find(pts, H, n)
+    np.testing.assert_array_equal(got.offsets, want.offsets)
+    np.testing.assert_array_equal(got.indices, want.indices)
 
 
 # --------------------------------------------------------------------------- the pair kernels
@@ -257,12 +406,24 @@ def _shuffled_rows(nbrs, seed):
     return nbrs.offsets, indices
 
 
-@pytest.mark.parametrize("rows", ["ascending", "shuffled"])
+def _floor_first_rows(nbrs, n):
+    """The same rows with their floor points (j >= n) moved to the front: the fluid entries
+    still ascend, the row does not (the eighth round's two-run copy must not take it)."""
+    indices = nbrs.indices.copy()
+    for i in range(len(nbrs.offsets) - 1):
+        row = indices[nbrs.offsets[i] : nbrs.offsets[i + 1]]
+        row[:] = np.concatenate([row[row >= n], row[row < n]])
+    return nbrs.offsets, indices
+
+
+@pytest.mark.parametrize("rows", ["ascending", "shuffled", "floor_first"])
 @pytest.mark.parametrize("dispatch", DISPATCHES)
 def test_heat_assembly_equals_the_previous_kernel(rows, dispatch):
     """Since the unsigned-index round (8791a59) and the three passes a row after it.  "moved":
     coincident points and listed pairs pushed beyond h (a Laplacian of 0) after the search, as
-    the heat stage's end-of-step positions are against the step's neighbour lists."""
+    the heat stage's end-of-step positions are against the step's neighbour lists.  Since the
+    eighth round an ascending row is copied in two runs around the diagonal; the others
+    ("shuffled", "floor_first") take the merge."""
     pts, n = cloud(11)
     for order in ("lattice", "cell", "moved"):
         p = _in_cell_order(pts, n) if order != "lattice" else pts.copy()
@@ -271,18 +432,110 @@ def test_heat_assembly_equals_the_previous_kernel(rows, dispatch):
         nbrs = GridNeighbours().find(p, H, n)
         if order == "moved":
             p[n // 2 : n // 2 + 40] += 0.6 * H
-        offsets, indices = (nbrs.offsets, nbrs.indices) if rows == "ascending" else _shuffled_rows(nbrs, 12)
+        offsets, indices = {"ascending": lambda: (nbrs.offsets, nbrs.indices),
+                            "shuffled": lambda: _shuffled_rows(nbrs, 12),
+                            "floor_first": lambda: _floor_first_rows(nbrs, n)}[rows]()
+        if rows == "floor_first":
+            assert not np.array_equal(indices, nbrs.indices)
         rng = np.random.default_rng(13)
         rho = RHO0 * rng.uniform(0.8, 1.2, n)
         k_mixed = rng.uniform(0.0, 0.5, n)
         k_mixed[::7] = 0.0  # pairs whose conductivities sum to zero
+        # the distances the density stage keeps at these positions (eighth round: read in
+        # place of gathering x_q where the row ascends)
+        r_pairs = np.empty(len(indices))
+        w, gs = np.empty(len(indices)), np.empty(len(indices))
+        pairs.density_pairs(p, n, offsets, indices, M, np.ones(len(p) - n), H, np.empty(n), w, gs, r_pairs,
+                            dispatch=dispatch)
         for k, uniform in ((np.full(n, 0.1), True), (np.full(n, 0.0), True), (k_mixed, False)):
             args = (p[:n].copy(), rho, k, M, 1000.0, H, 0.01, offsets, indices, n, uniform)
             want = heat_before.assemble_csr(*args, dispatch=dispatch)
             got = heat.assemble_csr(*args, dispatch=dispatch)
-            for a, b in zip(got, want):
+            kept = heat.assemble_csr(*args, r_pairs, dispatch=dispatch)
+            for a, b, c in zip(got, want, kept):
                 np.testing.assert_array_equal(bits(a), bits(b), err_msg=f"{order}, k uniform {uniform}")
+                np.testing.assert_array_equal(bits(c), bits(b), err_msg=f"{order}, k uniform {uniform}, r kept")
     assert np.count_nonzero(want[0]) > n  # real off-diagonal entries
+
+
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_density_keeping_distances_changes_nothing_else(dispatch):
+    """eighth round: density_pairs given r_out writes each pair's sqrt(r^2) (the heat
+    assembly's distance) and the same rho, w and gs as without it."""
+    pts, n = cloud(15)
+    pts = _in_cell_order(pts, n)
+    psi = RHO0 * pbf.boundary_volumes(pts[n:], H)
+    nbrs = GridNeighbours().find(pts, H, n)
+    m = len(nbrs.indices)
+    plain = [np.empty(n), np.empty(m), np.empty(m)]
+    kept = [np.empty(n), np.empty(m), np.empty(m)]
+    r = np.empty(m)
+    pairs.density_pairs(pts, n, nbrs.offsets, nbrs.indices, M, psi, H, *plain, dispatch=dispatch)
+    pairs.density_pairs(pts, n, nbrs.offsets, nbrs.indices, M, psi, H, *kept, r, dispatch=dispatch)
+    for a, b in zip(plain, kept):
+        np.testing.assert_array_equal(bits(a), bits(b))
+    i = np.repeat(np.arange(n), np.diff(nbrs.offsets))
+    d = pts[i] - pts[nbrs.indices]
+    np.testing.assert_array_equal(bits(r), bits(np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])))
+
+
+def test_heat_stage_reads_the_density_stages_distances():
+    """The solver's heat stage passes the distances its density stage kept this step; the
+    operator equals the one assembled from the positions, bit for bit, after the step's
+    XSPH and vorticity (which move no particle)."""
+    from flamecli.config.presets import load_preset
+    from flamecli.solver import Simulation
+
+    sim = Simulation(load_preset("thesis").with_changes(seed=2), threads=1, dispatch=jit.SERIAL)
+    sim.run(20)
+    assert sim.enabled["heat"] and sim.enabled["vorticity"]
+    captured = {}
+    real = heat.assemble
+
+    def spy(*args, **kw):
+        captured["r"] = kw.get("r_pairs")
+        problem = real(*args, **kw)
+        kw = dict(kw, r_pairs=None)
+        captured["plain"] = real(*args, **kw)
+        captured["kept"] = problem
+        return problem
+
+    heat.assemble = spy
+    try:
+        sim.step()
+    finally:
+        heat.assemble = real
+    assert captured["r"] is not None
+    a, b = captured["kept"].L, captured["plain"].L
+    for x, y in ((a.data, b.data), (a.indices, b.indices), (a.indptr, b.indptr)):
+        np.testing.assert_array_equal(bits(x), bits(y))
+
+
+@pytest.mark.parametrize("dispatch", DISPATCHES)
+def test_cg_equals_the_previous_kernel(dispatch):
+    """eighth round: pcg_heat's set-up takes (L T)_p and L_pp in one pass over each row (the
+    diagonal was found by a second loop); the same solve, bit for bit, with and without
+    conductivity mixed in, at a tolerance that takes several iterations and one that stops
+    at once."""
+    from flamecli_plugins.thermal import kernels as tk
+
+    pts, n = cloud(17)
+    nbrs = GridNeighbours().find(pts, H, n)
+    rng = np.random.default_rng(18)
+    rho = RHO0 * rng.uniform(0.8, 1.2, n)
+    T_old = rng.uniform(300.0, 1500.0, n)
+    w = np.full(n, M)
+    iterations = set()
+    for k, uniform in ((np.full(n, 0.1), True), (rng.uniform(0.0, 0.5, n), False)):
+        data, indices, indptr = heat.assemble_csr(pts[:n].copy(), rho, k, M, 1000.0, H, 5.0, nbrs.offsets,
+                                                  nbrs.indices, n, uniform, dispatch=dispatch)
+        for rtol, maxiter in ((1e-10, 500), (1e-8, 3), (0.5, 500)):
+            want = cg_before.pcg_heat(indptr, indices, data, w, T_old, rtol, maxiter, dispatch=dispatch)
+            got = tk.pcg_heat(indptr, indices, data, w, T_old, rtol, maxiter, dispatch=dispatch)
+            np.testing.assert_array_equal(bits(got[0]), bits(want[0]))
+            assert got[1:] == want[1:]
+            iterations.add(int(got[1]))
+    assert len(iterations) > 1 and max(iterations) > 3  # solves that stop early and late
 
 
 def test_the_branch_free_spiky_scale_equals_the_kernel():
