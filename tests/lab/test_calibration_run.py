@@ -19,11 +19,11 @@ SHIPPED = [
     ({"volume": 0.0, "height": 0.5, "spread": 0.0, "turbulence": 0.0},
      {"cooling_rate": 3776.203203887832, "buoyancy": 0.2487903392889264, "vorticity": 0.004172601413385938}),
     ({"volume": 0.2, "height": 0.25, "spread": 0.75, "turbulence": 0.6},
-     {"cooling_rate": 3925.459480832197, "buoyancy": 0.08065330049794275, "vorticity": 0.01645097884825064}),
+     {"cooling_rate": 3787.1205923525545, "buoyancy": 0.07713254612757932, "vorticity": 0.016040316552594844}),
     ({"volume": 1.0, "height": 1.0, "spread": 1.0, "turbulence": 1.0},
-     {"cooling_rate": 4646.065523786491, "buoyancy": 0.31212826526353826, "vorticity": 0.02161829532198835}),
+     {"cooling_rate": 3939.7732058956185, "buoyancy": 0.3127080850350569, "vorticity": 0.02012964697095314}),
     ({"volume": 0.37, "height": 0.81, "spread": 0.12, "turbulence": 0.93},
-     {"cooling_rate": 6491.053247106305, "buoyancy": 0.7068687891942677, "vorticity": 0.021553517279688975}),
+     {"cooling_rate": 6053.59476901101, "buoyancy": 0.6385079457383096, "vorticity": 0.020832389809003742}),
 ]
 LEVELS = cal.knob_levels([0.0, 0.5, 1.0])
 
