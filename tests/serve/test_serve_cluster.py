@@ -109,7 +109,9 @@ def test_a_killed_server_leaves_nothing_running_on_the_cluster_and_the_job_rerun
     address, client = cluster
     data = tmp_path / "data"
     extra = ("--cluster", address, "--lease", "4", "--threads-per-job", "1", "--job-nice", "0")
-    job = {**LONG, "options": {**LONG["options"], "duration": 2, "size": "24x24"}}
+    # long enough to outlive the stall's detection on a quiet machine with the eighth
+    # session's kernels (2 s of flame finished in the 2 s before the SIGTERM)
+    job = {**LONG, "options": {**LONG["options"], "size": "24x24"}}
     a = ServerProcess(data, workers=1, extra=extra, log=tmp_path / "a.log").start()
     try:
         job_id = a.call("POST", "/jobs", job)[1]["id"]
@@ -127,7 +129,7 @@ def test_a_killed_server_leaves_nothing_running_on_the_cluster_and_the_job_rerun
         done = _state(lambda i: b.call("GET", f"/jobs/{i}")[1], job_id)
         assert done["state"] == "done" and done["attempts"] == 2, done
         status, manifest = b.call("GET", f"/jobs/{job_id}/manifest")
-        assert status == 200 and len(manifest["frames"]) == 60
+        assert status == 200 and len(manifest["frames"]) == LONG["options"]["duration"] * LONG["options"]["fps"]
         for frame in manifest["frames"]:
             status, png = b.call("GET", f"/jobs/{job_id}/files/{frame['file']}")
             assert status == 200
