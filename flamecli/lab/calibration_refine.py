@@ -79,13 +79,15 @@ def measure_jacobian(cal: Mapping[str, Any], scene, seeds: int, workers: int, pa
         # factor is the same in both
         unit = to_scene_units({p: 1.0 for p in ADDITIVE}, params)
         for p in STEP_PARAMS:
-            d = JACOBIAN_DELTA[p] * unit.get(p, 1.0)
-            # an additive parameter's stencil is shifted up to stay in its range (>= 0; the
-            # weak vorticity of a small turbulent flame is under one half step)
-            centre = max(params[p], d) if p in ADDITIVE else params[p]
-            for sign in (-1, 1):
-                value = centre + sign * d if p in ADDITIVE else params[p] * math.exp(sign * JACOBIAN_DELTA[p])
-                jobs.append((at.with_changes(overrides={p: value}), "auto", seeds, 1))
+            if p in ADDITIVE:
+                d = JACOBIAN_DELTA[p] * unit[p]
+                # the stencil shifted up to stay in the range (>= 0: the weak vorticity of a
+                # small turbulent flame is under one half step)
+                centre = max(params[p], d)
+                values = (centre - d, centre + d)
+            else:
+                values = tuple(params[p] * math.exp(sign * JACOBIAN_DELTA[p]) for sign in (-1, 1))
+            jobs.extend((at.with_changes(overrides={p: v}), "auto", seeds, 1) for v in values)
     results = [_step_metrics(_metrics(r)) for r in parallel_map(m._measure_point, jobs, workers, progress)]
     matrices = []
     for i in range(len(points)):
