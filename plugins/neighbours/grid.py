@@ -94,16 +94,13 @@ def _stencils(occ_key, occ_start, dims, dense, cell_start):
     """The 9 sorted runs [start, stop) of each occupied cell's 27-cell stencil.
 
     A run is one (y, z) row of cells x-1..x+1, adjacent in the sorted order; rows outside
-    the grid are empty runs.  Also returns each stencil's size and the position of the
-    cell's own first point once the runs are copied one after another (read by the rows
-    before the eighth round, tests/solver/grid_before.py; today's exclude j == i by value).  ``dense`` looks a
-    cell up in ``cell_start``; otherwise by binary search over the occupied cells.
+    the grid are empty runs.  Also returns each stencil's size.  ``dense`` looks a cell up
+    in ``cell_start``; otherwise by binary search over the occupied cells.
     """
     n_occ = occ_key.shape[0]
     run_start = np.zeros((n_occ, 9), dtype=np.int64)
     run_stop = np.zeros((n_occ, 9), dtype=np.int64)
     size = np.zeros(n_occ, dtype=np.int64)
-    own = np.zeros(n_occ, dtype=np.int64)
     for c in nb.prange(n_occ):  # each cell writes its own rows
         key = occ_key[c]
         cx = key % dims[0]
@@ -134,11 +131,9 @@ def _stencils(occ_key, occ_start, dims, dense, cell_start):
                             run_start[c, r] = found
                         else:
                             run_stop[c, r] = found
-                    if yy == cy and zz == cz:
-                        own[c] = size[c] + occ_start[c] - run_start[c, r]
                     size[c] += run_stop[c, r] - run_start[c, r]
                 r += 1
-    return run_start, run_stop, size, own
+    return run_start, run_stop, size
 
 
 @nb.njit(**_JIT)
@@ -357,7 +352,7 @@ class GridNeighbours:
             cell_start = np.zeros(0, dtype=np.int64)
         sx, sy, sz, sid = _sorted_points(points, ids, order, dispatch=d)
         occ_key, occ_start, occ_queries = _occupied(sid, order, n_query)
-        run_start, run_stop, size, own = _stencils(occ_key, occ_start, dims, dense, cell_start, dispatch=d)
+        run_start, run_stop, size = _stencils(occ_key, occ_start, dims, dense, cell_start, dispatch=d)
         cap = int(size.max())
 
         # pass 1: count every row (and keep it, sorted, where the scratch has room)

@@ -29,7 +29,8 @@ def find(points, radius, n_query, share):
         cell_start = np.zeros(0, dtype=np.int64)
     sx, sy, sz, sid = _sorted_points(points, ids, order)
     occ_key, occ_start, occ_queries = _occupied(sid, order, n_query)
-    run_start, run_stop, size, own = _stencils(occ_key, occ_start, dims, dense, cell_start)
+    run_start, run_stop, size = _stencils(occ_key, occ_start, dims, dense, cell_start)
+    own = own_positions(occ_start, run_start, run_stop)
     cap = int(size.max())
     r2 = radius * radius
     block_start = _block_reservations(size, occ_queries, share)
@@ -47,6 +48,16 @@ def find(points, radius, n_query, share):
         rows(sx, sy, sz, order, r2, n_query, occ_start, run_start, run_stop, size, own,
              cap, True, block_start, scratch, counts, kept_at, offsets, indices)
     return offsets, indices
+
+
+def own_positions(occ_start, run_start, run_stop):
+    """Where each occupied cell's own first point lands once its stencil's 9 runs are copied
+    one after another (the rows before the eighth round excluded j == i by this position;
+    today's production stencils no longer return it): the sizes of the runs before the
+    cell's own, the middle run (y and z of the cell itself; runs outside the grid are empty),
+    plus the cell's offset within that run."""
+    before = (run_stop[:, :4] - run_start[:, :4]).sum(axis=1)
+    return before + occ_start[:-1] - run_start[:, 4]
 
 
 @nb.njit(cache=True)
