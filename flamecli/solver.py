@@ -250,7 +250,7 @@ class Simulation(FireStages):
             return
         pts = self._cur_pts
         order = cells.cell_order(pts, self.h, n, self.dispatch)  # the same for every neighbour plugin
-        s.permute(order, dispatch=self.dispatch, fields=("x", "v", "T", "rho", "k"))
+        s.permute(order, dispatch=self.dispatch, skip=("x_prev",))
         # x_prev and the predicted positions are functions of x and v alone (_predict, just
         # before): predicting again from the permuted x and v gives them permuted, bit for bit,
         # for less than gathering them (docs/speed.md, eighth round)

@@ -103,26 +103,25 @@ class ParticleState:
             self.n = len(idx)
         return removed
 
-    def permute(self, order: np.ndarray, dispatch: Dispatch = DEFAULT,
-                fields: tuple[str, ...] | None = None) -> None:
+    def permute(self, order: np.ndarray, dispatch: Dispatch = DEFAULT, skip: tuple[str, ...] = ()) -> None:
         """Reorder the live particles: particle ``i`` becomes the old ``order[i]``.
 
         Every step, in the solver's reorder stage: each array is gathered by one compiled loop
         into a kept buffer and copied back in place (so views of the arrays stay valid), where
-        NumPy's ``arr[order]`` allocated a fresh array per field (docs/speed.md).  ``fields``:
-        only these arrays (default all); the caller then owns the others' consistency (the
-        solver's reorder recomputes ``x_prev`` from the permuted ``x``)."""
+        NumPy's ``arr[order]`` allocated a fresh array per field (docs/speed.md).  ``skip``:
+        arrays left as they are, which the caller recomputes itself (the solver's reorder
+        predicts ``x_prev`` again from the permuted ``x``)."""
         n = self.n
         order = np.asarray(order)
         if order.shape != (n,):
             raise ValueError(f"order has shape {order.shape}, not ({n},)")
-        unknown = set(fields or ()) - set(self._arrays)
+        unknown = set(skip) - set(self._arrays)
         if unknown:
             raise ValueError(f"unknown fields {sorted(unknown)}; the state has {list(self._arrays)}")
         if self._scratch.shape[0] < 3 * n:
             self._scratch = np.empty(3 * self._cap)
         for name, arr in self._arrays.items():
-            if fields is not None and name not in fields:
+            if name in skip:
                 continue
             # a kernel per width (3 and 1: every field today), whose row copy LLVM unrolls;
             # the generic one's loop over a width known only at run time measured 1.2 against

@@ -192,18 +192,18 @@ def test_all_finite():
     assert pbf.all_finite(a[::2])  # a strided view
 
 
-def test_permute_fields_leaves_the_others():
+def test_permute_skip_leaves_those_fields():
     s = _state(50, 50)
     order = np.random.default_rng(2).permutation(50)
     before = {name: arr.copy() for name, arr in s._arrays.items()}
-    s.permute(order, fields=("v", "T"))
+    s.permute(order, skip=tuple(name for name in s._arrays if name not in ("v", "T")))
     for name, arr in s._arrays.items():
         want = before[name].copy()
         if name in ("v", "T"):
             want[:50] = want[order]
         np.testing.assert_array_equal(bits(arr), bits(want), err_msg=name)
     with pytest.raises(ValueError, match="unknown fields"):
-        s.permute(order, fields=("velocity",))
+        s.permute(order, skip=("velocity",))
 
 
 def test_reorder_stage_equals_gathering_every_array():
